@@ -82,16 +82,13 @@ def initial_particles(
             x = torch.as_tensor(init[name])
             if x.shape != (n, node.dim):
                 raise GraphError(
-                    f"init[{name!r}] has shape {tuple(x.shape)}, expected ({n}, {node.dim}) "
-                    "(num_particles, dim)"
+                    f"init[{name!r}] has shape {tuple(x.shape)}, expected ({n}, {node.dim}) (num_particles, dim)"
                 )
             x = x.to(dtype).clone()
         else:
             x = _sample_init(node, n, gen, dtype)
             if x.shape != (n, node.dim):
-                raise GraphError(
-                    f"init of node {name!r} gave shape {tuple(x.shape)}, expected ({n}, {node.dim})"
-                )
+                raise GraphError(f"init of node {name!r} gave shape {tuple(x.shape)}, expected ({n}, {node.dim})")
         if not bool(torch.isfinite(x).all()):
             raise GraphError(f"initial particles of node {name!r} contain NaN or inf")
         per_node.append(x)
@@ -110,9 +107,7 @@ def check_potentials(graph: FactorGraph, cg: CompiledGraph, xs: list[torch.Tenso
         try:
             out = node.log_unary(particles(name))
         except Exception as exc:
-            raise GraphError(
-                f"log_unary of node {name!r} failed on input of shape ({n}, {node.dim}): {exc}"
-            ) from exc
+            raise GraphError(f"log_unary of node {name!r} failed on input of shape ({n}, {node.dim}): {exc}") from exc
         if not isinstance(out, torch.Tensor) or out.shape != (n,):
             shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
             raise GraphError(f"log_unary of node {name!r} returned {shape}, expected shape ({n},)")
@@ -150,9 +145,7 @@ def normalize_log_weights(log_belief: torch.Tensor) -> torch.Tensor:
     return lw
 
 
-def to_beliefs(
-    cg: CompiledGraph, xs: list[torch.Tensor], log_weights: torch.Tensor, method: str, **kw
-) -> Beliefs:
+def to_beliefs(cg: CompiledGraph, xs: list[torch.Tensor], log_weights: torch.Tensor, method: str, **kw) -> Beliefs:
     particles = {}
     weights = {}
     for v, name in enumerate(cg.names):

@@ -81,9 +81,7 @@ class GaussianMixture(Potential):
         if cov.dim() == 2:
             cov = cov.expand(k, d, d)
         if cov.shape != (k, d, d):
-            raise GraphError(
-                f"mixture cov must be a scalar, ({d}, {d}) or ({k}, {d}, {d}), got {tuple(cov.shape)}"
-            )
+            raise GraphError(f"mixture cov must be a scalar, ({d}, {d}) or ({k}, {d}, {d}), got {tuple(cov.shape)}")
         try:
             chol = torch.linalg.cholesky(cov)
         except RuntimeError as exc:

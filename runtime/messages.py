@@ -54,9 +54,7 @@ def incoming(cg: CompiledGraph, log_msgs: torch.Tensor) -> torch.Tensor:
     return total.index_add(0, cg.dst, log_msgs)
 
 
-def coefficients(
-    cg: CompiledGraph, log_phi: torch.Tensor, log_msgs: torch.Tensor, weighting: str
-) -> torch.Tensor:
+def coefficients(cg: CompiledGraph, log_phi: torch.Tensor, log_msgs: torch.Tensor, weighting: str) -> torch.Tensor:
     """Log weight of each sender particle in each directed message: `(2E, N)` at the sender's particles."""
     if cg.num_messages == 0:
         return log_msgs

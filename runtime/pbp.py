@@ -89,9 +89,7 @@ class PBP:
         with torch.no_grad():
             log_phi = msg.eval_unary(cg, state.xs)
             pairwise = msg.eval_pairwise(cg, state.xs)
-            log_msgs = msg.sweep(
-                cg, log_phi, state.log_msgs, pairwise, self.opt.weighting, self.opt.final_sweeps
-            )
+            log_msgs = msg.sweep(cg, log_phi, state.log_msgs, pairwise, self.opt.weighting, self.opt.final_sweeps)
             log_belief = log_phi + msg.incoming(cg, log_msgs)
         check_finite(cg, log_belief)
         return state._replace(log_msgs=log_msgs, log_weights=normalize_log_weights(log_belief))

@@ -48,9 +48,7 @@ class SVBPOptions:
             raise GraphError(f"weighting must be one of {msg.WEIGHTINGS}, got {self.weighting!r}")
         if self.optimizer not in OPTIMIZERS:
             raise GraphError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
-        if not (
-            isinstance(self.step_size, int | float) and math.isfinite(self.step_size) and self.step_size > 0
-        ):
+        if not (isinstance(self.step_size, int | float) and math.isfinite(self.step_size) and self.step_size > 0):
             raise GraphError(f"step_size must be a finite number > 0, got {self.step_size!r}")
         if isinstance(self.bandwidth, str):
             if self.bandwidth != "median":
@@ -188,9 +186,7 @@ class SVBP:
         with torch.no_grad():
             log_phi = msg.eval_unary(cg, state.xs)
             pairwise = msg.eval_pairwise(cg, state.xs)
-            log_msgs = msg.sweep(
-                cg, log_phi, state.log_msgs, pairwise, self.opt.weighting, self.opt.final_sweeps
-            )
+            log_msgs = msg.sweep(cg, log_phi, state.log_msgs, pairwise, self.opt.weighting, self.opt.final_sweeps)
             log_belief = log_phi + msg.incoming(cg, log_msgs)
         check_finite(cg, log_belief)
         return state._replace(log_msgs=log_msgs, log_weights=normalize_log_weights(log_belief))
