@@ -8,7 +8,12 @@ and the two weightings differ only in the coefficients c (detached: they are not
 - "uniform" (the paper): equal proposal weights, c^j = log phi_t(x_t^j) + sum_{u in rho(t)\\s} log m_{u->t}(x_t^j)
   - log M. Because x_t^j already follow t's belief, this counts that belief twice (over-confident).
 - "belief" (importance-corrected): the belief of t is the proposal, so phi_t prod_{u != s} m_{u->t} / W_t reduces
-  to 1 / m_{s->t}(x_t^j): c^j = log_softmax_j(-log m_{s->t}(x_t^j)). Exact in the limit on trees.
+  to 1 / m_{s->t}(x_t^j): c^j = log_softmax_j(-log m_{s->t}(x_t^j)). Exact in the limit on trees, once the
+  particles follow the belief.
+- "density" (our extension): the proposal W_t is the particles' own kernel density estimate q_t, so
+  c^j = log_softmax_j(log phi_t + sum_{u != s} log m_{u->t} - log q_t). It equals "uniform" for uniformly spread
+  particles and tends to "belief" as they converge, so it stays right while particles are still far from the belief
+  (early iterations, particles stuck in clutter modes).
 
 Shapes: V nodes, E edges (2E directed messages), N particles. Message values live at the receiver's particles.
 """
@@ -22,7 +27,7 @@ import torch
 from runtime.errors import GraphError
 from runtime.graph import CompiledGraph
 
-WEIGHTINGS = ("belief", "uniform")
+WEIGHTINGS = ("belief", "uniform", "density")
 
 
 def eval_unary(cg: CompiledGraph, xs: list[torch.Tensor]) -> torch.Tensor:
@@ -54,17 +59,31 @@ def incoming(cg: CompiledGraph, log_msgs: torch.Tensor) -> torch.Tensor:
     return total.index_add(0, cg.dst, log_msgs)
 
 
-def coefficients(cg: CompiledGraph, log_phi: torch.Tensor, log_msgs: torch.Tensor, weighting: str) -> torch.Tensor:
-    """Log weight of each sender particle in each directed message: `(2E, N)` at the sender's particles."""
+def coefficients(
+    cg: CompiledGraph,
+    log_phi: torch.Tensor,
+    log_msgs: torch.Tensor,
+    weighting: str,
+    log_density: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Log weight of each sender particle in each directed message: `(2E, N)` at the sender's particles.
+
+    `log_density` `(V, N)`: the particles' own density estimate, needed by the "density" weighting.
+    """
     if cg.num_messages == 0:
         return log_msgs
     back = log_msgs[cg.rev]  # 2E N: m_{s->t} at t's particles
     if weighting == "belief":
         return torch.log_softmax(-back, dim=-1)
-    if weighting == "uniform":
+    if weighting in ("uniform", "density"):
         n = log_phi.shape[-1]
         s = incoming(cg, log_msgs)  # V N
-        return log_phi[cg.src] + s[cg.src] - back - math.log(n)
+        c = log_phi[cg.src] + s[cg.src] - back
+        if weighting == "uniform":
+            return c - math.log(n)
+        if log_density is None:
+            raise GraphError("the 'density' weighting needs the particles' log density")
+        return torch.log_softmax(c - log_density[cg.src], dim=-1)
     raise GraphError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
 
 
@@ -98,13 +117,30 @@ def sweep(
     weighting: str,
     sweeps: int,
     tol: float = 1e-6,
+    log_density: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Synchronous message sweeps on a fixed particle set (no gradients), until the messages stop changing."""
     for _ in range(sweeps):
-        new = pass_messages(cg, coefficients(cg, log_phi, log_msgs, weighting), pairwise)
+        new = pass_messages(cg, coefficients(cg, log_phi, log_msgs, weighting, log_density), pairwise)
         # Messages are defined up to a constant: compare after centring.
         delta = (new - new.mean(-1, keepdim=True)) - (log_msgs - log_msgs.mean(-1, keepdim=True))
         log_msgs = new
         if new.numel() == 0 or float(delta.abs().max()) < tol:
             break
     return log_msgs
+
+
+def log_particle_density(cg: CompiledGraph, xs: list[torch.Tensor]) -> torch.Tensor:
+    """Kernel density estimate of each node's own particles at those particles, `(V, N)` (log, unnormalized).
+
+    Uses the median-heuristic RBF kernel exp(-d^2 / h) of the Stein update; constants cancel in the weights.
+    """
+    from runtime.kernels import rbf_kernel
+
+    parts = []
+    for x in xs:
+        k, _ = rbf_kernel(x.detach())  # G N N
+        parts.append(torch.log(k.mean(-1)))  # G N
+    order = torch.cat([ids for _, ids in cg.dim_groups])
+    out = torch.cat(parts)
+    return out[torch.argsort(order)]

@@ -62,7 +62,8 @@ class PBP:
         with torch.no_grad():
             xs = [x + o.jitter * torch.randn(x.shape, generator=state.gen, dtype=x.dtype) for x in state.xs]
             log_phi = msg.eval_unary(cg, xs)  # V N
-            coeff = msg.coefficients(cg, log_phi, state.log_msgs, o.weighting)
+            density = msg.log_particle_density(cg, xs) if o.weighting == "density" else None
+            coeff = msg.coefficients(cg, log_phi, state.log_msgs, o.weighting, density)
             log_msgs = msg.pass_messages(cg, coeff, msg.eval_pairwise(cg, xs))  # 2E N
             log_belief = log_phi + msg.incoming(cg, log_msgs)  # V N
             check_finite(cg, log_belief)
@@ -89,7 +90,10 @@ class PBP:
         with torch.no_grad():
             log_phi = msg.eval_unary(cg, state.xs)
             pairwise = msg.eval_pairwise(cg, state.xs)
-            log_msgs = msg.sweep(cg, log_phi, state.log_msgs, pairwise, self.opt.weighting, self.opt.final_sweeps)
+            density = msg.log_particle_density(cg, state.xs) if self.opt.weighting == "density" else None
+            log_msgs = msg.sweep(
+                cg, log_phi, state.log_msgs, pairwise, self.opt.weighting, self.opt.final_sweeps, log_density=density
+            )
             log_belief = log_phi + msg.incoming(cg, log_msgs)
         check_finite(cg, log_belief)
         return state._replace(log_msgs=log_msgs, log_weights=normalize_log_weights(log_belief))

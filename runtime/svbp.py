@@ -108,7 +108,8 @@ class SVBP:
             grads[ug.dim_group] = grads[ug.dim_group].index_add(0, ug.slots, grad)
             phis.append(value)
         log_phi = torch.cat(phis)[cg.unary_perm]  # V N
-        coeff = msg.coefficients(cg, log_phi, state.log_msgs, self.opt.weighting)  # 2E N
+        density = msg.log_particle_density(cg, xs) if self.opt.weighting == "density" else None
+        coeff = msg.coefficients(cg, log_phi, state.log_msgs, self.opt.weighting, density)  # 2E N
         parts = []
         for g in cg.edge_groups:
             xa = xs[g.a_group][g.a_slots]  # E Na Da
@@ -186,7 +187,10 @@ class SVBP:
         with torch.no_grad():
             log_phi = msg.eval_unary(cg, state.xs)
             pairwise = msg.eval_pairwise(cg, state.xs)
-            log_msgs = msg.sweep(cg, log_phi, state.log_msgs, pairwise, self.opt.weighting, self.opt.final_sweeps)
+            density = msg.log_particle_density(cg, state.xs) if self.opt.weighting == "density" else None
+            log_msgs = msg.sweep(
+                cg, log_phi, state.log_msgs, pairwise, self.opt.weighting, self.opt.final_sweeps, log_density=density
+            )
             log_belief = log_phi + msg.incoming(cg, log_msgs)
         check_finite(cg, log_belief)
         return state._replace(log_msgs=log_msgs, log_weights=normalize_log_weights(log_belief))
