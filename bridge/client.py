@@ -1,0 +1,395 @@
+"""The bridge's asyncio client: service calls with timeouts, subscriptions, publishing, automatic reconnect.
+
+    async with BridgeClient("ws://robot2.local:9090", token="s3cret") as client:
+        info = await client.call("info")
+        async for msg in client.subscribe("belief", throttle_rate=100):
+            ...
+
+It only moves bytes; frames are built and checked by `bridge.protocol`. When a connection drops, pending
+requests fail with `ConnectionLost`, and a background task reconnects with jittered exponential backoff (never a
+tight loop, also after an established connection closes), authenticates again, re-subscribes every live
+subscription and calls `on_reconnect`. A wrong token stops reconnecting: it would never succeed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import inspect
+import logging
+import random
+from collections import deque
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+from websockets.asyncio.client import ClientConnection, connect
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+
+from bridge import protocol as p
+
+log = logging.getLogger("bridge.client")
+
+
+class ConnectionLost(p.BridgeError):
+    """The connection is down (or went down while a request waited for its reply)."""
+
+
+class RequestTimeout(p.BridgeError):
+    """No reply arrived within the request's timeout."""
+
+
+class RequestRefused(p.BridgeError):
+    """The server answered the request with a `status` error (bad request, unknown name, not authenticated)."""
+
+
+class ServiceFailed(p.BridgeError):
+    """The service ran and reported `result: false`; `values` holds what it sent back."""
+
+    def __init__(self, msg: str, values: Any = None) -> None:
+        super().__init__(msg)
+        self.values = values
+
+
+def normalize_url(url: str) -> str:
+    """`host:port`, `host` or a full `ws://` URL -> a ws:// URL (port 9090 by default)."""
+    if "://" not in url:
+        url = f"ws://{url}"
+    scheme, rest = url.split("://", 1)
+    hostport = rest.split("/", 1)[0]
+    if ":" not in hostport.rsplit("]", 1)[-1]:
+        url = f"{scheme}://{hostport}:9090" + rest[len(hostport) :]
+    return url
+
+
+class Subscription:
+    """Messages of one topic: iterate with `async for`, or pass `callback=` to `subscribe`.
+
+    Holds at most `queue_length` undelivered messages locally, dropping the oldest, like the server does.
+    """
+
+    def __init__(self, client: BridgeClient, topic: str, throttle_rate: float, queue_length: int, callback):
+        self.client, self.topic = client, topic
+        self.throttle_rate, self.queue_length = throttle_rate, queue_length
+        self.callback = callback
+        self.received = 0
+        self.dropped = 0
+        self._queue: deque[Any] = deque(maxlen=queue_length)
+        self._ready = asyncio.Event()
+        self._closed = False
+
+    def _deliver(self, msg: Any) -> None:
+        self.received += 1
+        if self.callback is not None:
+            try:
+                result = self.callback(msg)
+                if inspect.isawaitable(result):
+                    self.client._spawn(result)
+            except Exception:
+                log.exception("callback of subscription %r failed", self.topic)
+            return
+        if len(self._queue) == self._queue.maxlen:
+            self.dropped += 1
+        self._queue.append(msg)
+        self._ready.set()
+
+    def __aiter__(self) -> Subscription:
+        return self
+
+    async def __anext__(self) -> Any:
+        while not self._queue:
+            if self._closed:
+                raise StopAsyncIteration
+            self._ready.clear()
+            await self._ready.wait()
+        return self._queue.popleft()
+
+    async def get(self, timeout: float | None = None) -> Any:
+        """The next message (raises RequestTimeout after `timeout` seconds, StopAsyncIteration once closed)."""
+        try:
+            return await asyncio.wait_for(self.__anext__(), timeout)
+        except TimeoutError:
+            raise RequestTimeout(f"no message on {self.topic!r} within {timeout} s") from None
+
+    async def close(self) -> None:
+        """Unsubscribe (best effort when disconnected) and end iteration."""
+        if self._closed:
+            return
+        self._closed = True
+        self._ready.set()
+        self.client._subs.pop(self.topic, None)
+        if self.client.connected:
+            with contextlib.suppress(p.BridgeError):
+                await self.client._request(p.Unsubscribe(self.topic))
+
+
+class BridgeClient:
+    """A connection to one bridge server, kept alive across drops.
+
+    token: sent in `auth` right after every (re)connect.
+    request_timeout: default seconds to wait for any reply.
+    reconnect: reconnect automatically after a drop (backoff from `backoff_initial` doubling to `backoff_max`,
+        each delay scaled by a random factor in [0.5, 1]).
+    on_reconnect: called (sync or async) after each successful reconnect and re-subscription.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        token: str | None = None,
+        request_timeout: float = 5.0,
+        reconnect: bool = True,
+        backoff_initial: float = 0.5,
+        backoff_max: float = 10.0,
+        on_reconnect: Callable[[], Any | Awaitable[Any]] | None = None,
+        max_size: int = 1 << 20,
+        ping_interval: float | None = 20.0,
+        ping_timeout: float | None = 20.0,
+        open_timeout: float = 5.0,
+    ) -> None:
+        if backoff_initial <= 0 or backoff_max < backoff_initial:
+            raise p.UsageError("backoff needs 0 < backoff_initial <= backoff_max")
+        self.url = normalize_url(url)
+        self.token = token
+        self.request_timeout = request_timeout
+        self.reconnect = reconnect
+        self.backoff_initial, self.backoff_max = backoff_initial, backoff_max
+        self.on_reconnect = on_reconnect
+        self.on_status: Callable[[p.Status], Any] | None = None
+        self._ws_options = {
+            "max_size": max_size,
+            "compression": None,
+            "ping_interval": ping_interval,
+            "ping_timeout": ping_timeout,
+            "open_timeout": open_timeout,
+        }
+        self._ws: ClientConnection | None = None
+        self._table = p.RequestTable()
+        self._subs: dict[str, Subscription] = {}
+        self._runner: asyncio.Task | None = None
+        self._tasks: set[asyncio.Task] = set()
+        self._connected = asyncio.Event()
+        self._closing = False
+        self.reconnects = 0
+        self.close_code: int | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------------------------------
+
+    async def connect(self) -> None:
+        """Open the first connection (raising ConnectionLost if it fails), then keep it up in the background."""
+        if self._runner is not None:
+            raise p.UsageError("client already connected")
+        ws = await self._open()
+        self._runner = asyncio.create_task(self._run(ws), name=f"bridge-client-{self.url}")
+        try:
+            await self._after_open(ws)
+        except BaseException:
+            await self.close()
+            raise
+
+    async def close(self) -> None:
+        """Close the connection and stop reconnecting."""
+        self._closing = True
+        for sub in list(self._subs.values()):
+            sub._closed = True
+            sub._ready.set()
+        if self._ws is not None:
+            await self._ws.close()
+        if self._runner is not None:
+            self._runner.cancel()
+            await asyncio.gather(self._runner, return_exceptions=True)
+        for task in list(self._tasks):
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+
+    async def __aenter__(self) -> BridgeClient:
+        await self.connect()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    @property
+    def connected(self) -> bool:
+        return self._connected.is_set()
+
+    async def wait_connected(self, timeout: float | None = None) -> None:
+        """Wait until the connection is up (after a drop, until the reconnect succeeded)."""
+        try:
+            await asyncio.wait_for(self._connected.wait(), timeout)
+        except TimeoutError:
+            raise ConnectionLost(f"not connected to {self.url} within {timeout} s") from None
+
+    # -- API -----------------------------------------------------------------------------------------------------
+
+    async def call(
+        self, service: str, args: dict[str, Any] | None = None, timeout: float | None = None
+    ) -> Any:
+        """Call a service and return its `values`; ServiceFailed on `result: false`, RequestRefused on errors."""
+        reply = await self._request(p.CallService(service, dict(args or {})), timeout)
+        if not isinstance(reply, p.ServiceResponse):
+            raise RequestRefused(f"expected a service_response from {service!r}, got {reply!r}")
+        if not reply.result:
+            error = reply.values.get("error") if isinstance(reply.values, dict) else reply.values
+            raise ServiceFailed(f"service {service!r} failed: {error}", reply.values)
+        return reply.values
+
+    async def subscribe(
+        self,
+        topic: str,
+        throttle_rate: float = 0,
+        queue_length: int = 1,
+        callback: Callable[[Any], Any] | None = None,
+        timeout: float | None = None,
+    ) -> Subscription:
+        """Subscribe to a topic; the server confirms it (RequestRefused for unknown topics or missing auth).
+
+        throttle_rate: at least this many ms between two messages; queue_length: newest messages kept per side.
+        """
+        if topic in self._subs:
+            raise p.UsageError(f"already subscribed to {topic!r}; close that subscription first")
+        sub = Subscription(self, topic, throttle_rate, queue_length, callback)
+        await self._request(p.Subscribe(topic, throttle_rate, queue_length), timeout)
+        self._subs[topic] = sub
+        return sub
+
+    async def publish(self, topic: str, msg: Any, *, wait: bool = True, timeout: float | None = None) -> None:
+        """Publish to a writable topic; with wait=True, await the server's acknowledgement (or its error)."""
+        if wait:
+            await self._request(p.Publish(topic, msg), timeout)
+        else:
+            await self._send(p.encode(p.to_frame(p.Publish(topic, msg))))
+
+    # -- internals -----------------------------------------------------------------------------------------------
+
+    async def _open(self) -> ClientConnection:
+        try:
+            return await connect(self.url, **self._ws_options)
+        except (OSError, TimeoutError, InvalidHandshake, InvalidURI) as exc:
+            raise ConnectionLost(f"cannot connect to {self.url}: {exc}") from exc
+
+    async def _after_open(self, ws: ClientConnection) -> None:
+        """Authenticate and re-subscribe on a fresh connection, then mark it usable."""
+        self._ws = ws
+        if self.token is not None:
+            await self._request(p.Auth(self.token), ready=False)
+        for sub in list(self._subs.values()):
+            try:
+                await self._request(p.Subscribe(sub.topic, sub.throttle_rate, sub.queue_length), ready=False)
+            except RequestRefused as exc:
+                log.warning("re-subscribing to %r failed: %s", sub.topic, exc)
+        self._connected.set()
+
+    async def _run(self, ws: ClientConnection) -> None:
+        """Read frames; after a drop, reconnect with jittered exponential backoff until closed."""
+        await self._read(ws)
+        self._dropped(ws)
+        attempt = 0
+        while self.reconnect and not self._closing and self.close_code != p.CLOSE_AUTH_FAILED:
+            # Sleep before every attempt, also right after an established connection closed: a server that
+            # accepts and drops at once must not be hammered.
+            delay = min(self.backoff_max, self.backoff_initial * 2**attempt) * random.uniform(0.5, 1.0)
+            attempt += 1
+            log.info("reconnecting to %s in %.2f s (attempt %d)", self.url, delay, attempt)
+            await asyncio.sleep(delay)
+            try:
+                ws = await self._open()
+            except ConnectionLost as exc:
+                log.debug("reconnect attempt %d failed: %s", attempt, exc)
+                continue
+            reader = asyncio.create_task(self._read(ws))
+            try:
+                await self._after_open(ws)
+            except p.BridgeError as exc:
+                log.warning("reconnected to %s but setup failed: %s", self.url, exc)
+                await ws.close()
+            else:
+                attempt = 0
+                self.reconnects += 1
+                log.info("reconnected to %s", self.url)
+                if self.on_reconnect is not None:
+                    try:
+                        result = self.on_reconnect()
+                        if inspect.isawaitable(result):
+                            self._spawn(result)
+                    except Exception:
+                        log.exception("on_reconnect callback failed")
+            await reader
+            self._dropped(ws)
+
+    def _dropped(self, ws: ClientConnection) -> None:
+        """Bookkeeping after a connection closed: nothing may keep waiting on it."""
+        self._connected.clear()
+        self._ws = None
+        self.close_code = ws.close_code
+        for waiter in self._table.drain():
+            if not waiter.done():
+                waiter.set_exception(ConnectionLost(f"connection to {self.url} lost ({ws.close_code})"))
+        if self.close_code == p.CLOSE_AUTH_FAILED:
+            log.error("auth refused by %s: not reconnecting", self.url)
+
+    async def _read(self, ws: ClientConnection) -> None:
+        try:
+            async for data in ws:
+                self._dispatch(data)
+        except ConnectionClosed:
+            pass
+
+    def _dispatch(self, data: bytes | str) -> None:
+        try:
+            reply = p.parse_reply(p.decode(data))
+        except p.ProtocolError as exc:
+            log.warning("invalid frame from %s: %s", self.url, exc)
+            return
+        if isinstance(reply, p.Publish):
+            sub = self._subs.get(reply.topic)
+            if sub is not None:
+                sub._deliver(reply.msg)
+            return
+        waiter = self._table.match(reply)
+        if waiter is not None:
+            if not waiter.done():
+                waiter.set_result(reply)
+            return
+        if isinstance(reply, p.Status):
+            log.log(
+                logging.WARNING if reply.level != "info" else logging.INFO,
+                "status from server: %s",
+                reply.msg,
+            )
+            if self.on_status is not None:
+                self.on_status(reply)
+
+    async def _request(self, op: p.Request, timeout: float | None = None, ready: bool = True) -> p.Reply:
+        """Send `op` with a fresh id and wait for the reply that echoes it; status errors raise RequestRefused."""
+        if (ready and not self._connected.is_set()) or self._ws is None:
+            raise ConnectionLost(f"not connected to {self.url}")
+        future = asyncio.get_running_loop().create_future()
+        rid = self._table.open(type(op).__name__, future)
+        frame = p.to_frame(op)
+        frame["id"] = rid
+        timeout = self.request_timeout if timeout is None else timeout
+        try:
+            await self._send(p.encode(frame))
+            reply = await asyncio.wait_for(future, timeout)
+        except TimeoutError:
+            raise RequestTimeout(f"no reply to {frame['op']} within {timeout} s") from None
+        finally:
+            self._table.cancel(rid)
+        if isinstance(reply, p.Status) and reply.level == "error":
+            raise RequestRefused(reply.msg)
+        return reply
+
+    async def _send(self, data: bytes) -> None:
+        ws = self._ws
+        if ws is None:
+            raise ConnectionLost(f"not connected to {self.url}")
+        try:
+            await ws.send(data)
+        except ConnectionClosed as exc:
+            raise ConnectionLost(f"connection to {self.url} lost: {exc}") from exc
+
+    def _spawn(self, coro: Awaitable[Any]) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)

@@ -1,0 +1,471 @@
+"""The bridge wire protocol without I/O: frames, arrays, validation, request/response matching.
+
+Every frame is one binary websocket message holding one msgpack map with a string `op` and an optional `id`
+(int or str) that every reply echoes. This module turns bytes into validated `Request`/`Reply` objects and back;
+it must not import asyncio or websockets (the server and client only move bytes) and must not import torch
+(tensors are recognised by duck typing when torch happens to be loaded already).
+
+Errors come in two kinds, after h11: `ProtocolError` means the peer sent something invalid (the text is sent back
+to it in a `status` frame), `UsageError` means the local program misused this API. Both derive from `BridgeError`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import sys
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+import numpy as np
+
+# Ops each side accepts (the state machine is small enough to be a pair of tables).
+CLIENT_OPS = ("auth", "subscribe", "unsubscribe", "publish", "call_service")
+SERVER_OPS = ("publish", "service_response", "status")
+STATUS_LEVELS = ("info", "warning", "error")
+
+# Application close codes (4000-4999 are free for the protocol's own errors).
+CLOSE_AUTH_FAILED = 4001
+CLOSE_SERVER_FULL = 4003
+
+# Bounds on request fields: a peer can ask for a lot, never for unbounded memory.
+MAX_QUEUE_LENGTH = 100
+MAX_THROTTLE_MS = 3_600_000
+MAX_NAME_LENGTH = 256
+MAX_DEPTH = 32
+
+# Little-endian (or byte-order-free) numeric dtypes that travel as arrays. Object dtypes never do.
+ARRAY_DTYPES = frozenset(
+    ["|b1", "|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<u8", "<i8", "<f2", "<f4", "<f8", "<c8", "<c16"]
+)
+_ARRAY_KEYS = frozenset(["dtype", "shape", "data"])
+
+
+class BridgeError(Exception):
+    """Base of every error the bridge raises."""
+
+
+class ProtocolError(BridgeError):
+    """The peer sent something invalid; `str(err)` is the hint sent back, `request_id` the offending id."""
+
+    def __init__(self, msg: str, request_id: int | str | None = None) -> None:
+        super().__init__(msg)
+        self.request_id = request_id
+
+
+class UsageError(BridgeError):
+    """The local program misused the bridge API (wrong argument, duplicate name, not connected, ...)."""
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Arrays
+
+
+def encode_array(arr: np.ndarray) -> dict[str, Any]:
+    """The wire map of an array: little-endian dtype string, shape list, raw C-order bytes."""
+    if arr.dtype.hasobject or arr.dtype.fields is not None:
+        raise UsageError(f"cannot send an array of dtype {arr.dtype}, expected a plain numeric dtype")
+    if arr.dtype.byteorder == ">":
+        arr = arr.astype(arr.dtype.newbyteorder("<"))
+    arr = np.ascontiguousarray(arr)
+    dtype = arr.dtype.str
+    if dtype not in ARRAY_DTYPES:
+        raise UsageError(f"cannot send an array of dtype {dtype}, expected one of {sorted(ARRAY_DTYPES)}")
+    return {"dtype": dtype, "shape": list(arr.shape), "data": arr.tobytes()}
+
+
+def decode_array(obj: Mapping[str, Any], where: str = "array") -> np.ndarray:
+    """A numpy array from its wire map, checking dtype, shape and byte count; raises ProtocolError."""
+    dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
+    if not isinstance(dtype, str) or dtype not in ARRAY_DTYPES:
+        raise ProtocolError(
+            f"{where}: dtype {dtype!r} is not supported, expected one of {sorted(ARRAY_DTYPES)}"
+        )
+    if not isinstance(shape, list) or not all(type(n) is int and n >= 0 for n in shape):
+        raise ProtocolError(f"{where}: shape must be a list of non-negative ints, got {shape!r}")
+    if not isinstance(data, bytes):
+        raise ProtocolError(f"{where}: data must be bytes, got {type(data).__name__}")
+    itemsize = np.dtype(dtype).itemsize
+    count = math.prod(shape)
+    if count * itemsize != len(data):
+        raise ProtocolError(
+            f"{where}: {len(data)} bytes do not match dtype {dtype} and shape {shape} "
+            f"(expected {count * itemsize} bytes)"
+        )
+    # A copy, so the array is writable (torch.from_numpy warns on read-only arrays).
+    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+
+
+def _default(obj: Any) -> Any:
+    """msgpack's hook for values it cannot pack itself: arrays, numpy scalars, torch tensors."""
+    if isinstance(obj, np.ndarray):
+        return encode_array(obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(obj, torch.Tensor):
+        return encode_array(obj.detach().cpu().numpy())
+    if isinstance(obj, tuple | set | frozenset):
+        return list(obj)
+    raise UsageError(f"cannot send a value of type {type(obj).__name__}")
+
+
+def _restore(obj: Any, where: str, depth: int = 0) -> Any:
+    """Turn array maps back into numpy arrays, everywhere in a decoded value."""
+    if depth > MAX_DEPTH:
+        raise ProtocolError(f"{where}: nested deeper than {MAX_DEPTH} levels")
+    if isinstance(obj, dict):
+        if obj.keys() == _ARRAY_KEYS:
+            return decode_array(obj, where)
+        return {k: _restore(v, f"{where}.{k}", depth + 1) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_restore(v, f"{where}[{i}]", depth + 1) for i, v in enumerate(obj)]
+    return obj
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Frames
+
+
+def encode(frame: Mapping[str, Any]) -> bytes:
+    """Bytes of one frame (a map with `op`); numpy arrays and torch tensors become array maps."""
+    try:
+        return msgpack.packb(frame, default=_default, use_bin_type=True)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise UsageError(f"cannot encode frame: {exc}") from exc
+
+
+def decode(data: bytes | str) -> dict[str, Any]:
+    """The map in one frame, with arrays restored; raises ProtocolError for anything that is not a map."""
+    if isinstance(data, str):
+        raise ProtocolError("expected a binary frame holding msgpack, got a text frame")
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types for corrupt input
+        detail = str(exc) or "not valid msgpack"
+        raise ProtocolError(f"undecodable frame ({type(exc).__name__}: {detail})") from exc
+    if not isinstance(obj, dict):
+        raise ProtocolError(f"frame must be a msgpack map, got {type(obj).__name__}")
+    request_id = obj.get("id")
+    if not isinstance(request_id, int | str) or isinstance(request_id, bool):
+        request_id = None
+    try:
+        return _restore(obj, "frame")
+    except ProtocolError as exc:
+        exc.request_id = request_id
+        raise
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Typed ops
+
+
+@dataclass(frozen=True)
+class Auth:
+    token: str
+    id: int | str | None = None
+
+
+@dataclass(frozen=True)
+class Subscribe:
+    topic: str
+    throttle_rate: float = 0.0  # ms between two messages sent to this client
+    queue_length: int = 1
+    id: int | str | None = None
+
+
+@dataclass(frozen=True)
+class Unsubscribe:
+    topic: str
+    id: int | str | None = None
+
+
+@dataclass(frozen=True)
+class Publish:
+    topic: str
+    msg: Any
+    id: int | str | None = None
+
+
+@dataclass(frozen=True)
+class CallService:
+    service: str
+    args: dict[str, Any] = field(default_factory=dict)
+    id: int | str | None = None
+
+
+@dataclass(frozen=True)
+class ServiceResponse:
+    service: str
+    result: bool
+    values: Any = None
+    id: int | str | None = None
+
+
+@dataclass(frozen=True)
+class Status:
+    level: str
+    msg: str
+    id: int | str | None = None
+
+
+Request = Auth | Subscribe | Unsubscribe | Publish | CallService
+Reply = Publish | ServiceResponse | Status
+
+
+def _type_name(value: Any) -> str:
+    return "nil" if value is None else type(value).__name__
+
+
+def _get(frame: Mapping[str, Any], key: str, kind: type | tuple[type, ...], rid: Any, required: bool = True):
+    op = frame.get("op")
+    if key not in frame:
+        if required:
+            raise ProtocolError(f"{op}: missing field '{key}'", rid)
+        return None
+    value = frame[key]
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    if isinstance(value, bool) and bool not in kinds:
+        raise ProtocolError(f"{op}: field '{key}' must be {_kind_names(kinds)}, got bool", rid)
+    if not isinstance(value, kinds):
+        raise ProtocolError(f"{op}: field '{key}' must be {_kind_names(kinds)}, got {_type_name(value)}", rid)
+    return value
+
+
+def _kind_names(kinds: tuple[type, ...]) -> str:
+    names = {int: "an int", float: "a number", str: "a string", dict: "a map", bool: "a bool", list: "a list"}
+    return " or ".join(dict.fromkeys(names.get(k, k.__name__) for k in kinds))
+
+
+def _name(frame: Mapping[str, Any], key: str, rid: Any) -> str:
+    value = _get(frame, key, str, rid)
+    if not value or len(value) > MAX_NAME_LENGTH:
+        raise ProtocolError(f"{frame['op']}: field '{key}' must be 1 to {MAX_NAME_LENGTH} characters", rid)
+    return value
+
+
+def _frame_id(frame: Mapping[str, Any]) -> int | str | None:
+    if "id" not in frame:
+        return None
+    rid = frame["id"]
+    if isinstance(rid, bool) or not isinstance(rid, int | str):
+        raise ProtocolError(f"field 'id' must be an int or a string, got {_type_name(rid)}")
+    return rid
+
+
+def _op(frame: Mapping[str, Any], accepted: tuple[str, ...], rid: Any, side: str) -> str:
+    op = frame.get("op")
+    if op is None:
+        raise ProtocolError("missing field 'op'", rid)
+    if not isinstance(op, str):
+        raise ProtocolError(f"field 'op' must be a string, got {_type_name(op)}", rid)
+    if op not in accepted:
+        raise ProtocolError(f"unknown op {op!r} from a {side}, expected one of {', '.join(accepted)}", rid)
+    return op
+
+
+def parse_request(frame: Mapping[str, Any]) -> Request:
+    """A validated client-to-server op from a decoded frame; raises ProtocolError naming the problem."""
+    rid = _frame_id(frame)
+    op = _op(frame, CLIENT_OPS, rid, "client")
+    if op == "auth":
+        return Auth(_get(frame, "token", str, rid), rid)
+    if op == "subscribe":
+        throttle = _get(frame, "throttle_rate", (int, float), rid, required=False)
+        throttle = 0.0 if throttle is None else float(throttle)
+        if not (math.isfinite(throttle) and 0 <= throttle <= MAX_THROTTLE_MS):
+            raise ProtocolError(
+                f"subscribe: throttle_rate must be 0 to {MAX_THROTTLE_MS} ms, got {throttle}", rid
+            )
+        length = _get(frame, "queue_length", int, rid, required=False)
+        length = 1 if length is None else length
+        if not 1 <= length <= MAX_QUEUE_LENGTH:
+            raise ProtocolError(f"subscribe: queue_length must be 1 to {MAX_QUEUE_LENGTH}, got {length}", rid)
+        return Subscribe(_name(frame, "topic", rid), throttle, length, rid)
+    if op == "unsubscribe":
+        return Unsubscribe(_name(frame, "topic", rid), rid)
+    if op == "publish":
+        topic = _name(frame, "topic", rid)
+        if "msg" not in frame:
+            raise ProtocolError("publish: missing field 'msg'", rid)
+        return Publish(topic, frame["msg"], rid)
+    service = _name(frame, "service", rid)
+    args = _get(frame, "args", dict, rid, required=False)
+    return CallService(service, {} if args is None else args, rid)
+
+
+def parse_reply(frame: Mapping[str, Any]) -> Reply:
+    """A validated server-to-client op from a decoded frame; raises ProtocolError naming the problem."""
+    rid = _frame_id(frame)
+    op = _op(frame, SERVER_OPS, rid, "server")
+    if op == "publish":
+        topic = _name(frame, "topic", rid)
+        if "msg" not in frame:
+            raise ProtocolError("publish: missing field 'msg'", rid)
+        return Publish(topic, frame["msg"], rid)
+    if op == "service_response":
+        return ServiceResponse(
+            _name(frame, "service", rid), _get(frame, "result", bool, rid), frame.get("values"), rid
+        )
+    level = _get(frame, "level", str, rid)
+    if level not in STATUS_LEVELS:
+        raise ProtocolError(f"status: level must be one of {', '.join(STATUS_LEVELS)}, got {level!r}", rid)
+    return Status(level, _get(frame, "msg", str, rid), rid)
+
+
+def to_frame(op: Request | Reply) -> dict[str, Any]:
+    """The wire map of a typed op (omitting `id` when it is None)."""
+    if isinstance(op, Auth):
+        frame: dict[str, Any] = {"op": "auth", "token": op.token}
+    elif isinstance(op, Subscribe):
+        frame = {"op": "subscribe", "topic": op.topic, "throttle_rate": op.throttle_rate}
+        frame["queue_length"] = op.queue_length
+    elif isinstance(op, Unsubscribe):
+        frame = {"op": "unsubscribe", "topic": op.topic}
+    elif isinstance(op, Publish):
+        frame = {"op": "publish", "topic": op.topic, "msg": op.msg}
+    elif isinstance(op, CallService):
+        frame = {"op": "call_service", "service": op.service, "args": op.args}
+    elif isinstance(op, ServiceResponse):
+        frame = {"op": "service_response", "service": op.service, "result": op.result, "values": op.values}
+    elif isinstance(op, Status):
+        frame = {"op": "status", "level": op.level, "msg": op.msg}
+    else:
+        raise UsageError(f"not a bridge op: {op!r}")
+    if op.id is not None:
+        frame["id"] = op.id
+    return frame
+
+
+def status_frame(msg: str, level: str = "error", request_id: int | str | None = None) -> bytes:
+    """Encoded `status` frame: what the server sends back for a problem (or `ok` acknowledgements)."""
+    return encode(to_frame(Status(level, msg, request_id)))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Message schemas: the checks "NaN where a number is required" and "missing field" need
+
+
+@dataclass(frozen=True)
+class Array:
+    """Schema entry for an array field: optional dtype, shape (None = any size on that axis), finiteness."""
+
+    dtype: str | None = None
+    shape: tuple[int | None, ...] | None = None
+    finite: bool = True
+
+
+@dataclass(frozen=True)
+class Schema:
+    """Fields a message (topic msg or service args) must have, by type: float means a finite number.
+
+    Types: `float` (finite int or float), `int`, `bool`, `str`, `bytes`, `list`, `dict`, or an `Array`.
+    Fields not named in `required` or `optional` are refused, so a typo never passes silently.
+    """
+
+    required: Mapping[str, Any] = field(default_factory=dict)
+    optional: Mapping[str, Any] = field(default_factory=dict)
+
+    def check(self, value: Any, where: str) -> dict[str, Any]:
+        """`value` if it fits the schema (ints promoted where floats are asked for); else ProtocolError."""
+        if not isinstance(value, dict):
+            raise ProtocolError(f"{where} must be a map, got {_type_name(value)}")
+        unknown = [k for k in value if k not in self.required and k not in self.optional]
+        if unknown:
+            expected = ", ".join([*self.required, *self.optional]) or "no fields"
+            raise ProtocolError(f"{where}: unknown field {unknown[0]!r}, expected {expected}")
+        out = dict(value)
+        for key, kind in self.required.items():
+            if key not in value:
+                raise ProtocolError(f"{where}: missing field '{key}'")
+            out[key] = _check_value(value[key], kind, f"{where}.{key}")
+        for key, kind in self.optional.items():
+            if key in value:
+                out[key] = _check_value(value[key], kind, f"{where}.{key}")
+        return out
+
+    def describe(self) -> dict[str, str]:
+        """Field name -> type name (for the `list` service)."""
+        fields = {k: _describe(v) for k, v in self.required.items()}
+        fields.update({f"{k}?": _describe(v) for k, v in self.optional.items()})
+        return fields
+
+
+def _describe(kind: Any) -> str:
+    if isinstance(kind, Array):
+        shape = "" if kind.shape is None else str(list(kind.shape)).replace("None", "*")
+        return f"array{'' if kind.dtype is None else ' ' + kind.dtype}{shape and ' ' + shape}"
+    return getattr(kind, "__name__", str(kind))
+
+
+def _check_value(value: Any, kind: Any, where: str) -> Any:
+    if isinstance(kind, Array):
+        if not isinstance(value, np.ndarray):
+            raise ProtocolError(f"{where} must be an array, got {_type_name(value)}")
+        if kind.dtype is not None and value.dtype.str != kind.dtype:
+            raise ProtocolError(f"{where} has dtype {value.dtype.str}, expected {kind.dtype}")
+        if kind.shape is not None and (
+            value.ndim != len(kind.shape)
+            or any(
+                want is not None and got != want for got, want in zip(value.shape, kind.shape, strict=True)
+            )
+        ):
+            expected = tuple("*" if n is None else n for n in kind.shape)
+            raise ProtocolError(f"{where} has shape {value.shape}, expected {expected}".replace("'", ""))
+        if kind.finite and value.dtype.kind in "fc" and not np.isfinite(value).all():
+            raise ProtocolError(f"{where} holds NaN or inf, expected finite numbers")
+        return value
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ProtocolError(f"{where} must be a number, got {_type_name(value)}")
+        if not math.isfinite(value):
+            raise ProtocolError(f"{where} is {value}, expected a finite number")
+        return float(value)
+    if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
+        raise ProtocolError(f"{where} must be an int, got {_type_name(value)}")
+    if not isinstance(value, kind):
+        raise ProtocolError(f"{where} must be {_kind_names((kind,))}, got {_type_name(value)}")
+    return value
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Request/response matching
+
+
+class RequestTable:
+    """Outstanding requests by id: the client allocates an id, stores what waits for the reply, and matches.
+
+    Holds arbitrary waiter objects (the asyncio client stores futures); knows nothing of how they are woken.
+    """
+
+    def __init__(self) -> None:
+        self._ids = itertools.count(1)
+        self._pending: dict[int | str, tuple[str, Any]] = {}
+
+    def open(self, kind: str, waiter: Any) -> int:
+        """Register a request of `kind` (an op name) and return its fresh id."""
+        rid = next(self._ids)
+        self._pending[rid] = (kind, waiter)
+        return rid
+
+    def match(self, reply: Reply) -> Any | None:
+        """The waiter of the request this reply answers (removing it), or None for unsolicited frames."""
+        if reply.id is None or isinstance(reply, Publish):
+            return None
+        entry = self._pending.pop(reply.id, None)
+        return None if entry is None else entry[1]
+
+    def cancel(self, rid: int | str) -> None:
+        """Forget a request (timed out or abandoned); a late reply then matches nothing."""
+        self._pending.pop(rid, None)
+
+    def drain(self) -> list[Any]:
+        """Every waiter still outstanding, forgetting them all (the connection was lost)."""
+        waiters = [w for _, w in self._pending.values()]
+        self._pending.clear()
+        return waiters
+
+    def __len__(self) -> int:
+        return len(self._pending)
