@@ -152,7 +152,8 @@ def decode(data: bytes | str) -> dict[str, Any]:
     if not isinstance(request_id, int | str) or isinstance(request_id, bool):
         request_id = None
     try:
-        return _restore(obj, "frame")
+        # Only the values: a top-level map is a frame even if it happens to look like an array.
+        return {k: _restore(v, f"frame.{k}", 1) for k, v in obj.items()}
     except ProtocolError as exc:
         exc.request_id = request_id
         raise

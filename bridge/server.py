@@ -124,6 +124,7 @@ class BridgeServer:
         ping_interval: float | None = 20.0,
         ping_timeout: float | None = 20.0,
         write_limit: int = 32 * 1024,
+        close_timeout: float = 5.0,
     ) -> None:
         if token is not None and not (isinstance(token, str) and token):
             raise p.UsageError("token must be a non-empty string or None")
@@ -135,6 +136,7 @@ class BridgeServer:
         self.token, self.public_read = token, public_read
         self.max_size, self.max_clients = max_size, max_clients
         self.ping_interval, self.ping_timeout, self.write_limit = ping_interval, ping_timeout, write_limit
+        self.close_timeout = close_timeout
         self.info = {"hostname": socket.gethostname(), **(info or {})}
         self._topics: dict[str, _Topic] = {}
         self._services: dict[str, _Service] = {}
@@ -229,6 +231,7 @@ class BridgeServer:
             ping_interval=self.ping_interval,
             ping_timeout=self.ping_timeout,
             write_limit=self.write_limit,
+            close_timeout=self.close_timeout,
             logger=logging.getLogger("bridge.server.websockets"),
         )
         log.info("bridge listening on ws://%s:%d", self.host, self.port)
@@ -363,6 +366,13 @@ class BridgeServer:
             conn.enqueue(p.status_frame("ok", "info", request_id))
 
     async def _receive(self, conn: _Connection, data: bytes | str) -> None:
+        try:
+            await self._dispatch(conn, data)
+        except Exception as exc:  # a bug here must cost one reply, never the connection
+            log.exception("[%s] internal error handling a frame", conn.cid)
+            self._error(conn, f"internal error: {type(exc).__name__}: {exc}")
+
+    async def _dispatch(self, conn: _Connection, data: bytes | str) -> None:
         try:
             req = p.parse_request(p.decode(data))
         except p.ProtocolError as exc:
