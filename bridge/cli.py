@@ -264,6 +264,7 @@ async def _serve(args: argparse.Namespace) -> int:
     from bridge.server import BridgeServer
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.getLogger("bridge.server.websockets").setLevel(logging.WARNING)
     info = {} if args.robot_id is None else {"robot_id": args.robot_id}
     server = BridgeServer(
         args.host, args.port, token=args.token, public_read=args.public_read, max_size=args.max_size, info=info

@@ -170,7 +170,8 @@ class BridgeClient:
         self._tasks: set[asyncio.Task] = set()
         self._connected = asyncio.Event()
         self._closing = False
-        self.reconnects = 0
+        self.reconnects = 0  # successful reconnects
+        self.attempts = 0  # reconnect attempts, successful or not
         self.close_code: int | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------------------------
@@ -290,6 +291,7 @@ class BridgeClient:
             # accepts and drops at once must not be hammered.
             delay = min(self.backoff_max, self.backoff_initial * 2**attempt) * random.uniform(0.5, 1.0)
             attempt += 1
+            self.attempts += 1
             log.info("reconnecting to %s in %.2f s (attempt %d)", self.url, delay, attempt)
             await asyncio.sleep(delay)
             try:

@@ -415,12 +415,13 @@ class BridgeServer:
             commanding = True
         elif isinstance(req, p.CallService):
             service = self._services.get(req.service)
-            commanding = service is None or service.commanding
+            commanding = service is not None and service.commanding
         else:
             commanding = False
         if commanding or not self.public_read:
             what = req.service if isinstance(req, p.CallService) else req.topic
-            return f"not authenticated: send auth with the token before {type(req).__name__.lower()} {what!r}"
+            op = p.to_frame(req)["op"]
+            return f"not authenticated: send auth with the token before {op} {what!r}"
         return None
 
     def _subscribe(self, conn: _Connection, req: p.Subscribe) -> None:

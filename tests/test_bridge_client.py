@@ -1,0 +1,198 @@
+"""The asyncio bridge client against a real server on loopback: calls, subscriptions, timeouts, reconnect."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+from bridge_helpers import UNIT
+
+from bridge import protocol as p
+from bridge.client import (
+    BridgeClient,
+    ConnectionLost,
+    RequestRefused,
+    RequestTimeout,
+    ServiceFailed,
+    normalize_url,
+)
+from bridge.server import BridgeServer, ServiceError
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def make_server(port: int = 0, **kwargs) -> tuple[BridgeServer, list]:
+    server = BridgeServer("127.0.0.1", port, **kwargs)
+    commands: list = []
+    server.add_topic("belief", "steinswarm/Belief")
+    server.add_topic("cmd", "twist", writable=True, handler=commands.append, schema=p.Schema({"vx": float}))
+
+    async def sleepy(args):
+        await asyncio.sleep(args["s"])
+        return "done"
+
+    def refuse(args):
+        raise ServiceError("busy")
+
+    server.add_service("sleepy", sleepy)
+    server.add_service("refuse", refuse)
+    server.add_service("stop", lambda a: {"stopped": True}, commanding=True)
+    return server, commands
+
+
+def test_normalize_url_defaults():
+    """Bare hosts and host:port become ws:// URLs with port 9090 by default."""
+    assert normalize_url("robot2.local") == "ws://robot2.local:9090"
+    assert normalize_url("10.0.0.5:9000") == "ws://10.0.0.5:9000"
+    assert normalize_url("ws://[::1]") == "ws://[::1]:9090"
+    assert normalize_url("ws://h:1/x") == "ws://h:1/x"
+
+
+async def test_call_subscribe_publish_round_trip():
+    """call returns values, subscribe iterates messages with arrays, publish is acknowledged."""
+    server, commands = make_server()
+    async with server, BridgeClient(server.url) as client:
+        assert (await client.call("info"))["protocol_version"] == 1
+        sub = await client.subscribe("belief")
+        server.publish("belief", {"x": np.ones((2, 2), np.float32)})
+        msg = await sub.get(timeout=20 * UNIT)
+        np.testing.assert_array_equal(msg["x"], np.ones((2, 2)))
+        await client.publish("cmd", {"vx": 0.5})
+        await client.publish("cmd", {"vx": 0.25}, wait=False)
+        await client.call("time")  # ordered after the unacknowledged publish
+        assert commands == [{"vx": 0.5}, {"vx": 0.25}]
+        await sub.close()
+        assert server.publish("belief", 1) == 0
+
+
+async def test_callback_subscription():
+    """A subscription with a callback calls it (sync or async) for each message."""
+    server, _ = make_server()
+    seen: list = []
+    got = asyncio.Event()
+
+    async def on_msg(msg):
+        seen.append(msg)
+        if len(seen) == 3:
+            got.set()
+
+    async with server, BridgeClient(server.url) as client:
+        await client.subscribe("belief", queue_length=5, callback=on_msg)
+        for i in range(3):
+            server.publish("belief", i)
+        await asyncio.wait_for(got.wait(), 20 * UNIT)
+    assert seen == [0, 1, 2]
+
+
+async def test_errors_map_to_exceptions():
+    """Unknown names and bad args raise RequestRefused, result false ServiceFailed, slow replies RequestTimeout."""
+    server, _ = make_server()
+    async with server, BridgeClient(server.url) as client:
+        with pytest.raises(RequestRefused, match="unknown service 'nope'"):
+            await client.call("nope")
+        with pytest.raises(RequestRefused, match="unknown topic 'nope'"):
+            await client.subscribe("nope")
+        with pytest.raises(RequestRefused, match=r"cmd\.vx is nan"):
+            await client.publish("cmd", {"vx": float("nan")})
+        with pytest.raises(ServiceFailed, match="service 'refuse' failed: busy") as info:
+            await client.call("refuse")
+        assert info.value.values == {"error": "busy"}
+        with pytest.raises(RequestTimeout, match="no reply to call_service within"):
+            await client.call("sleepy", {"s": 10 * UNIT}, timeout=UNIT)
+        assert await client.call("sleepy", {"s": 0}) == "done"  # the late reply matched nothing
+        with pytest.raises(p.UsageError, match="already subscribed"):
+            await client.subscribe("belief")
+            await client.subscribe("belief")
+
+
+async def test_token_auth_from_client():
+    """The client authenticates with its token; a wrong token fails connect with RequestRefused."""
+    server, commands = make_server(token="k")
+    async with server:
+        async with BridgeClient(server.url, token="k") as client:
+            assert await client.call("stop") == {"stopped": True}
+        async with BridgeClient(server.url) as anonymous:
+            with pytest.raises(RequestRefused, match="not authenticated"):
+                await anonymous.call("stop")
+        bad = BridgeClient(server.url, token="wrong")
+        with pytest.raises(RequestRefused, match="auth failed"):
+            await bad.connect()
+        assert bad.close_code == p.CLOSE_AUTH_FAILED
+
+
+async def test_connect_failure_raises_connection_lost():
+    """Connecting to a port nobody listens on raises ConnectionLost naming the URL."""
+    server, _ = make_server()
+    await server.start()
+    url = server.url
+    await server.stop()
+    with pytest.raises(ConnectionLost, match="cannot connect to ws://127.0.0.1"):
+        await BridgeClient(url).connect()
+
+
+async def test_reconnect_after_server_restart_resubscribes():
+    """After the server restarts, the client reconnects with backoff, re-subscribes and calls on_reconnect."""
+    server, _ = make_server()
+    await server.start()
+    port = server.port
+    reconnected = asyncio.Event()
+    client = BridgeClient(
+        server.url, backoff_initial=2 * UNIT, backoff_max=8 * UNIT, on_reconnect=reconnected.set
+    )
+    await client.connect()
+    try:
+        sub = await client.subscribe("belief", queue_length=3)
+        pending = asyncio.create_task(client.call("sleepy", {"s": 100 * UNIT}, timeout=200 * UNIT))
+        await asyncio.sleep(UNIT)
+        await server.stop()
+        with pytest.raises(ConnectionLost):
+            await pending  # in-flight requests fail at once, they do not wait for their timeout
+        assert not client.connected
+        with pytest.raises(ConnectionLost, match="not connected"):
+            await client.call("time")
+        await asyncio.sleep(10 * UNIT)  # down for a while: the client must back off, not spin
+        server2, _ = make_server(port=port)
+        await server2.start()
+        try:
+            await asyncio.wait_for(reconnected.wait(), 60 * UNIT)
+            assert client.connected and client.reconnects == 1
+            # Four 10-unit windows need at most a handful of attempts with doubling backoff from 2 units.
+            assert client.attempts <= 6, client.attempts
+            assert server2.publish("belief", {"after": "restart"}) == 1  # re-subscribed
+            assert await sub.get(timeout=20 * UNIT) == {"after": "restart"}
+            assert (await client.call("time"))["utime"] > 0
+        finally:
+            await server2.stop()
+    finally:
+        await client.close()
+
+
+async def test_no_reconnect_when_disabled():
+    """With reconnect=False the client stays down after the server goes away."""
+    server, _ = make_server()
+    await server.start()
+    client = BridgeClient(server.url, reconnect=False)
+    await client.connect()
+    await server.stop()
+    await asyncio.sleep(2 * UNIT)
+    assert not client.connected and client.attempts == 0
+    await client.close()
+
+
+async def test_many_clients_subscribe_and_call():
+    """Twenty BridgeClients at once each get every publish and their own call replies."""
+    server, _ = make_server()
+    async with server:
+        clients = [BridgeClient(server.url) for _ in range(20)]
+        await asyncio.gather(*(c.connect() for c in clients))
+        try:
+            subs = await asyncio.gather(*(c.subscribe("belief", queue_length=10) for c in clients))
+            for i in range(5):
+                server.publish("belief", i)
+            for sub in subs:
+                assert [await sub.get(timeout=20 * UNIT) for _ in range(5)] == [0, 1, 2, 3, 4]
+            results = await asyncio.gather(*(c.call("sleepy", {"s": UNIT}) for c in clients))
+            assert results == ["done"] * 20
+        finally:
+            await asyncio.gather(*(c.close() for c in clients))
