@@ -1,4 +1,4 @@
-"""`steinswarm bridge ...`: query and command robots over the websocket bridge, or serve one (ros2 / lcm-spy habit).
+"""`steinswarm bridge ...`: query, command or serve the websocket bridge (the ros2 / lcm-spy habit).
 
 Registration only uses argparse; websockets, numpy and lcm are imported inside the handlers.
 """
@@ -51,7 +51,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sp.set_defaults(handler=_run(_hz))
     sp = client_parser("call", "call a service and print its response")
     sp.add_argument("service", metavar="SERVICE")
-    sp.add_argument("args", metavar="ARGS_JSON", nargs="?", default="{}", help='arguments, e.g. \'{"x": 1.0}\'')
+    sp.add_argument(
+        "args", metavar="ARGS_JSON", nargs="?", default="{}", help="arguments, e.g. '{\"x\": 1.0}'"
+    )
     sp.add_argument("--json", action="store_true", help="print the response as JSON (arrays as lists)")
     sp.set_defaults(handler=_run(_call))
     sp = client_parser("pub", "publish one message (or --rate HZ repeatedly) to a writable topic")
@@ -72,12 +74,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     sp.add_argument("--host", default="127.0.0.1", help="interface to bind (0.0.0.0 serves every interface)")
     sp.add_argument("--port", type=int, default=9090, help="port (0 picks a free one; default 9090)")
-    sp.add_argument("--lcm", metavar="URL", default=None, help="expose this LCM bus, e.g. udpm://239.255.76.67:7667?ttl=0")
-    sp.add_argument("--token", default=os.environ.get("STEINSWARM_TOKEN"), help="require this token to command")
+    sp.add_argument(
+        "--lcm", metavar="URL", default=None, help="expose this LCM bus, e.g. udpm://239.255.76.67:7667?ttl=0"
+    )
+    sp.add_argument(
+        "--token", default=os.environ.get("STEINSWARM_TOKEN"), help="require this token to command"
+    )
     sp.add_argument("--public-read", action="store_true", help="allow read-only ops without the token")
-    sp.add_argument("--max-size", type=int, default=1 << 20, metavar="BYTES", help="largest frame (default 1 MiB)")
+    sp.add_argument(
+        "--max-size", type=int, default=1 << 20, metavar="BYTES", help="largest frame (default 1 MiB)"
+    )
     sp.add_argument("--robot-id", type=int, default=None, help="robot id reported by the info service")
-    sp.add_argument("--cmd-timeout", type=float, default=0.5, help="seconds before a zero twist (default 0.5)")
+    sp.add_argument(
+        "--cmd-timeout", type=float, default=0.5, help="seconds before a zero twist (default 0.5)"
+    )
     sp.set_defaults(handler=_run(_serve))
 
 
@@ -159,12 +169,16 @@ async def _list(args: argparse.Namespace) -> int:
     print("topics:")
     for t in listing["topics"]:
         mode = "rw" if t["writable"] else "r "
-        print(f"  {mode} {t['name']}  [{t['type']}]" + (f"  {t['description']}" if t.get("description") else ""))
+        print(
+            f"  {mode} {t['name']}  [{t['type']}]" + (f"  {t['description']}" if t.get("description") else "")
+        )
     print("services:")
     for s in listing["services"]:
         mark = "commanding" if s["commanding"] else "read-only"
         args_text = f"  args {json.dumps(s['args'])}" if s.get("args") else ""
-        print(f"  {s['name']}  ({mark}){args_text}" + (f"  {s['description']}" if s.get("description") else ""))
+        print(
+            f"  {s['name']}  ({mark}){args_text}" + (f"  {s['description']}" if s.get("description") else "")
+        )
     return 0
 
 
@@ -195,6 +209,7 @@ async def _echo(args: argparse.Namespace) -> int:
 
 async def _hz(args: argparse.Namespace) -> int:
     import asyncio
+    import itertools
     import time
 
     from bridge.client import RequestTimeout
@@ -215,9 +230,10 @@ async def _hz(args: argparse.Namespace) -> int:
                 window = [t for t in stamps if t > last]
                 count += len(window)
                 if len(window) >= 2:
-                    gaps = [b - a for a, b in zip(window, window[1:], strict=False)]
+                    gaps = [b - a for a, b in itertools.pairwise(window)]
                     rate = (len(window) - 1) / (window[-1] - window[0])
-                    print(f"average rate: {rate:.2f} Hz  min {min(gaps) * 1000:.1f} ms  max {max(gaps) * 1000:.1f} ms")
+                    lo, hi = min(gaps) * 1000, max(gaps) * 1000
+                    print(f"average rate: {rate:.2f} Hz  min {lo:.1f} ms  max {hi:.1f} ms")
                 else:
                     print(f"average rate: {len(window)} message(s) in {now - last:.1f} s", flush=True)
                 sys.stdout.flush()
@@ -267,7 +283,12 @@ async def _serve(args: argparse.Namespace) -> int:
     logging.getLogger("bridge.server.websockets").setLevel(logging.WARNING)
     info = {} if args.robot_id is None else {"robot_id": args.robot_id}
     server = BridgeServer(
-        args.host, args.port, token=args.token, public_read=args.public_read, max_size=args.max_size, info=info
+        args.host,
+        args.port,
+        token=args.token,
+        public_read=args.public_read,
+        max_size=args.max_size,
+        info=info,
     )
     topics = None
     if args.lcm is not None:

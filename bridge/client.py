@@ -6,10 +6,9 @@
             ...
 
 It only moves bytes; frames are built and checked by `bridge.protocol`. When a connection drops, pending
-requests fail with `ConnectionLost`, and a background task reconnects with jittered exponential backoff (never a
-tight loop, also after an established connection closes), authenticates again, re-subscribes every live
-subscription and calls `on_reconnect`. A wrong token stops reconnecting: it would never succeed.
-"""
+requests fail with `ConnectionLost`, and a background task reconnects with jittered exponential backoff
+(never a tight loop, also after an established connection closes), authenticates again, re-subscribes every
+live subscription and calls `on_reconnect`. A wrong token stops reconnecting: it would never succeed."""
 
 from __future__ import annotations
 
@@ -39,7 +38,7 @@ class RequestTimeout(p.BridgeError):
 
 
 class RequestRefused(p.BridgeError):
-    """The server answered the request with a `status` error (bad request, unknown name, not authenticated)."""
+    """The server answered with a `status` error (bad request, unknown name, not authenticated)."""
 
 
 class ServiceFailed(p.BridgeError):
@@ -104,7 +103,7 @@ class Subscription:
         return self._queue.popleft()
 
     async def get(self, timeout: float | None = None) -> Any:
-        """The next message (raises RequestTimeout after `timeout` seconds, StopAsyncIteration once closed)."""
+        """The next message; RequestTimeout after `timeout` s, StopAsyncIteration once closed."""
         try:
             return await asyncio.wait_for(self.__anext__(), timeout)
         except TimeoutError:
@@ -174,10 +173,10 @@ class BridgeClient:
         self.attempts = 0  # reconnect attempts, successful or not
         self.close_code: int | None = None
 
-    # -- lifecycle ---------------------------------------------------------------------------------------------
+    # -- lifecycle ---------------------------------------------------------------------------------
 
     async def connect(self) -> None:
-        """Open the first connection (raising ConnectionLost if it fails), then keep it up in the background."""
+        """Open the first connection (ConnectionLost if it fails), then keep it up in the background."""
         if self._runner is not None:
             raise p.UsageError("client already connected")
         ws = await self._open()
@@ -221,12 +220,12 @@ class BridgeClient:
         except TimeoutError:
             raise ConnectionLost(f"not connected to {self.url} within {timeout} s") from None
 
-    # -- API -----------------------------------------------------------------------------------------------------
+    # -- API ---------------------------------------------------------------------------------------
 
     async def call(
         self, service: str, args: dict[str, Any] | None = None, timeout: float | None = None
     ) -> Any:
-        """Call a service and return its `values`; ServiceFailed on `result: false`, RequestRefused on errors."""
+        """Call a service, return its `values`; ServiceFailed on `result: false`, RequestRefused on errors."""
         reply = await self._request(p.CallService(service, dict(args or {})), timeout)
         if not isinstance(reply, p.ServiceResponse):
             raise RequestRefused(f"expected a service_response from {service!r}, got {reply!r}")
@@ -245,7 +244,8 @@ class BridgeClient:
     ) -> Subscription:
         """Subscribe to a topic; the server confirms it (RequestRefused for unknown topics or missing auth).
 
-        throttle_rate: at least this many ms between two messages; queue_length: newest messages kept per side.
+        throttle_rate: at least this many ms between two messages;
+        queue_length: how many of the newest messages each side keeps.
         """
         if topic in self._subs:
             raise p.UsageError(f"already subscribed to {topic!r}; close that subscription first")
@@ -261,7 +261,7 @@ class BridgeClient:
         else:
             await self._send(p.encode(p.to_frame(p.Publish(topic, msg))))
 
-    # -- internals -----------------------------------------------------------------------------------------------
+    # -- internals ---------------------------------------------------------------------------------
 
     async def _open(self) -> ClientConnection:
         try:
@@ -363,7 +363,7 @@ class BridgeClient:
                 self.on_status(reply)
 
     async def _request(self, op: p.Request, timeout: float | None = None, ready: bool = True) -> p.Reply:
-        """Send `op` with a fresh id and wait for the reply that echoes it; status errors raise RequestRefused."""
+        """Send `op` with a fresh id, await the reply echoing it; status errors raise RequestRefused."""
         if (ready and not self._connected.is_set()) or self._ws is None:
             raise ConnectionLost(f"not connected to {self.url}")
         future = asyncio.get_running_loop().create_future()
@@ -372,8 +372,9 @@ class BridgeClient:
         frame["id"] = rid
         timeout = self.request_timeout if timeout is None else timeout
         try:
-            await self._send(p.encode(frame))
-            reply = await asyncio.wait_for(future, timeout)
+            async with asyncio.timeout(timeout):
+                await self._send(p.encode(frame))
+                reply = await future
         except TimeoutError:
             raise RequestTimeout(f"no reply to {frame['op']} within {timeout} s") from None
         finally:

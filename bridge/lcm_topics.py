@@ -1,11 +1,11 @@
 """Expose an MBot's LCM channels as bridge topics (what `steinswarm bridge serve --lcm URL` runs).
 
 Readable channels are decoded with the `mbot_lcm_msgs` types and published to subscribers as maps (numeric
-arrays as numpy arrays, nested structs as maps); command channels are writable topics, commanding, so they need
-the token when the server has one. Velocity commands are range-checked, and because the MBot board latches the
-last MBOT_VEL_CMD forever, a deadman sends a zero twist when no command arrived for `cmd_timeout` seconds and
-when the bridge stops. The types module is imported lazily (`hw.mbot_lcm_msgs` by default) and can be injected.
-"""
+arrays as numpy arrays, nested structs as maps); command channels are writable topics, commanding, so they
+need the token when the server has one. Velocity commands are range-checked, and because the MBot board
+latches the last MBOT_VEL_CMD forever, a deadman sends a zero twist when no command arrived for
+`cmd_timeout` seconds and when the bridge stops. The types module is imported lazily (`hw.mbot_lcm_msgs` by
+default) and can be injected."""
 
 from __future__ import annotations
 
@@ -100,7 +100,9 @@ class LcmTopics:
         for channel, (typename, writable) in (channels or CHANNELS).items():
             cls = self._type(typename)
             if cls is None:
-                log.warning("no LCM type %s in %s: channel %s not exposed", typename, self.types.__name__, channel)
+                log.warning(
+                    "no LCM type %s in %s: channel %s not exposed", typename, self.types.__name__, channel
+                )
                 continue
             self.channels[channel] = (typename, writable)
             kind = f"mbot_lcm_msgs/{typename}"

@@ -1,13 +1,13 @@
 """The bridge wire protocol without I/O: frames, arrays, validation, request/response matching.
 
 Every frame is one binary websocket message holding one msgpack map with a string `op` and an optional `id`
-(int or str) that every reply echoes. This module turns bytes into validated `Request`/`Reply` objects and back;
-it must not import asyncio or websockets (the server and client only move bytes) and must not import torch
-(tensors are recognised by duck typing when torch happens to be loaded already).
+(int or str) that every reply echoes. This module turns bytes into validated `Request`/`Reply` objects and
+back; it must not import asyncio or websockets (the server and client only move bytes) and must not import
+torch (tensors are recognised by duck typing when torch happens to be loaded already).
 
-Errors come in two kinds, after h11: `ProtocolError` means the peer sent something invalid (the text is sent back
-to it in a `status` frame), `UsageError` means the local program misused this API. Both derive from `BridgeError`.
-"""
+Errors come in two kinds, after h11: `ProtocolError` means the peer sent something invalid (the text is
+sent back to it in a `status` frame), `UsageError` means the local program misused this API. Both derive
+from `BridgeError`."""
 
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ class UsageError(BridgeError):
     """The local program misused the bridge API (wrong argument, duplicate name, not connected, ...)."""
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Arrays
 
 
@@ -125,7 +125,7 @@ def _restore(obj: Any, where: str, depth: int = 0) -> Any:
     return obj
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Frames
 
 
@@ -159,7 +159,7 @@ def decode(data: bytes | str) -> dict[str, Any]:
         raise
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Typed ops
 
 
@@ -345,7 +345,7 @@ def status_frame(msg: str, level: str = "error", request_id: int | str | None = 
     return encode(to_frame(Status(level, msg, request_id)))
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Message schemas: the checks "NaN where a number is required" and "missing field" need
 
 
@@ -431,7 +431,7 @@ def _check_value(value: Any, kind: Any, where: str) -> Any:
     return value
 
 
-# ---------------------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Request/response matching
 
 

@@ -1,10 +1,10 @@
 """The bridge's asyncio websocket server: topics, services, auth and bounded per-client queues.
 
-It only moves bytes: every frame is decoded and validated by `bridge.protocol`, every reply is encoded there.
-Each connection has one reader (this module's handler) and one writer task, the only code that sends on the
-socket. Subscriptions are per-client, per-topic deques that keep the newest `queue_length` frames, so a client
-that never reads costs at most its queues plus websockets' bounded write buffer; control replies are bounded too,
-because the reader stops reading while they pile up.
+It only moves bytes: every frame is decoded and validated by `bridge.protocol`, every reply is encoded
+there. Each connection has one reader (this module's handler) and one writer task, the only code that sends
+on the socket. Subscriptions are per-client, per-topic deques that keep the newest `queue_length` frames,
+so a client that never reads costs at most its queues plus websockets' bounded write buffer; control
+replies are bounded too, because the reader stops reading while they pile up.
 
     server = BridgeServer("127.0.0.1", 9090, token="s3cret", info={"robot_id": 2})
     server.add_topic("belief", "steinswarm/Belief")
@@ -18,6 +18,7 @@ because the reader stops reading while they pile up.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import inspect
 import itertools
@@ -46,7 +47,7 @@ MAX_IN_FLIGHT = 16
 
 
 class ServiceError(p.BridgeError):
-    """Raised by a service handler for an expected failure: the caller gets `result: false` and the message."""
+    """Raised by a service handler for an expected failure: the caller gets `result: false`."""
 
 
 @dataclass
@@ -104,7 +105,8 @@ class BridgeServer:
 
     token: when set, operations that change state (publishing to writable topics, commanding services) need a
         successful `auth` first; a wrong token closes the connection with 4001.
-    public_read: with a token set, whether read-only ops (subscribe, non-commanding services) work without auth.
+    public_read: with a token set, whether read-only ops (subscribe, non-commanding services)
+        work without auth.
     host: 127.0.0.1 by default; pass "0.0.0.0" (or "::") explicitly to serve other machines.
     port: 0 picks a free port; `server.port` is the bound one after `start()`.
     max_size: largest accepted frame in bytes; bigger frames close the connection with 1009.
@@ -186,8 +188,8 @@ class BridgeServer:
         """Offer a service: `handler(args: dict)` (sync or async) returns the response values.
 
         Commanding services (those that move a robot or change its state) need auth when a token is set.
-        The handler raises `ServiceError` for an expected failure (`result: false`) and `ProtocolError` for bad
-        arguments (a `status` error); any other exception is logged and reported as an internal error.
+        The handler raises `ServiceError` for an expected failure (`result: false`) and `ProtocolError`
+        for bad arguments (a `status` error); any other exception is logged and reported as an internal error.
         """
         _check_name(name, "service")
         if name in self._services:
@@ -197,7 +199,7 @@ class BridgeServer:
         self._services[name] = _Service(name, handler, commanding, args, description)
 
     def publish(self, topic: str, msg: Any) -> int:
-        """Queue `msg` for every subscriber of `topic` (dropping each one's oldest); returns the subscriber count."""
+        """Queue `msg` for each subscriber of `topic` (dropping its oldest); returns the subscriber count."""
         if topic not in self._topics:
             raise p.UsageError(f"unknown topic {topic!r}; add_topic() it first")
         frame = None
@@ -216,7 +218,7 @@ class BridgeServer:
         self._published += 1
         return count
 
-    # -- lifecycle ---------------------------------------------------------------------------------------------
+    # -- lifecycle ---------------------------------------------------------------------------------
 
     async def start(self) -> None:
         """Bind and start accepting connections."""
@@ -280,7 +282,7 @@ class BridgeServer:
         total = sum(c["queued_bytes"] + c["transport_bytes"] for c in clients.values())
         return {"clients": clients, "total_queued_bytes": total, "published": self._published}
 
-    # -- one connection ----------------------------------------------------------------------------------------
+    # -- one connection ----------------------------------------------------------------------------
 
     async def _handle(self, ws: ServerConnection) -> None:
         cid = f"c{next(self._ids)}"
@@ -350,10 +352,8 @@ class BridgeServer:
                 if wait is None:
                     await conn.wake.wait()
                 else:
-                    try:
+                    with contextlib.suppress(TimeoutError):
                         await asyncio.wait_for(conn.wake.wait(), wait)
-                    except TimeoutError:
-                        pass
         except ConnectionClosed:
             pass
 
@@ -467,12 +467,18 @@ class BridgeServer:
         except p.ProtocolError as exc:
             self._error(conn, str(exc), req.id)
             return
+        if not inspect.iscoroutinefunction(service.handler):
+            # A sync handler blocks the loop either way: running it inline saves a task per call.
+            await self._run_service(conn, service, args, req.id, inline=True)
+            return
         await conn.in_flight.acquire()
         task = asyncio.create_task(self._run_service(conn, service, args, req.id))
         conn.tasks.add(task)
         task.add_done_callback(conn.tasks.discard)
 
-    async def _run_service(self, conn: _Connection, service: _Service, args: dict, request_id: Any) -> None:
+    async def _run_service(
+        self, conn: _Connection, service: _Service, args: dict, request_id: Any, inline: bool = False
+    ) -> None:
         try:
             values = service.handler(args)
             if inspect.isawaitable(values):
@@ -487,7 +493,8 @@ class BridgeServer:
             log.exception("[%s] service %r failed", conn.cid, service.name)
             frame = _failed(service.name, f"internal error: {type(exc).__name__}: {exc}")
         finally:
-            conn.in_flight.release()
+            if not inline:
+                conn.in_flight.release()
         if request_id is not None:
             frame["id"] = request_id
         try:
@@ -497,7 +504,7 @@ class BridgeServer:
             data = p.encode({**_failed(service.name, f"internal error: {exc}"), "id": request_id})
         conn.enqueue(data)
 
-    # -- built-in services -------------------------------------------------------------------------------------
+    # -- built-in services -------------------------------------------------------------------------
 
     def _list(self, args: dict) -> dict[str, Any]:
         topics = [

@@ -26,7 +26,13 @@ async def steinswarm(*args: str, timeout: float = 30.0) -> tuple[int, str, str]:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     env.pop("STEINSWARM_TOKEN", None)
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "steinswarm", *args, env=env, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
+        sys.executable,
+        "-m",
+        "steinswarm",
+        *args,
+        env=env,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
     )
     out, err = await asyncio.wait_for(proc.communicate(), timeout)
     return proc.returncode, out.decode(), err.decode()
@@ -49,10 +55,14 @@ async def test_list_info_call(server):
     """list shows topics and services, info the robot id and clock offset, call prints values or JSON."""
     rc, out, err = await steinswarm("bridge", "list", server.url)
     assert rc == 0, err
-    assert "r  belief  [steinswarm/Belief]" in out and "rw cmd  [twist]" in out and "goal  (commanding)" in out
+    assert (
+        "r  belief  [steinswarm/Belief]" in out and "rw cmd  [twist]" in out and "goal  (commanding)" in out
+    )
     rc, out, err = await steinswarm("bridge", "info", server.url)
     assert rc == 0 and "robot_id: 4" in out and "protocol_version: 1" in out and "clock offset:" in out
-    rc, out, err = await steinswarm("bridge", "call", server.url, "goal", '{"x": 2}', "--token", "k", "--json")
+    rc, out, err = await steinswarm(
+        "bridge", "call", server.url, "goal", '{"x": 2}', "--token", "k", "--json"
+    )
     assert rc == 0, err
     assert json.loads(out) == {"ok": 2.0}
     rc, out, err = await steinswarm("bridge", "call", server.url, "goal", '{"x": 2}')
@@ -66,9 +76,9 @@ async def test_list_info_call(server):
 async def test_pub_reaches_handler_and_needs_token(server):
     """pub publishes a JSON message with the token; without it the error is printed and the exit code is 1."""
     rc, out, err = await steinswarm("bridge", "pub", server.url, "cmd", '{"vx": 0.3}', "--token", "k")
-    assert rc == 0, err
+    assert rc == 0 and "published to cmd" in out, err
     assert server.commands == [{"vx": 0.3}]
-    rc, out, err = await steinswarm("bridge", "pub", server.url, "cmd", '{"vx": 0.3}')
+    rc, _, err = await steinswarm("bridge", "pub", server.url, "cmd", '{"vx": 0.3}')
     assert rc == 1 and "not authenticated" in err
     assert len(server.commands) == 1
 
@@ -86,7 +96,9 @@ async def test_echo_once_summarizes_arrays(server):
 
 async def test_hz_measures_rate(server):
     """hz reports the rate of a topic published at 50 Hz."""
-    task = asyncio.create_task(steinswarm("bridge", "hz", server.url, "belief", "--window", "0.5", "--duration", "2"))
+    task = asyncio.create_task(
+        steinswarm("bridge", "hz", server.url, "belief", "--window", "0.5", "--duration", "2")
+    )
     loop = asyncio.get_running_loop()
     end = loop.time() + 30
     while not task.done() and loop.time() < end:

@@ -86,7 +86,7 @@ async def test_callback_subscription():
 
 
 async def test_errors_map_to_exceptions():
-    """Unknown names and bad args raise RequestRefused, result false ServiceFailed, slow replies RequestTimeout."""
+    """Bad requests raise RequestRefused, result false ServiceFailed, slow replies RequestTimeout."""
     server, _ = make_server()
     async with server, BridgeClient(server.url) as client:
         with pytest.raises(RequestRefused, match="unknown service 'nope'"):
@@ -108,7 +108,7 @@ async def test_errors_map_to_exceptions():
 
 async def test_token_auth_from_client():
     """The client authenticates with its token; a wrong token fails connect with RequestRefused."""
-    server, commands = make_server(token="k")
+    server, _ = make_server(token="k")
     async with server:
         async with BridgeClient(server.url, token="k") as client:
             assert await client.call("stop") == {"stopped": True}
@@ -127,7 +127,7 @@ async def test_connect_failure_raises_connection_lost():
     await server.start()
     url = server.url
     await server.stop()
-    with pytest.raises(ConnectionLost, match="cannot connect to ws://127.0.0.1"):
+    with pytest.raises(ConnectionLost, match=r"cannot connect to ws://127\.0\.0\.1"):
         await BridgeClient(url).connect()
 
 

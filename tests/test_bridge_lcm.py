@@ -81,40 +81,39 @@ async def test_lcm_channels_as_topics(msgs):
     topics = LcmTopics(server, lc, msgs, channels=CHANNELS, cmd_timeout=6 * UNIT)
     assert set(topics.channels) == {"MBOT_VEL_CMD", "MBOT_ODOMETRY", "MBOT_MOTOR_VEL"}
     topics.attach()
-    async with server:
-        async with BridgeClient(server.url) as reader, BridgeClient(server.url, token="k") as driver:
-            listing = await reader.call("list")
-            types = {t["name"]: (t["type"], t["writable"]) for t in listing["topics"]}
-            assert types["MBOT_ODOMETRY"] == ("mbot_lcm_msgs/pose2D_t", False)
-            assert types["MBOT_VEL_CMD"] == ("mbot_lcm_msgs/twist2D_t", True)
+    async with server, BridgeClient(server.url) as reader, BridgeClient(server.url, token="k") as driver:
+        listing = await reader.call("list")
+        types = {t["name"]: (t["type"], t["writable"]) for t in listing["topics"]}
+        assert types["MBOT_ODOMETRY"] == ("mbot_lcm_msgs/pose2D_t", False)
+        assert types["MBOT_VEL_CMD"] == ("mbot_lcm_msgs/twist2D_t", True)
 
-            sub = await reader.subscribe("MBOT_ODOMETRY")
-            pose = msgs.pose2D_t()
-            pose.utime, pose.x, pose.y, pose.theta = 123, 1.5, -0.5, 0.25
-            lc.publish("MBOT_ODOMETRY", pose.encode())
-            assert await sub.get(timeout=20 * UNIT) == {"utime": 123, "x": 1.5, "y": -0.5, "theta": 0.25}
+        sub = await reader.subscribe("MBOT_ODOMETRY")
+        pose = msgs.pose2D_t()
+        pose.utime, pose.x, pose.y, pose.theta = 123, 1.5, -0.5, 0.25
+        lc.publish("MBOT_ODOMETRY", pose.encode())
+        assert await sub.get(timeout=20 * UNIT) == {"utime": 123, "x": 1.5, "y": -0.5, "theta": 0.25}
 
-            with pytest.raises(RequestRefused, match="not authenticated"):
-                await reader.publish("MBOT_VEL_CMD", {"vx": 0.1, "vy": 0.0, "wz": 0.0})
-            with pytest.raises(RequestRefused, match="vx is 3.0 m/s, limit is 1.0 m/s"):
-                await driver.publish("MBOT_VEL_CMD", {"vx": 3.0, "vy": 0.0, "wz": 0.0})
-            with pytest.raises(RequestRefused, match="wz is nan"):
-                await driver.publish("MBOT_VEL_CMD", {"vx": 0.0, "vy": 0.0, "wz": float("nan")})
-            with pytest.raises(RequestRefused, match="missing field 'wz'"):
-                await driver.publish("MBOT_VEL_CMD", {"vx": 0.0, "vy": 0.0})
-            await asyncio.sleep(UNIT)
-            assert commands == []
+        with pytest.raises(RequestRefused, match="not authenticated"):
+            await reader.publish("MBOT_VEL_CMD", {"vx": 0.1, "vy": 0.0, "wz": 0.0})
+        with pytest.raises(RequestRefused, match=r"vx is 3\.0 m/s, limit is 1\.0 m/s"):
+            await driver.publish("MBOT_VEL_CMD", {"vx": 3.0, "vy": 0.0, "wz": 0.0})
+        with pytest.raises(RequestRefused, match="wz is nan"):
+            await driver.publish("MBOT_VEL_CMD", {"vx": 0.0, "vy": 0.0, "wz": float("nan")})
+        with pytest.raises(RequestRefused, match="missing field 'wz'"):
+            await driver.publish("MBOT_VEL_CMD", {"vx": 0.0, "vy": 0.0})
+        await asyncio.sleep(UNIT)
+        assert commands == []
 
-            await driver.publish("MBOT_VEL_CMD", {"vx": 0.2, "vy": 0.0, "wz": 0.5, "utime": 77})
-            await wait_for(lambda: len(commands) == 1)
-            assert (commands[0].utime, commands[0].vx, commands[0].wz) == (77, pytest.approx(0.2), 0.5)
-            # Commands stop: the deadman sends a zero twist after cmd_timeout (the board would drive on).
-            await wait_for(lambda: len(commands) == 2, timeout=40 * UNIT)
-            assert (commands[1].vx, commands[1].vy, commands[1].wz) == (0.0, 0.0, 0.0)
+        await driver.publish("MBOT_VEL_CMD", {"vx": 0.2, "vy": 0.0, "wz": 0.5, "utime": 77})
+        await wait_for(lambda: len(commands) == 1)
+        assert (commands[0].utime, commands[0].vx, commands[0].wz) == (77, pytest.approx(0.2), 0.5)
+        # Commands stop: the deadman sends a zero twist after cmd_timeout (the board would drive on).
+        await wait_for(lambda: len(commands) == 2, timeout=40 * UNIT)
+        assert (commands[1].vx, commands[1].vy, commands[1].wz) == (0.0, 0.0, 0.0)
 
-            await driver.publish("MBOT_VEL_CMD", {"vx": 0.1, "vy": 0.0, "wz": 0.0})
-            await wait_for(lambda: len(commands) == 3)
-            topics.close()  # shutdown while moving: zero twist at once
-            assert len(commands) == 3  # not handled any more on the loop: read what LCM queued
-            lc.handle_timeout(int(20 * UNIT * 1000))
-            assert commands[3].vx == 0.0
+        await driver.publish("MBOT_VEL_CMD", {"vx": 0.1, "vy": 0.0, "wz": 0.0})
+        await wait_for(lambda: len(commands) == 3)
+        topics.close()  # shutdown while moving: zero twist at once
+        assert len(commands) == 3  # not handled any more on the loop: read what LCM queued
+        lc.handle_timeout(int(20 * UNIT * 1000))
+        assert commands[3].vx == 0.0

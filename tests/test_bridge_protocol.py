@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import subprocess
 import sys
@@ -57,7 +58,8 @@ def test_protocol_module_does_not_import_torch_asyncio_or_websockets():
 
 def test_bridge_package_does_not_import_torch():
     """Server, client, CLI and LCM exposure all import without torch."""
-    code = "import sys, bridge.server, bridge.client, bridge.cli, bridge.lcm_topics; print('torch' in sys.modules)"
+    modules = "bridge.server, bridge.client, bridge.cli, bridge.lcm_topics"
+    code = f"import sys, {modules}; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 
@@ -130,7 +132,10 @@ def test_deep_nesting_is_refused():
         ({"op": "subscribe"}, "subscribe: missing field 'topic'"),
         ({"op": "subscribe", "topic": 5}, "subscribe: field 'topic' must be a string, got int"),
         ({"op": "subscribe", "topic": ""}, "subscribe: field 'topic' must be 1 to 256 characters"),
-        ({"op": "subscribe", "topic": "t", "throttle_rate": "x"}, "throttle_rate' must be an int or a number"),
+        (
+            {"op": "subscribe", "topic": "t", "throttle_rate": "x"},
+            "throttle_rate' must be an int or a number",
+        ),
         ({"op": "subscribe", "topic": "t", "throttle_rate": math.nan}, "throttle_rate must be 0 to"),
         ({"op": "subscribe", "topic": "t", "throttle_rate": -5}, "throttle_rate must be 0 to"),
         ({"op": "subscribe", "topic": "t", "queue_length": 0}, "queue_length must be 1 to 100, got 0"),
@@ -164,7 +169,12 @@ def test_valid_requests_parse_with_defaults():
     assert p.parse_request({"op": "subscribe", "topic": "t"}) == p.Subscribe("t", 0.0, 1)
     assert p.parse_request({"op": "call_service", "service": "s", "id": 4}) == p.CallService("s", {}, 4)
     assert p.parse_request({"op": "publish", "topic": "t", "msg": None}) == p.Publish("t", None)
-    for op in [p.Auth("k", 1), p.Subscribe("t", 50.0, 3, "a"), p.Unsubscribe("t"), p.CallService("s", {"x": 1})]:
+    for op in [
+        p.Auth("k", 1),
+        p.Subscribe("t", 50.0, 3, "a"),
+        p.Unsubscribe("t"),
+        p.CallService("s", {"x": 1}),
+    ]:
         assert p.parse_request(p.decode(p.encode(p.to_frame(op)))) == op
 
 
@@ -179,7 +189,7 @@ def test_replies_parse_and_round_trip():
 
 
 def test_schema_checks_numbers_fields_and_arrays():
-    """Schemas refuse NaN/inf, missing, mistyped and unknown fields, and arrays of the wrong shape or dtype."""
+    """Schemas refuse NaN/inf, missing, mistyped, unknown fields, arrays of wrong shape or dtype."""
     schema = p.Schema({"vx": float, "n": int, "traj": p.Array("<f4", (None, 2))}, {"note": str})
     good = {"vx": 1, "n": 2, "traj": np.zeros((5, 2), np.float32)}
     out = schema.check(good, "msg")
@@ -206,7 +216,7 @@ def test_schema_checks_numbers_fields_and_arrays():
 
 
 def test_request_table_matches_replies_by_id():
-    """Replies wake the waiter of the request they echo; unknown ids, publishes and cancelled ids match nothing."""
+    """Replies wake the waiter of the id they echo; unknown, cancelled ids and publishes match nothing."""
     table = p.RequestTable()
     a, b = table.open("call_service", "A"), table.open("subscribe", "B")
     assert a != b
@@ -229,9 +239,15 @@ def test_encode_refuses_unsendable_values():
 
 
 msgpack_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=8)
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats()
+    | st.text(max_size=8)
     | st.binary(max_size=16),
-    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4),
+    lambda children: (
+        st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4)
+    ),
     max_leaves=12,
 )
 frames = st.fixed_dictionaries(
@@ -257,17 +273,13 @@ def test_parse_request_raises_only_protocol_errors(frame):
         data = msgpack.packb(frame)
     except (OverflowError, ValueError):
         return
-    try:
+    with contextlib.suppress(p.ProtocolError):
         p.parse_request(p.decode(data))
-    except p.ProtocolError:
-        pass
 
 
 @settings(max_examples=500, deadline=None)
 @given(st.binary(max_size=64))
 def test_decode_of_random_bytes_raises_only_protocol_errors(data):
     """Random bytes decode to a map or raise ProtocolError; nothing else escapes."""
-    try:
+    with contextlib.suppress(p.ProtocolError):
         p.decode(data)
-    except p.ProtocolError:
-        pass

@@ -40,7 +40,9 @@ def make_server(**kwargs) -> tuple[BridgeServer, list]:
     server.add_service("echo", slow_echo)
     server.add_service("fail", fail)
     server.add_service("crash", crash)
-    server.add_service("goal", lambda a: {"accepted": a}, commanding=True, args=p.Schema({"x": float, "y": float}))
+    server.add_service(
+        "goal", lambda a: {"accepted": a}, commanding=True, args=p.Schema({"x": float, "y": float})
+    )
     server.add_service("bad_return", lambda a: {"x": object()})
     return server, received
 
@@ -54,7 +56,7 @@ async def served():
 
 
 async def test_builtin_services_list_info_time(served):
-    """list names every topic and service with types; info reports ids and versions; time is the clock in us."""
+    """list names topics and services with types; info reports ids and versions; time the clock."""
     server, _ = served
     async with await raw_connect(server.url) as ws:
         listing = await rpc(ws, {"op": "call_service", "service": "list", "id": 1})
@@ -106,11 +108,19 @@ async def test_service_results_and_failures(served):
     server, _ = served
     async with await raw_connect(server.url) as ws:
         ok = await rpc(ws, {"op": "call_service", "service": "echo", "args": {"a": [1, 2]}, "id": 5})
-        assert ok == {"op": "service_response", "service": "echo", "result": True, "values": {"echo": {"a": [1, 2]}}, "id": 5}
+        assert ok == {
+            "op": "service_response",
+            "service": "echo",
+            "result": True,
+            "values": {"echo": {"a": [1, 2]}},
+            "id": 5,
+        }
         failed = await rpc(ws, {"op": "call_service", "service": "fail", "id": 6})
         assert failed["result"] is False and failed["values"] == {"error": "no goal reachable"}
         crashed = await rpc(ws, {"op": "call_service", "service": "crash", "id": 7})
-        assert crashed["result"] is False and "internal error: RuntimeError: bug" in crashed["values"]["error"]
+        assert (
+            crashed["result"] is False and "internal error: RuntimeError: bug" in crashed["values"]["error"]
+        )
         bad = await rpc(ws, {"op": "call_service", "service": "bad_return", "id": 8})
         assert bad["result"] is False and "cannot send a value of type object" in bad["values"]["error"]
         await assert_alive(ws)
@@ -137,7 +147,11 @@ BAD_INPUTS = [
     ({"op": "publish", "topic": "nope", "msg": {}, "id": 5}, 5, "unknown topic 'nope'"),
     ({"op": "publish", "topic": "belief", "msg": {}, "id": 6}, 6, "topic 'belief' is read-only"),
     ({"op": "call_service", "service": "nope", "id": 7}, 7, "unknown service 'nope', known services: list"),
-    ({"op": "call_service", "service": "goal", "args": {"x": 1.0}, "id": 8}, 8, "args for goal: missing field 'y'"),
+    (
+        {"op": "call_service", "service": "goal", "args": {"x": 1.0}, "id": 8},
+        8,
+        "args for goal: missing field 'y'",
+    ),
     (
         {"op": "call_service", "service": "goal", "args": {"x": math.nan, "y": 0}, "id": 9},
         9,
@@ -147,7 +161,14 @@ BAD_INPUTS = [
     ({"op": "publish", "topic": "cmd", "msg": {"vx": "1", "wz": 0}, "id": 11}, 11, "cmd.vx must be a number"),
     ({"op": "publish", "topic": "cmd", "msg": [1], "id": 12}, 12, "msg for cmd must be a map, got list"),
     (
-        msgpack.packb({"op": "publish", "topic": "cmd", "id": 13, "msg": {"a": {"dtype": "<f4", "shape": [2], "data": b"abc"}}}),
+        msgpack.packb(
+            {
+                "op": "publish",
+                "topic": "cmd",
+                "id": 13,
+                "msg": {"a": {"dtype": "<f4", "shape": [2], "data": b"abc"}},
+            }
+        ),
         13,
         "3 bytes do not match dtype <f4 and shape [2]",
     ),
@@ -171,15 +192,16 @@ async def test_bad_input_gets_status_error_and_connection_stays_open(served, fra
 async def test_oversized_frame_closes_with_1009_only_that_client():
     """A frame over max_size closes that connection with 1009; other clients keep working."""
     server, _ = make_server(max_size=4096)
-    async with server:
-        async with await raw_connect(server.url) as bystander, await raw_connect(server.url) as ws:
-            await send(ws, {"op": "call_service", "service": "echo", "args": {"blob": b"x" * 5000}})
-            with pytest.raises(ConnectionClosed):
-                await recv(ws)
-            assert ws.close_code == 1009
-            await assert_alive(bystander)
-            just_fits = await rpc(bystander, {"op": "call_service", "service": "echo", "args": {"b": b"x" * 3000}})
-            assert just_fits["result"] is True
+    async with server, await raw_connect(server.url) as bystander, await raw_connect(server.url) as ws:
+        await send(ws, {"op": "call_service", "service": "echo", "args": {"blob": b"x" * 5000}})
+        with pytest.raises(ConnectionClosed):
+            await recv(ws)
+        assert ws.close_code == 1009
+        await assert_alive(bystander)
+        just_fits = await rpc(
+            bystander, {"op": "call_service", "service": "echo", "args": {"b": b"x" * 3000}}
+        )
+        assert just_fits["result"] is True
 
 
 async def test_auth_refused_closes_with_4001():
@@ -188,78 +210,81 @@ async def test_auth_refused_closes_with_4001():
     async with server:
         async with await raw_connect(server.url) as ws:
             reply = await rpc(ws, {"op": "auth", "token": "guess", "id": "a"})
-            assert reply["level"] == "error" and reply["msg"] == "auth failed: wrong token" and reply["id"] == "a"
+            assert (
+                reply["level"] == "error"
+                and reply["msg"] == "auth failed: wrong token"
+                and reply["id"] == "a"
+            )
             with pytest.raises(ConnectionClosed):
                 await recv(ws)
             assert ws.close_code == p.CLOSE_AUTH_FAILED
         async with await raw_connect(server.url) as ws:
             assert (await rpc(ws, {"op": "auth", "token": "s3cret", "id": 1}))["msg"] == "ok"
-            assert (await rpc(ws, {"op": "publish", "topic": "cmd", "msg": {"vx": 0, "wz": 0}, "id": 2}))["msg"] == "ok"
+            assert (await rpc(ws, {"op": "publish", "topic": "cmd", "msg": {"vx": 0, "wz": 0}, "id": 2}))[
+                "msg"
+            ] == "ok"
             goal = await rpc(ws, {"op": "call_service", "service": "goal", "args": {"x": 1, "y": 2}, "id": 3})
             assert goal["result"] is True
     assert received == [{"vx": 0.0, "wz": 0.0}]
 
 
 async def test_token_required_before_anything_without_public_read():
-    """With a token and no public_read, every op before auth is refused with a status error, connection open."""
+    """With a token and no public_read, every op before auth gets a status error; connection open."""
     server, received = make_server(token="s3cret")
-    async with server:
-        async with await raw_connect(server.url) as ws:
-            for frame in [
-                {"op": "publish", "topic": "cmd", "msg": {"vx": 1, "wz": 0}, "id": 1},
-                {"op": "subscribe", "topic": "belief", "id": 2},
-                {"op": "call_service", "service": "info", "id": 3},
-                {"op": "call_service", "service": "goal", "args": {"x": 1, "y": 2}, "id": 4},
-            ]:
-                reply = await rpc(ws, frame)
-                assert reply["level"] == "error" and reply["msg"].startswith("not authenticated"), reply
-                assert reply["id"] == frame["id"]
-            assert (await rpc(ws, {"op": "auth", "token": "s3cret", "id": 5}))["msg"] == "ok"
-            await assert_alive(ws)
+    async with server, await raw_connect(server.url) as ws:
+        for frame in [
+            {"op": "publish", "topic": "cmd", "msg": {"vx": 1, "wz": 0}, "id": 1},
+            {"op": "subscribe", "topic": "belief", "id": 2},
+            {"op": "call_service", "service": "info", "id": 3},
+            {"op": "call_service", "service": "goal", "args": {"x": 1, "y": 2}, "id": 4},
+        ]:
+            reply = await rpc(ws, frame)
+            assert reply["level"] == "error" and reply["msg"].startswith("not authenticated"), reply
+            assert reply["id"] == frame["id"]
+        assert (await rpc(ws, {"op": "auth", "token": "s3cret", "id": 5}))["msg"] == "ok"
+        await assert_alive(ws)
     assert received == []
 
 
 async def test_public_read_allows_reads_but_not_commands():
-    """With public_read, subscribe and read-only services work unauthenticated; publish and commanding don't."""
+    """With public_read, reads work unauthenticated; publish and commanding services don't."""
     server, received = make_server(token="s3cret", public_read=True)
-    async with server:
-        async with await raw_connect(server.url) as ws:
-            assert (await rpc(ws, {"op": "subscribe", "topic": "belief", "id": 1}))["msg"] == "ok"
-            await assert_alive(ws)
-            refused = await rpc(ws, {"op": "publish", "topic": "cmd", "msg": {"vx": 1, "wz": 0}, "id": 2})
-            assert "not authenticated" in refused["msg"]
-            refused = await rpc(ws, {"op": "call_service", "service": "goal", "args": {"x": 1, "y": 2}, "id": 3})
-            assert "not authenticated" in refused["msg"]
+    async with server, await raw_connect(server.url) as ws:
+        assert (await rpc(ws, {"op": "subscribe", "topic": "belief", "id": 1}))["msg"] == "ok"
+        await assert_alive(ws)
+        refused = await rpc(ws, {"op": "publish", "topic": "cmd", "msg": {"vx": 1, "wz": 0}, "id": 2})
+        assert "not authenticated" in refused["msg"]
+        refused = await rpc(ws, {"op": "call_service", "service": "goal", "args": {"x": 1, "y": 2}, "id": 3})
+        assert "not authenticated" in refused["msg"]
     assert received == []
 
 
 async def test_throttle_rate_and_queue_length_keep_the_newest():
     """With throttle_rate the subscriber gets at most one message per window, and always the newest ones."""
     server, _ = make_server()
-    async with server:
-        async with await raw_connect(server.url) as ws:
-            await rpc(ws, {"op": "subscribe", "topic": "belief", "throttle_rate": 1000 * 6 * UNIT, "id": 1})
-            server.publish("belief", 0)
-            assert (await recv(ws))["msg"] == 0  # first one goes at once
-            for i in range(1, 20):
-                server.publish("belief", i)
-            loop = asyncio.get_running_loop()
-            t0 = loop.time()
-            assert (await recv(ws))["msg"] == 19  # queue_length 1: only the newest survived
-            assert loop.time() - t0 > 3 * UNIT  # and it waited for the throttle window
-            with pytest.raises(TimeoutError):
-                await recv(ws, timeout=2 * UNIT)
-            await rpc(ws, {"op": "subscribe", "topic": "belief", "queue_length": 3, "id": 2})
-            for i in range(10):
-                server.publish("belief", i)
-            assert [(await recv(ws))["msg"] for _ in range(3)] == [7, 8, 9]
-            stats = server.stats()["clients"]
-            (client,) = stats.values()
-            assert client["subscriptions"]["belief"]["dropped"] >= 7
+    async with server, await raw_connect(server.url) as ws:
+        await rpc(ws, {"op": "subscribe", "topic": "belief", "throttle_rate": 1000 * 6 * UNIT, "id": 1})
+        server.publish("belief", 0)
+        assert (await recv(ws))["msg"] == 0  # first one goes at once
+        for i in range(1, 20):
+            server.publish("belief", i)
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        assert (await recv(ws))["msg"] == 19  # queue_length 1: only the newest survived
+        assert loop.time() - t0 > 3 * UNIT  # and it waited for the throttle window
+        with pytest.raises(TimeoutError):
+            await recv(ws, timeout=2 * UNIT)
+        await rpc(ws, {"op": "subscribe", "topic": "belief", "queue_length": 3, "id": 2})
+        for i in range(10):
+            server.publish("belief", i)
+        assert [(await recv(ws))["msg"] for _ in range(3)] == [7, 8, 9]
+        stats = server.stats()["clients"]
+        (client,) = stats.values()
+        assert client["subscriptions"]["belief"]["dropped"] >= 7
 
 
 async def test_slow_consumer_cannot_grow_server_memory():
-    """A subscriber that never reads a 100 Hz topic of 64 KiB messages leaves the server's queued bytes bounded."""
+    """A subscriber that never reads a 100 Hz topic of 64 KiB messages cannot grow server memory."""
     server, _ = make_server(write_limit=32 * 1024, close_timeout=2 * UNIT)
     payload = {"blob": np.zeros(16 * 1024, np.float32)}  # 64 KiB
     frame_size = len(p.encode({"op": "publish", "topic": "belief", "msg": payload}))
@@ -309,7 +334,10 @@ async def test_many_clients_at_once():
             msgs = await asyncio.gather(*(recv(ws) for ws in clients))
             assert all(m["msg"] == {"seq": 42} for m in msgs)
             infos = await asyncio.gather(
-                *(rpc(ws, {"op": "call_service", "service": "info", "id": f"c{i}"}) for i, ws in enumerate(clients))
+                *(
+                    rpc(ws, {"op": "call_service", "service": "info", "id": f"c{i}"})
+                    for i, ws in enumerate(clients)
+                )
             )
             assert [r["id"] for r in infos] == [f"c{i}" for i in range(50)]
         finally:
@@ -319,14 +347,13 @@ async def test_many_clients_at_once():
 async def test_max_clients_refuses_extra_connections_with_4003():
     """Beyond max_clients a new connection is closed with 4003; the others keep working."""
     server, _ = make_server(max_clients=2)
-    async with server:
-        async with await raw_connect(server.url) as a, await raw_connect(server.url) as b:
-            async with await raw_connect(server.url) as c:
-                with pytest.raises(ConnectionClosed):
-                    await recv(c)
-                assert c.close_code == p.CLOSE_SERVER_FULL
-            await assert_alive(a)
-            await assert_alive(b)
+    async with server, await raw_connect(server.url) as a, await raw_connect(server.url) as b:
+        async with await raw_connect(server.url) as c:
+            with pytest.raises(ConnectionClosed):
+                await recv(c)
+            assert c.close_code == p.CLOSE_SERVER_FULL
+        await assert_alive(a)
+        await assert_alive(b)
 
 
 async def test_stop_closes_clients_with_going_away():
@@ -359,8 +386,15 @@ def _random_value(rng: random.Random, depth: int = 0):
     if kind == 7:
         shape = [rng.randrange(4) for _ in range(rng.randrange(3))]
         n = math.prod(shape) * 4 + rng.choice([0, 0, 1, -1])
-        return {"dtype": rng.choice(["<f4", ">f4", "|O", "<f8", 3]), "shape": shape, "data": b"\0" * max(n, 0)}
-    return {rng.choice(["vx", "wz", "x", "y", "a"]): _random_value(rng, depth + 1) for _ in range(rng.randrange(4))}
+        return {
+            "dtype": rng.choice(["<f4", ">f4", "|O", "<f8", 3]),
+            "shape": shape,
+            "data": b"\0" * max(n, 0),
+        }
+    return {
+        rng.choice(["vx", "wz", "x", "y", "a"]): _random_value(rng, depth + 1)
+        for _ in range(rng.randrange(4))
+    }
 
 
 def random_frame(rng: random.Random) -> bytes | str:
@@ -377,11 +411,15 @@ def random_frame(rng: random.Random) -> bytes | str:
         if rng.random() < 0.5:
             frame[key] = _random_value(rng)
     if rng.random() < 0.5:
-        frame[rng.choice(["topic", "service"])] = rng.choice(["belief", "cmd", "echo", "time", "goal", "list"])
+        frame[rng.choice(["topic", "service"])] = rng.choice(
+            ["belief", "cmd", "echo", "time", "goal", "list"]
+        )
     data = msgpack.packb(frame)
     if rng.random() < 0.2:  # corrupt a byte or truncate
         cut = rng.randrange(len(data))
-        data = data[:cut] if rng.random() < 0.5 else data[:cut] + bytes([rng.randrange(256)]) + data[cut + 1 :]
+        data = (
+            data[:cut] if rng.random() < 0.5 else data[:cut] + bytes([rng.randrange(256)]) + data[cut + 1 :]
+        )
     return data
 
 
@@ -389,26 +427,25 @@ async def test_fuzz_thousands_of_frames_server_still_answers():
     """3000 seeded random frames over one connection: the server answers a valid request afterwards."""
     server, _ = make_server()
     rng = random.Random(1234)
-    async with server:
-        async with await raw_connect(server.url) as ws, await raw_connect(server.url) as bystander:
-            replies: list[dict] = []
-            done = asyncio.Event()
+    async with server, await raw_connect(server.url) as ws, await raw_connect(server.url) as bystander:
+        replies: list[dict] = []
+        done = asyncio.Event()
 
-            async def reader():
-                async for data in ws:
-                    frame = p.decode(data)
-                    replies.append(frame)
-                    if frame.get("id") == "final":
-                        done.set()
-                        return
+        async def reader():
+            async for data in ws:
+                frame = p.decode(data)
+                replies.append(frame)
+                if frame.get("id") == "final":
+                    done.set()
+                    return
 
-            task = asyncio.create_task(reader())
-            for _ in range(3000):
-                await ws.send(random_frame(rng))
-            await send(ws, {"op": "call_service", "service": "time", "id": "final"})
-            await asyncio.wait_for(done.wait(), 100 * UNIT)
-            await task
-            assert replies[-1]["op"] == "service_response" and replies[-1]["result"] is True
-            errors = [r for r in replies if r["op"] == "status" and r["level"] == "error"]
-            assert len(errors) > 2000  # most random frames are invalid, and each was answered
-            await assert_alive(bystander)
+        task = asyncio.create_task(reader())
+        for _ in range(3000):
+            await ws.send(random_frame(rng))
+        await send(ws, {"op": "call_service", "service": "time", "id": "final"})
+        await asyncio.wait_for(done.wait(), 100 * UNIT)
+        await task
+        assert replies[-1]["op"] == "service_response" and replies[-1]["result"] is True
+        errors = [r for r in replies if r["op"] == "status" and r["level"] == "error"]
+        assert len(errors) > 2000  # most random frames are invalid, and each was answered
+        await assert_alive(bystander)
