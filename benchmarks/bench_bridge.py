@@ -120,8 +120,8 @@ async def bench_fanout(duration: float, subscribers: int = 10, rate: float = 100
             server.publish("belief", {**payload, "t": time.perf_counter(), "seq": sent})
             sent += 1
             await asyncio.sleep(max(0.0, start + sent / rate - loop.time()))
-        await asyncio.sleep(0.2)
         elapsed = loop.time() - start
+        await asyncio.sleep(0.2)  # let the last messages arrive
         await asyncio.gather(*(c.close() for c in clients))
     got = [len(x) for x in latencies]
     flat = [x for xs in latencies for x in xs]
