@@ -47,9 +47,7 @@ async def bench_rtt(calls: int) -> dict[str, float]:
     payload = belief()
     server = BridgeServer("127.0.0.1", 0)
     server.add_service("belief", lambda args: payload)
-    response = p.encode(
-        {"op": "service_response", "service": "belief", "result": True, "values": payload, "id": 1}
-    )
+    response = p.encode({"op": "service_response", "service": "belief", "result": True, "values": payload, "id": 1})
     request = p.encode({"op": "call_service", "service": "belief", "args": {}, "id": 1})
 
     async def echo(ws):
@@ -125,9 +123,7 @@ async def bench_fanout(duration: float, subscribers: int = 10, rate: float = 100
         await asyncio.gather(*(c.close() for c in clients))
     got = [len(x) for x in latencies]
     flat = [x for xs in latencies for x in xs]
-    print(
-        f"fan-out: {sent} messages at {sent / elapsed:.1f} Hz to {subscribers} subscribers, {elapsed:.1f} s"
-    )
+    print(f"fan-out: {sent} messages at {sent / elapsed:.1f} Hz to {subscribers} subscribers, {elapsed:.1f} s")
     lo, hi = min(got), max(got)
     print(f"  delivered per subscriber: min {lo} max {hi} ({lo / sent:.1%} .. {hi / sent:.1%})")
     print(f"  total delivered {sum(got) / elapsed:.0f} msg/s; latency {summary(flat)}")

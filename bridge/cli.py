@@ -51,9 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sp.set_defaults(handler=_run(_hz))
     sp = client_parser("call", "call a service and print its response")
     sp.add_argument("service", metavar="SERVICE")
-    sp.add_argument(
-        "args", metavar="ARGS_JSON", nargs="?", default="{}", help="arguments, e.g. '{\"x\": 1.0}'"
-    )
+    sp.add_argument("args", metavar="ARGS_JSON", nargs="?", default="{}", help="arguments, e.g. '{\"x\": 1.0}'")
     sp.add_argument("--json", action="store_true", help="print the response as JSON (arrays as lists)")
     sp.set_defaults(handler=_run(_call))
     sp = client_parser("pub", "publish one message (or --rate HZ repeatedly) to a writable topic")
@@ -77,17 +75,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sp.add_argument(
         "--lcm", metavar="URL", default=None, help="expose this LCM bus, e.g. udpm://239.255.76.67:7667?ttl=0"
     )
-    sp.add_argument(
-        "--token", default=os.environ.get("STEINSWARM_TOKEN"), help="require this token to command"
-    )
+    sp.add_argument("--token", default=os.environ.get("STEINSWARM_TOKEN"), help="require this token to command")
     sp.add_argument("--public-read", action="store_true", help="allow read-only ops without the token")
-    sp.add_argument(
-        "--max-size", type=int, default=1 << 20, metavar="BYTES", help="largest frame (default 1 MiB)"
-    )
+    sp.add_argument("--max-size", type=int, default=1 << 20, metavar="BYTES", help="largest frame (default 1 MiB)")
     sp.add_argument("--robot-id", type=int, default=None, help="robot id reported by the info service")
-    sp.add_argument(
-        "--cmd-timeout", type=float, default=0.5, help="seconds before a zero twist (default 0.5)"
-    )
+    sp.add_argument("--cmd-timeout", type=float, default=0.5, help="seconds before a zero twist (default 0.5)")
     sp.set_defaults(handler=_run(_serve))
 
 
@@ -169,16 +161,12 @@ async def _list(args: argparse.Namespace) -> int:
     print("topics:")
     for t in listing["topics"]:
         mode = "rw" if t["writable"] else "r "
-        print(
-            f"  {mode} {t['name']}  [{t['type']}]" + (f"  {t['description']}" if t.get("description") else "")
-        )
+        print(f"  {mode} {t['name']}  [{t['type']}]" + (f"  {t['description']}" if t.get("description") else ""))
     print("services:")
     for s in listing["services"]:
         mark = "commanding" if s["commanding"] else "read-only"
         args_text = f"  args {json.dumps(s['args'])}" if s.get("args") else ""
-        print(
-            f"  {s['name']}  ({mark}){args_text}" + (f"  {s['description']}" if s.get("description") else "")
-        )
+        print(f"  {s['name']}  ({mark}){args_text}" + (f"  {s['description']}" if s.get("description") else ""))
     return 0
 
 

@@ -222,9 +222,7 @@ class BridgeClient:
 
     # -- API ---------------------------------------------------------------------------------------
 
-    async def call(
-        self, service: str, args: dict[str, Any] | None = None, timeout: float | None = None
-    ) -> Any:
+    async def call(self, service: str, args: dict[str, Any] | None = None, timeout: float | None = None) -> Any:
         """Call a service, return its `values`; ServiceFailed on `result: false`, RequestRefused on errors."""
         reply = await self._request(p.CallService(service, dict(args or {})), timeout)
         if not isinstance(reply, p.ServiceResponse):

@@ -100,9 +100,7 @@ class LcmTopics:
         for channel, (typename, writable) in (channels or CHANNELS).items():
             cls = self._type(typename)
             if cls is None:
-                log.warning(
-                    "no LCM type %s in %s: channel %s not exposed", typename, self.types.__name__, channel
-                )
+                log.warning("no LCM type %s in %s: channel %s not exposed", typename, self.types.__name__, channel)
                 continue
             self.channels[channel] = (typename, writable)
             kind = f"mbot_lcm_msgs/{typename}"
@@ -110,9 +108,7 @@ class LcmTopics:
                 schema = TWIST_SCHEMA if typename == "twist2D_t" else POSE_SCHEMA
                 handler = self._writer(channel, cls)
                 description = f"LCM channel {channel} (commanding)"
-                server.add_topic(
-                    channel, kind, writable=True, handler=handler, schema=schema, description=description
-                )
+                server.add_topic(channel, kind, writable=True, handler=handler, schema=schema, description=description)
             else:
                 server.add_topic(channel, kind, description=f"LCM channel {channel}")
             # Writable channels are readable too: subscribers see every command on the bus, whoever sent it.
@@ -157,9 +153,7 @@ class LcmTopics:
             if abs(msg[key]) > limit:
                 raise p.ProtocolError(f"msg for {channel}: {key} is {msg[key]} m/s, limit is {limit} m/s")
         if abs(msg["wz"]) > self.limits.max_turn:
-            raise p.ProtocolError(
-                f"msg for {channel}: wz is {msg['wz']} rad/s, limit is {self.limits.max_turn} rad/s"
-            )
+            raise p.ProtocolError(f"msg for {channel}: wz is {msg['wz']} rad/s, limit is {self.limits.max_turn} rad/s")
 
     def _arm_deadman(self, cls: type, moving: bool) -> None:
         if self._deadman is not None:

@@ -80,9 +80,7 @@ def decode_array(obj: Mapping[str, Any], where: str = "array") -> np.ndarray:
     """A numpy array from its wire map, checking dtype, shape and byte count; raises ProtocolError."""
     dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
     if not isinstance(dtype, str) or dtype not in ARRAY_DTYPES:
-        raise ProtocolError(
-            f"{where}: dtype {dtype!r} is not supported, expected one of {sorted(ARRAY_DTYPES)}"
-        )
+        raise ProtocolError(f"{where}: dtype {dtype!r} is not supported, expected one of {sorted(ARRAY_DTYPES)}")
     if not isinstance(shape, list) or not all(type(n) is int and n >= 0 for n in shape):
         raise ProtocolError(f"{where}: shape must be a list of non-negative ints, got {shape!r}")
     if not isinstance(data, bytes):
@@ -277,9 +275,7 @@ def parse_request(frame: Mapping[str, Any]) -> Request:
         throttle = _get(frame, "throttle_rate", (int, float), rid, required=False)
         throttle = 0.0 if throttle is None else float(throttle)
         if not (math.isfinite(throttle) and 0 <= throttle <= MAX_THROTTLE_MS):
-            raise ProtocolError(
-                f"subscribe: throttle_rate must be 0 to {MAX_THROTTLE_MS} ms, got {throttle}", rid
-            )
+            raise ProtocolError(f"subscribe: throttle_rate must be 0 to {MAX_THROTTLE_MS} ms, got {throttle}", rid)
         length = _get(frame, "queue_length", int, rid, required=False)
         length = 1 if length is None else length
         if not 1 <= length <= MAX_QUEUE_LENGTH:
@@ -307,9 +303,7 @@ def parse_reply(frame: Mapping[str, Any]) -> Reply:
             raise ProtocolError("publish: missing field 'msg'", rid)
         return Publish(topic, frame["msg"], rid)
     if op == "service_response":
-        return ServiceResponse(
-            _name(frame, "service", rid), _get(frame, "result", bool, rid), frame.get("values"), rid
-        )
+        return ServiceResponse(_name(frame, "service", rid), _get(frame, "result", bool, rid), frame.get("values"), rid)
     level = _get(frame, "level", str, rid)
     if level not in STATUS_LEVELS:
         raise ProtocolError(f"status: level must be one of {', '.join(STATUS_LEVELS)}, got {level!r}", rid)
@@ -409,9 +403,7 @@ def _check_value(value: Any, kind: Any, where: str) -> Any:
             raise ProtocolError(f"{where} has dtype {value.dtype.str}, expected {kind.dtype}")
         if kind.shape is not None and (
             value.ndim != len(kind.shape)
-            or any(
-                want is not None and got != want for got, want in zip(value.shape, kind.shape, strict=True)
-            )
+            or any(want is not None and got != want for got, want in zip(value.shape, kind.shape, strict=True))
         ):
             expected = tuple("*" if n is None else n for n in kind.shape)
             raise ProtocolError(f"{where} has shape {value.shape}, expected {expected}".replace("'", ""))

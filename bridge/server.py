@@ -275,8 +275,7 @@ class BridgeServer:
                 "transport_bytes": transport.get_write_buffer_size() if transport is not None else 0,
                 "control_frames": len(conn.control),
                 "subscriptions": {
-                    t: {"queued": len(s.queue), "sent": s.sent, "dropped": s.dropped}
-                    for t, s in conn.subs.items()
+                    t: {"queued": len(s.queue), "sent": s.sent, "dropped": s.dropped} for t, s in conn.subs.items()
                 },
             }
         total = sum(c["queued_bytes"] + c["transport_bytes"] for c in clients.values())
@@ -458,9 +457,7 @@ class BridgeServer:
     async def _call(self, conn: _Connection, req: p.CallService) -> None:
         service = self._services.get(req.service)
         if service is None:
-            self._error(
-                conn, f"unknown service {req.service!r}, known services: {_names(self._services)}", req.id
-            )
+            self._error(conn, f"unknown service {req.service!r}, known services: {_names(self._services)}", req.id)
             return
         try:
             args = service.args.check(req.args, f"args for {req.service}") if service.args else req.args
@@ -540,9 +537,7 @@ def _failed(service: str, msg: str) -> dict[str, Any]:
 
 def _check_name(name: Any, what: str) -> None:
     if not (isinstance(name, str) and 0 < len(name) <= p.MAX_NAME_LENGTH):
-        raise p.UsageError(
-            f"{what} name must be a string of 1 to {p.MAX_NAME_LENGTH} characters, got {name!r}"
-        )
+        raise p.UsageError(f"{what} name must be a string of 1 to {p.MAX_NAME_LENGTH} characters, got {name!r}")
 
 
 def _names(table: dict[str, Any], limit: int = 12) -> str:

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bridge_helpers import UNIT
 
 from bridge import protocol as p
 from bridge.client import BridgeClient
 from bridge.server import BridgeServer
+from tests.bridge_helpers import UNIT
 
 pytestmark = pytest.mark.timeout(90)
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,14 +55,10 @@ async def test_list_info_call(server):
     """list shows topics and services, info the robot id and clock offset, call prints values or JSON."""
     rc, out, err = await steinswarm("bridge", "list", server.url)
     assert rc == 0, err
-    assert (
-        "r  belief  [steinswarm/Belief]" in out and "rw cmd  [twist]" in out and "goal  (commanding)" in out
-    )
+    assert "r  belief  [steinswarm/Belief]" in out and "rw cmd  [twist]" in out and "goal  (commanding)" in out
     rc, out, err = await steinswarm("bridge", "info", server.url)
     assert rc == 0 and "robot_id: 4" in out and "protocol_version: 1" in out and "clock offset:" in out
-    rc, out, err = await steinswarm(
-        "bridge", "call", server.url, "goal", '{"x": 2}', "--token", "k", "--json"
-    )
+    rc, out, err = await steinswarm("bridge", "call", server.url, "goal", '{"x": 2}', "--token", "k", "--json")
     assert rc == 0, err
     assert json.loads(out) == {"ok": 2.0}
     rc, out, err = await steinswarm("bridge", "call", server.url, "goal", '{"x": 2}')
@@ -96,9 +92,7 @@ async def test_echo_once_summarizes_arrays(server):
 
 async def test_hz_measures_rate(server):
     """hz reports the rate of a topic published at 50 Hz."""
-    task = asyncio.create_task(
-        steinswarm("bridge", "hz", server.url, "belief", "--window", "0.5", "--duration", "2")
-    )
+    task = asyncio.create_task(steinswarm("bridge", "hz", server.url, "belief", "--window", "0.5", "--duration", "2"))
     loop = asyncio.get_running_loop()
     end = loop.time() + 30
     while not task.done() and loop.time() < end:

@@ -6,7 +6,6 @@ import asyncio
 
 import numpy as np
 import pytest
-from bridge_helpers import UNIT
 
 from bridge import protocol as p
 from bridge.client import (
@@ -18,6 +17,7 @@ from bridge.client import (
     normalize_url,
 )
 from bridge.server import BridgeServer, ServiceError
+from tests.bridge_helpers import UNIT
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -137,9 +137,7 @@ async def test_reconnect_after_server_restart_resubscribes():
     await server.start()
     port = server.port
     reconnected = asyncio.Event()
-    client = BridgeClient(
-        server.url, backoff_initial=2 * UNIT, backoff_max=8 * UNIT, on_reconnect=reconnected.set
-    )
+    client = BridgeClient(server.url, backoff_initial=2 * UNIT, backoff_max=8 * UNIT, on_reconnect=reconnected.set)
     await client.connect()
     try:
         sub = await client.subscribe("belief", queue_length=3)

@@ -15,11 +15,11 @@ import sys
 import lcm
 import numpy as np
 import pytest
-from bridge_helpers import UNIT
 
 from bridge.client import BridgeClient, RequestRefused
 from bridge.lcm_topics import LcmTopics, lcm_to_dict
 from bridge.server import BridgeServer
+from tests.bridge_helpers import UNIT
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -49,8 +49,7 @@ def test_torch_tensor_encodes_as_array():
 def test_protocol_module_does_not_import_torch_asyncio_or_websockets():
     """Importing bridge.protocol pulls in none of torch, asyncio, websockets."""
     code = (
-        "import sys, bridge.protocol; "
-        "print(sorted(m for m in ('torch', 'asyncio', 'websockets') if m in sys.modules))"
+        "import sys, bridge.protocol; print(sorted(m for m in ('torch', 'asyncio', 'websockets') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
@@ -245,9 +244,7 @@ msgpack_values = st.recursive(
     | st.floats()
     | st.text(max_size=8)
     | st.binary(max_size=16),
-    lambda children: (
-        st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4)
-    ),
+    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4),
     max_leaves=12,
 )
 frames = st.fixed_dictionaries(

@@ -9,11 +9,11 @@ import random
 import msgpack
 import numpy as np
 import pytest
-from bridge_helpers import UNIT, assert_alive, raw_connect, recv, rpc, send
 from websockets.exceptions import ConnectionClosed
 
 from bridge import protocol as p
 from bridge.server import BridgeServer, ServiceError
+from tests.bridge_helpers import UNIT, assert_alive, raw_connect, recv, rpc, send
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -40,9 +40,7 @@ def make_server(**kwargs) -> tuple[BridgeServer, list]:
     server.add_service("echo", slow_echo)
     server.add_service("fail", fail)
     server.add_service("crash", crash)
-    server.add_service(
-        "goal", lambda a: {"accepted": a}, commanding=True, args=p.Schema({"x": float, "y": float})
-    )
+    server.add_service("goal", lambda a: {"accepted": a}, commanding=True, args=p.Schema({"x": float, "y": float}))
     server.add_service("bad_return", lambda a: {"x": object()})
     return server, received
 
@@ -118,9 +116,7 @@ async def test_service_results_and_failures(served):
         failed = await rpc(ws, {"op": "call_service", "service": "fail", "id": 6})
         assert failed["result"] is False and failed["values"] == {"error": "no goal reachable"}
         crashed = await rpc(ws, {"op": "call_service", "service": "crash", "id": 7})
-        assert (
-            crashed["result"] is False and "internal error: RuntimeError: bug" in crashed["values"]["error"]
-        )
+        assert crashed["result"] is False and "internal error: RuntimeError: bug" in crashed["values"]["error"]
         bad = await rpc(ws, {"op": "call_service", "service": "bad_return", "id": 8})
         assert bad["result"] is False and "cannot send a value of type object" in bad["values"]["error"]
         await assert_alive(ws)
@@ -198,9 +194,7 @@ async def test_oversized_frame_closes_with_1009_only_that_client():
             await recv(ws)
         assert ws.close_code == 1009
         await assert_alive(bystander)
-        just_fits = await rpc(
-            bystander, {"op": "call_service", "service": "echo", "args": {"b": b"x" * 3000}}
-        )
+        just_fits = await rpc(bystander, {"op": "call_service", "service": "echo", "args": {"b": b"x" * 3000}})
         assert just_fits["result"] is True
 
 
@@ -210,19 +204,13 @@ async def test_auth_refused_closes_with_4001():
     async with server:
         async with await raw_connect(server.url) as ws:
             reply = await rpc(ws, {"op": "auth", "token": "guess", "id": "a"})
-            assert (
-                reply["level"] == "error"
-                and reply["msg"] == "auth failed: wrong token"
-                and reply["id"] == "a"
-            )
+            assert reply["level"] == "error" and reply["msg"] == "auth failed: wrong token" and reply["id"] == "a"
             with pytest.raises(ConnectionClosed):
                 await recv(ws)
             assert ws.close_code == p.CLOSE_AUTH_FAILED
         async with await raw_connect(server.url) as ws:
             assert (await rpc(ws, {"op": "auth", "token": "s3cret", "id": 1}))["msg"] == "ok"
-            assert (await rpc(ws, {"op": "publish", "topic": "cmd", "msg": {"vx": 0, "wz": 0}, "id": 2}))[
-                "msg"
-            ] == "ok"
+            assert (await rpc(ws, {"op": "publish", "topic": "cmd", "msg": {"vx": 0, "wz": 0}, "id": 2}))["msg"] == "ok"
             goal = await rpc(ws, {"op": "call_service", "service": "goal", "args": {"x": 1, "y": 2}, "id": 3})
             assert goal["result"] is True
     assert received == [{"vx": 0.0, "wz": 0.0}]
@@ -334,10 +322,7 @@ async def test_many_clients_at_once():
             msgs = await asyncio.gather(*(recv(ws) for ws in clients))
             assert all(m["msg"] == {"seq": 42} for m in msgs)
             infos = await asyncio.gather(
-                *(
-                    rpc(ws, {"op": "call_service", "service": "info", "id": f"c{i}"})
-                    for i, ws in enumerate(clients)
-                )
+                *(rpc(ws, {"op": "call_service", "service": "info", "id": f"c{i}"}) for i, ws in enumerate(clients))
             )
             assert [r["id"] for r in infos] == [f"c{i}" for i in range(50)]
         finally:
@@ -391,10 +376,7 @@ def _random_value(rng: random.Random, depth: int = 0):
             "shape": shape,
             "data": b"\0" * max(n, 0),
         }
-    return {
-        rng.choice(["vx", "wz", "x", "y", "a"]): _random_value(rng, depth + 1)
-        for _ in range(rng.randrange(4))
-    }
+    return {rng.choice(["vx", "wz", "x", "y", "a"]): _random_value(rng, depth + 1) for _ in range(rng.randrange(4))}
 
 
 def random_frame(rng: random.Random) -> bytes | str:
@@ -411,15 +393,11 @@ def random_frame(rng: random.Random) -> bytes | str:
         if rng.random() < 0.5:
             frame[key] = _random_value(rng)
     if rng.random() < 0.5:
-        frame[rng.choice(["topic", "service"])] = rng.choice(
-            ["belief", "cmd", "echo", "time", "goal", "list"]
-        )
+        frame[rng.choice(["topic", "service"])] = rng.choice(["belief", "cmd", "echo", "time", "goal", "list"])
     data = msgpack.packb(frame)
     if rng.random() < 0.2:  # corrupt a byte or truncate
         cut = rng.randrange(len(data))
-        data = (
-            data[:cut] if rng.random() < 0.5 else data[:cut] + bytes([rng.randrange(256)]) + data[cut + 1 :]
-        )
+        data = data[:cut] if rng.random() < 0.5 else data[:cut] + bytes([rng.randrange(256)]) + data[cut + 1 :]
     return data
 
 
