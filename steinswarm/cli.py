@@ -16,6 +16,8 @@ from steinswarm import __version__
 # Modules that contribute subcommands, in the order `--help` lists them.
 COMMAND_MODULES = [
     "runtime.cli",  # demo, bench core
+    "hw.cli",  # drive, watchdog
+    "sim_hw.cli",  # sim
 ]
 
 

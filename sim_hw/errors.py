@@ -1,0 +1,11 @@
+"""Exceptions of the simulated MBot: every error raised by `sim_hw` derives from `SimHwError`."""
+
+from __future__ import annotations
+
+
+class SimHwError(Exception):
+    """Base of every error raised by the simulator."""
+
+
+class SimConfigError(SimHwError, ValueError):
+    """A simulator configuration value is out of range or of the wrong kind."""
