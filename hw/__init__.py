@@ -1,4 +1,4 @@
-"""MBot hardware over LCM: MBot-compatible message types, an asyncio LCM adapter, the robot interface, deadman.
+"""MBot hardware over LCM: MBot-compatible message types, an asyncio LCM adapter, the robot interface.
 
 Needs no torch and knows nothing of the agent.
 """

@@ -12,8 +12,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "drive",
         help="drive an MBot (real or simulated) at a constant velocity for a while, then stop",
         description=(
-            "Send a constant velocity on MBOT_VEL_CMD through the robot interface (limits, deadman, heartbeat), "
-            "then a zero twist. Prints the start and end pose as JSON. Ctrl-C stops the robot."
+            "Send a constant velocity on MBOT_VEL_CMD through the robot interface (limits, deadman, "
+            "heartbeat), then a zero twist. Prints the start and end pose as JSON. Ctrl-C stops the robot."
         ),
     )
     drive.add_argument("--lcm", default=DEFAULT_URL, metavar="URL", help=f"LCM URL (default {DEFAULT_URL})")
@@ -78,6 +78,7 @@ def _stop_on_signals(stop: object) -> None:
 
 def _drive(args: argparse.Namespace) -> int:
     import asyncio
+    import contextlib
     import json
     import sys
 
@@ -118,12 +119,10 @@ def _drive(args: argparse.Namespace) -> int:
                     else:
                         robot.drive(args.vx, args.vy, args.wz)
                     sent += 1
-                    try:
+                    with contextlib.suppress(TimeoutError):
                         await asyncio.wait_for(
                             stop.wait(), timeout=min(1.0 / args.rate, end_at - loop.time())
                         )
-                    except TimeoutError:
-                        pass
                 robot.stop()
                 result["commands"] = sent
                 result["interrupted"] = stop.is_set()

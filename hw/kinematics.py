@@ -1,7 +1,7 @@
 """Pure planar kinematics shared by the robot interface and the simulated MBot (no I/O, no LCM).
 
-Conventions follow the MBot firmware: body frame x forward, y left, wz counter-clockwise positive; headings are
-wrapped to (-pi, pi]; odometry integrates x += (vx cos th - vy sin th) dt, y += (vx sin th + vy cos th) dt,
+Conventions follow the MBot firmware: body frame x forward, y left, wz counter-clockwise positive; headings
+are wrapped to (-pi, pi]; odometry does x += (vx cos th - vy sin th) dt, y += (vx sin th + vy cos th) dt,
 th += wz dt.
 """
 

@@ -1,9 +1,9 @@
 """An asyncio adapter around one `lcm.LCM` instance: typed subscribe and publish, handled from the event loop.
 
-The LCM instance is read from the event loop (`loop.add_reader(lc.fileno(), ...)`), so every callback runs on the
-loop thread and only that thread is ever inside `handle`. The same adapter also works without a loop: `drain()`
-handles whatever is pending, which is how the synchronously stepped simulator and tests use it. This works for
-`memq://` too: its fileno is a pipe that becomes readable when a message is queued.
+The LCM instance is read from the event loop (`loop.add_reader(lc.fileno(), ...)`), so every callback runs on
+the loop thread and only that thread is ever inside `handle`. The same adapter also works without a loop:
+`drain()` handles whatever is pending, which is how the synchronously stepped simulator and tests use it. This
+works for `memq://` too: its fileno is a pipe that becomes readable when a message is queued.
 
 `memq://` buses are per LCM instance, so everything that must talk over one in-process bus has to share one
 adapter: pass it around, or use `LcmAdapter.shared(url)`, which hands out one adapter per URL.
@@ -170,7 +170,7 @@ class LcmAdapter:
     # ---- sharing -------------------------------------------------------------------------------------------
     @classmethod
     def shared(cls, url: str = MBOT_LCM_URL) -> LcmAdapter:
-        """The process-wide adapter for `url` (created on first use); each call must be paired with `close()`."""
+        """The process-wide adapter for `url` (created on first use); pair each call with `close()`."""
         entry = cls._shared.get(url)
         if entry is None:
             adapter = cls(url)
@@ -233,7 +233,7 @@ class LcmAdapter:
         return self._add(channel, msg_type, callback)
 
     def subscribe_raw(self, channel: str, callback: Callable[[str, bytes], None]) -> Subscription:
-        """Deliver the raw bytes of each message on `channel` (a regex, e.g. '.*') to `callback(channel, data)`."""
+        """Deliver the raw bytes of each message on `channel` (a regex) to `callback(channel, data)`."""
         return self._add(channel, None, callback)
 
     def publish(self, channel: str, msg: LcmMessage | bytes) -> None:

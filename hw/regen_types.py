@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 1
             print("hw/mbot_lcm_msgs is up to date")
             return 0
-        # lcm-gen also writes hw/__init__.py for the prefix package; ours is hand-written, so take only the leaf.
+        # lcm-gen also writes hw/__init__.py for the prefix package; ours is hand-written: copy the leaf.
         shutil.rmtree(BINDINGS_DIR, ignore_errors=True)
         shutil.copytree(fresh, BINDINGS_DIR)
         print(f"regenerated {BINDINGS_DIR} ({len(list(BINDINGS_DIR.glob('*.py')))} files)")

@@ -13,7 +13,7 @@ sends a zero twist itself:
 - when the caller stops commanding (no `drive` for `command_timeout_s`) while the last command was non-zero;
 - on a rejected command (non-finite values), on any exception or cancellation that leaves the `async with`
   block, and on `close()`.
-For the case where the whole process dies (SIGKILL, power loss of the Pi's userland, a hung event loop) it publishes
+For the case where the whole process dies (SIGKILL, a hung event loop) it publishes
 a heartbeat that the separate `steinswarm watchdog` process watches; see `hw.watchdog`.
 
 `drive`, `drive_world` and `stop` only publish (LCM publish never waits on the network), so they are plain
@@ -95,7 +95,7 @@ class RobotConfig:
 
 
 class PoseSample(NamedTuple):
-    """A pose as received: x, y in m, theta in rad, the message's utime, and the local monotonic receive time."""
+    """A pose as received: x, y (m), theta (rad), the message's utime and the local monotonic receive time."""
 
     x: float
     y: float
@@ -245,7 +245,7 @@ class MBotInterface:
         return twist
 
     def body_twist_for_world(self, vx_w: float, vy_w: float, wz: float = 0.0) -> Twist | None:
-        """The body twist that realizes a world-frame velocity at the current heading (None without a pose)."""
+        """The body twist realizing a world-frame velocity at the current heading (None without a pose)."""
         pose = self._pose
         if pose is None:
             return None
@@ -258,7 +258,7 @@ class MBotInterface:
         """Command a world-frame planar velocity (m/s) using the latest heading; returns the body twist sent.
 
         Omni: the velocity is rotated into the body frame and `wz` is passed through. Differential: unicycle
-        tracking (turn towards the velocity, forward speed scaled by cos of the heading error); `wz` is ignored.
+        tracking (turn towards the velocity, forward speed scaled by cos of the heading error); `wz` ignored.
         """
         if not all(isinstance(v, int | float) and math.isfinite(v) for v in (vx_w, vy_w, wz)):
             self.stop("rejected command")

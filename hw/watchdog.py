@@ -1,10 +1,10 @@
 """The watchdog for a dead agent: zero `MBOT_VEL_CMD` when the agent's heartbeat stops.
 
-The board latches the last command, so an agent killed with SIGKILL would leave its robot driving. This watchdog
-runs as its own small process (`steinswarm watchdog`) next to the agent, listens to the agent's heartbeat
-(`STEINSWARM_HEARTBEAT`, timestamp_t, sent by `MBotInterface`) and publishes a zero twist when no heartbeat arrived
-for `timeout_s` (default 0.5 s). It arms at the first heartbeat and re-arms when heartbeats come back, so it never
-fights a teleop session that runs without an agent.
+The board latches the last command, so an agent killed with SIGKILL would leave its robot driving. This
+watchdog runs as its own small process (`steinswarm watchdog`) next to the agent, listens to the agent's
+heartbeat (`STEINSWARM_HEARTBEAT`, timestamp_t, sent by `MBotInterface`) and publishes a zero twist when no
+heartbeat arrived for `timeout_s` (default 0.5 s). It arms at the first heartbeat and re-arms when heartbeats
+come back, so it never fights a teleop session that runs without an agent.
 
 `WatchdogCore` is the pure state machine; `run_watchdog` is the thin LCM/asyncio shell around it.
 """
@@ -12,6 +12,7 @@ fights a teleop session that runs without an agent.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
 import time
@@ -96,10 +97,8 @@ async def run_watchdog(
                     )
                     if on_trip is not None:
                         on_trip(core.trips)
-            try:
+            with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), timeout=poll)
-            except TimeoutError:
-                pass
     finally:
         sub.unsubscribe()
     return core

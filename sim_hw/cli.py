@@ -12,9 +12,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "sim",
         help="run a simulated MBot behind the real MBot LCM channels",
         description=(
-            "Simulate one MBot board plus SLAM: obeys MBOT_VEL_CMD (latched), publishes MBOT_ODOMETRY, MBOT_VEL, "
-            "SLAM_POSE and MBOT_TIMESYNC. Each simulated robot needs its own LCM bus, as each real MBot has one "
-            "(e.g. a different udpm port per robot). Runs in real time until Ctrl-C, SIGTERM or --duration."
+            "Simulate one MBot board plus SLAM: obeys MBOT_VEL_CMD (latched), publishes MBOT_ODOMETRY, "
+            "MBOT_VEL, SLAM_POSE and MBOT_TIMESYNC. Each simulated robot needs its own LCM bus, as each real "
+            "MBot has one (e.g. a different udpm port per robot). Runs in real time until Ctrl-C, SIGTERM "
+            "or --duration."
         ),
     )
     p.add_argument("--lcm", default=DEFAULT_URL, metavar="URL", help=f"LCM URL (default {DEFAULT_URL})")

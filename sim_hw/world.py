@@ -1,9 +1,9 @@
 """A planar world of simulated robots: true poses, robot-robot collisions, obstacle penetration, trajectories.
 
-The world knows nothing about LCM. Robots are discs; each tick every attached controller (a `SimMBot`) sets its
-body's true twist, the world integrates all bodies with the firmware's Euler update, then checks contacts and
-lets the controllers publish. Contacts are detected and recorded, not resolved: robots pass through each other and
-through obstacles, so a planner's collisions are counted exactly as the paper's evaluation counts them.
+The world knows nothing about LCM. Robots are discs; each tick every attached controller (a `SimMBot`) sets
+its body's true twist, the world integrates all bodies with the firmware's Euler update, then checks contacts
+and lets the controllers publish. Contacts are detected and recorded, not resolved: robots pass through each
+other and through obstacles, so a planner's collisions are counted as the paper's evaluation counts them.
 
 Step it synchronously (`world.step()`, deterministic; what tests and the loopback swarm use) or in real time
 (`await world.run()`, one tick per `dt` of wall time on the event loop).
@@ -212,7 +212,7 @@ class World:
 
     @property
     def min_separation(self) -> dict[tuple[int, int], float]:
-        """Smallest surface gap seen per robot pair (a, b) with a before b in insertion order; < 0 is overlap."""
+        """Smallest surface gap seen per robot pair (a, b), a added before b; negative means overlap."""
         ids = self._pair_ids
         a_idx, b_idx = np.triu_indices(len(ids), k=1)
         return {(ids[a], ids[b]): float(g) for a, b, g in zip(a_idx, b_idx, self._min_gap, strict=True)}
