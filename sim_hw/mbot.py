@@ -1,10 +1,11 @@
 """A simulated MBot that behaves like the board plus SLAM at the LCM level.
 
 Subscribes `MBOT_VEL_CMD` (twist2D_t, latched like the real board: the last command runs until another
-arrives) and `MBOT_ODOMETRY_RESET`; at every control tick (default 25 Hz, the 2024 firmware rate) it
-publishes `MBOT_ODOMETRY` (pose2D_t) and `MBOT_VEL` (twist2D_t, measured body velocity); it publishes `SLAM_POSE`
-(default 10 Hz) in the world frame and `MBOT_TIMESYNC` at 1 Hz as MBot's serial server does. Odometry starts at
-(0, 0, 0) like the board after boot; `MBOT_ODOMETRY_RESET` sets it. SLAM_POSE is the true pose plus noise.
+arrives) and `MBOT_ODOMETRY_RESET`. At every control tick (default 25 Hz, the 2024 firmware rate) it
+publishes `MBOT_ODOMETRY` (pose2D_t) and `MBOT_VEL` (twist2D_t, measured body velocity). It publishes
+`SLAM_POSE` (default 10 Hz) in the world frame, and `MBOT_TIMESYNC` at 1 Hz as MBot's serial server does.
+Odometry starts at (0, 0, 0) like the board after boot; `MBOT_ODOMETRY_RESET` sets it. SLAM_POSE is the true
+pose plus noise.
 
 Noise (all seeded by `(seed, robot_id)`, off by default):
 - actuation: each tick the true twist is cmd * (1 + N(0, actuation_scale)) + N(0, actuation_additive), per
