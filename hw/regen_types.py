@@ -28,23 +28,28 @@ PACKAGE_PREFIX = "hw"
 
 
 class LcmGenMissing(RuntimeError):
-    """No lcm-gen executable was found."""
+    """An LCM tool (lcm-gen, lcm-logplayer) was not found."""
 
 
-def find_lcm_gen() -> str:
-    """Path of the lcm-gen binary bundled with the `lcm` wheel (falls back to PATH)."""
+def find_lcm_tool(name: str = "lcm-gen") -> str:
+    """Path of an LCM tool (lcm-gen, lcm-logplayer, ...) bundled with the `lcm` wheel, else from PATH."""
     try:
         import lcm
 
-        candidate = Path(lcm.LCM_BIN_DIR) / "lcm-gen"
+        candidate = Path(lcm.LCM_BIN_DIR) / name
         if candidate.is_file() and os.access(candidate, os.X_OK):
             return str(candidate)
     except (ImportError, AttributeError):
         pass
-    found = shutil.which("lcm-gen")
+    found = shutil.which(name)
     if found is None:
-        raise LcmGenMissing("lcm-gen not found: install the `lcm` wheel from PyPI (pip install lcm)")
+        raise LcmGenMissing(f"{name} not found: install the `lcm` wheel from PyPI (pip install lcm)")
     return found
+
+
+def find_lcm_gen() -> str:
+    """Path of the lcm-gen binary bundled with the `lcm` wheel (falls back to PATH)."""
+    return find_lcm_tool("lcm-gen")
 
 
 def generate(out_root: Path) -> Path:
