@@ -1,0 +1,125 @@
+"""Multi-process LCM scenarios over real udpm multicast, run by test_hw_netns.py INSIDE a private network namespace.
+
+Never run this on the host network: it uses udpm. Each scenario starts `steinswarm` processes, observes the bus,
+and prints one JSON line of measurements for the test to assert on.
+
+    python tests/netns_lcm_scenarios.py drive UNIT
+    python tests/netns_lcm_scenarios.py watchdog UNIT
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import lcm
+
+from hw.mbot_lcm_msgs import pose2D_t, twist2D_t
+
+URL = "udpm://239.255.76.67:7667?ttl=0"
+
+
+def steinswarm(*args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "steinswarm", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=dict(os.environ),
+    )
+
+
+def wait_line(proc: subprocess.Popen[str], prefix: str, timeout: float) -> str:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        if line.startswith(prefix):
+            return line.strip()
+    raise RuntimeError(f"no line starting with {prefix!r} from {proc.args}")
+
+
+def finish(proc: subprocess.Popen[str]) -> str:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=10)
+    return out
+
+
+def drive(unit: float) -> dict:
+    sim = steinswarm("sim", "--lcm", URL, "--id", "3", "--start", "1.0", "2.0", "0.0")
+    try:
+        wait_line(sim, "sim:", 10 * unit)
+        out = subprocess.run(
+            [sys.executable, "-m", "steinswarm", "drive", "--lcm", URL, "--vx", "0.2", "--duration", str(unit)],
+            capture_output=True,
+            text=True,
+            timeout=20 * unit,
+        )
+    finally:
+        sim_out = finish(sim)
+    result = json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else {}
+    return {"rc": out.returncode, "drive": result, "stderr": out.stderr[-500:], "sim": sim_out[-500:]}
+
+
+def watchdog(unit: float) -> dict:
+    timeout = 0.5 * unit
+    lc = lcm.LCM(URL)
+    cmds: list[tuple[float, tuple[float, float, float]]] = []
+    vels: list[tuple[float, float]] = []
+    poses: list[tuple[float, float]] = []
+    lc.subscribe("MBOT_VEL_CMD", lambda c, d: cmds.append((time.monotonic(), tuple(
+        getattr(twist2D_t.decode(d), k) for k in ("vx", "vy", "wz")))))
+    lc.subscribe("MBOT_VEL", lambda c, d: vels.append((time.monotonic(), twist2D_t.decode(d).vx)))
+    lc.subscribe("SLAM_POSE", lambda c, d: poses.append((time.monotonic(), pose2D_t.decode(d).x)))
+
+    def pump(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            lc.handle_timeout(20)
+
+    sim = steinswarm("sim", "--lcm", URL)
+    wd = steinswarm("watchdog", "--lcm", URL, "--timeout", str(timeout))
+    agent = None
+    try:
+        wait_line(sim, "sim:", 10 * unit)
+        wait_line(wd, "watchdog:", 10 * unit)
+        agent = steinswarm("drive", "--lcm", URL, "--vx", "0.2", "--duration", "60")
+        deadline = time.monotonic() + 15 * unit
+        while time.monotonic() < deadline and not (vels and vels[-1][1] > 0.19):
+            pump(0.05)
+        moving_before_kill = bool(vels and vels[-1][1] > 0.19)
+        pump(0.3 * unit)
+        agent.send_signal(signal.SIGKILL)
+        killed_at = time.monotonic()
+        agent.wait(timeout=5)
+        pump(timeout + 1.0 * unit)
+    finally:
+        if agent is not None and agent.poll() is None:
+            agent.kill()
+        wd_out = finish(wd)
+        sim_out = finish(sim)
+    zero_after = [t - killed_at for t, tw in cmds if t > killed_at and tw == (0.0, 0.0, 0.0)]
+    nonzero_after = [t - killed_at for t, tw in cmds if t > killed_at and tw != (0.0, 0.0, 0.0)]
+    stopped_after = [t - killed_at for t, vx in vels if t > killed_at and vx == 0.0]
+    late = [x for t, x in poses if t > killed_at + timeout + 0.3 * unit]
+    return {
+        "agent_rc": agent.returncode,
+        "moving_before_kill": moving_before_kill,
+        "first_zero_after_kill_s": zero_after[0] if zero_after else None,
+        "nonzero_commands_after_kill": len(nonzero_after),
+        "first_stopped_after_kill_s": stopped_after[0] if stopped_after else None,
+        "late_pose_spread_m": (max(late) - min(late)) if late else None,
+        "watchdog": wd_out[-500:],
+        "sim": sim_out[-300:],
+    }
+
+
+if __name__ == "__main__":
+    name, unit = sys.argv[1], float(sys.argv[2])
+    print(json.dumps({"drive": drive, "watchdog": watchdog}[name](unit)), flush=True)
