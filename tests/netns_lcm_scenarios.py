@@ -1,6 +1,7 @@
-"""Multi-process LCM scenarios over real udpm multicast, run by test_hw_netns.py INSIDE a private network namespace.
+"""Multi-process LCM scenarios over real udpm multicast, run by test_hw_netns.py INSIDE a private netns.
 
-Never run this on the host network: it uses udpm. Each scenario starts `steinswarm` processes, observes the bus,
+Never run this on the host network: it uses udpm. Each scenario starts `steinswarm` processes, observes the
+bus,
 and prints one JSON line of measurements for the test to assert on.
 
     python tests/netns_lcm_scenarios.py drive UNIT
@@ -56,7 +57,18 @@ def drive(unit: float) -> dict:
     try:
         wait_line(sim, "sim:", 10 * unit)
         out = subprocess.run(
-            [sys.executable, "-m", "steinswarm", "drive", "--lcm", URL, "--vx", "0.2", "--duration", str(unit)],
+            [
+                sys.executable,
+                "-m",
+                "steinswarm",
+                "drive",
+                "--lcm",
+                URL,
+                "--vx",
+                "0.2",
+                "--duration",
+                str(unit),
+            ],
             capture_output=True,
             text=True,
             timeout=20 * unit,
@@ -73,8 +85,12 @@ def watchdog(unit: float) -> dict:
     cmds: list[tuple[float, tuple[float, float, float]]] = []
     vels: list[tuple[float, float]] = []
     poses: list[tuple[float, float]] = []
-    lc.subscribe("MBOT_VEL_CMD", lambda c, d: cmds.append((time.monotonic(), tuple(
-        getattr(twist2D_t.decode(d), k) for k in ("vx", "vy", "wz")))))
+    lc.subscribe(
+        "MBOT_VEL_CMD",
+        lambda c, d: cmds.append(
+            (time.monotonic(), tuple(getattr(twist2D_t.decode(d), k) for k in ("vx", "vy", "wz")))
+        ),
+    )
     lc.subscribe("MBOT_VEL", lambda c, d: vels.append((time.monotonic(), twist2D_t.decode(d).vx)))
     lc.subscribe("SLAM_POSE", lambda c, d: poses.append((time.monotonic(), pose2D_t.decode(d).x)))
 

@@ -142,7 +142,7 @@ def test_unsubscribe_stops_delivery() -> None:
 
 
 def test_recorder_writes_a_log_lcm_logplayer_plays(tmp_path) -> None:
-    """A recorded memq run is a valid LCM log: EventLog reads it and lcm-logplayer replays it byte for byte."""
+    """A recorded memq run is a valid LCM log: EventLog reads it, lcm-logplayer replays it byte for byte."""
     path = tmp_path / "run.lcmlog"
     with LcmAdapter("memq://") as adapter:
         recorder = LcmRecorder(adapter, path)
@@ -171,3 +171,25 @@ def test_recorder_writes_a_log_lcm_logplayer_plays(tmp_path) -> None:
         [player, "-s", "100", "-l", f"file://{replay}?mode=w", str(path)], check=True, timeout=30 * UNIT
     )
     assert [(e.channel, e.data) for e in lcm.EventLog(str(replay), "r")] == sent
+
+
+def test_hw_and_sim_hw_import_without_torch() -> None:
+    """hw and sim_hw (and their CLIs) load without importing torch, so a laptop or Pi needs none for them."""
+    import os
+    import sys
+
+    from hwtest_util import REPO_ROOT
+
+    code = (
+        "import sys, hw.robot, hw.watchdog, hw.record, hw.cli, sim_hw.mbot, sim_hw.world, sim_hw.cli; "
+        "print('torch' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(os.environ, PYTHONPATH=str(REPO_ROOT)),
+        check=True,
+    )
+    assert out.stdout.strip() == "False"

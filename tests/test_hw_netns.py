@@ -1,4 +1,4 @@
-"""Multi-process tests over real udpm multicast, each inside its own private network namespace (unshare -n)."""
+"""Multi-process tests over real udpm multicast, each inside its own private network namespace."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ def scenario(name: str, timeout: float) -> dict:
 
 
 def test_sim_process_and_driving_process_over_udpm() -> None:
-    """`steinswarm sim` and `steinswarm drive` in separate processes: 0.2 m/s for 1 s moves SLAM pose 0.2 m."""
+    """`steinswarm sim` and `steinswarm drive` as processes: 0.2 m/s for 1 s moves the SLAM pose 0.2 m."""
     out = scenario("drive", timeout=60 * UNIT)
     assert out["rc"] == 0, out
     drive = out["drive"]

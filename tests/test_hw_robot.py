@@ -71,12 +71,14 @@ async def test_drive_0_2_for_one_second_reads_0_2(rig: Rig) -> None:
 
 
 async def test_drive_world_at_several_headings() -> None:
-    """Omni robots at headings 0, pi/2, 2.5, -2 driven with world velocity (0.2, 0.1) all move by (0.2, 0.1) * t."""
+    """Omni robots at headings 0, pi/2, 2.5, -2 driven at world velocity (0.2, 0.1) all move by it * t."""
     world = World()
     headings = [0.0, math.pi / 2, 2.5, -2.0]
     adapters = [LcmAdapter(f"memq://robot-{k}") for k in range(len(headings))]
-    sims = [SimMBot(a, robot_id=k, start=(k, 0.0, th), world=world) for k, (a, th) in
-            enumerate(zip(adapters, headings, strict=True))]
+    sims = [
+        SimMBot(a, robot_id=k, start=(k, 0.0, th), world=world)
+        for k, (a, th) in enumerate(zip(adapters, headings, strict=True))
+    ]
     stop = asyncio.Event()
     task = asyncio.create_task(world.run(stop=stop))
     robots = [await MBotInterface(a).start() for a in adapters]
@@ -135,7 +137,9 @@ async def test_velocity_limits(rig: Rig) -> None:
         assert sent == pytest.approx((0.3, 0.4, -1.0))
         await asyncio.sleep(0.05 * UNIT)
         assert any(tw == pytest.approx((0.3, 0.4, -1.0)) for _, tw in rig.commands)
-        assert all(math.hypot(vx, vy) <= 0.5 + 1e-6 and abs(wz) <= 1.0 + 1e-6 for _, (vx, vy, wz) in rig.commands)
+        assert all(
+            math.hypot(vx, vy) <= 0.5 + 1e-6 and abs(wz) <= 1.0 + 1e-6 for _, (vx, vy, wz) in rig.commands
+        )
 
 
 async def test_stale_pose_zeroes_within_configured_time(rig: Rig) -> None:
@@ -270,8 +274,11 @@ async def test_watchdog_zeroes_after_heartbeats_stop() -> None:
     with LcmAdapter("memq://") as adapter:
         loop = asyncio.get_running_loop()
         zeros: list[float] = []
-        adapter.subscribe(MBOT_VEL_CMD, twist2D_t,
-                          lambda m, c: zeros.append(loop.time()) if (m.vx, m.vy, m.wz) == (0, 0, 0) else None)
+        adapter.subscribe(
+            MBOT_VEL_CMD,
+            twist2D_t,
+            lambda m, c: zeros.append(loop.time()) if (m.vx, m.vy, m.wz) == (0, 0, 0) else None,
+        )
         stop = asyncio.Event()
         wd = asyncio.create_task(run_watchdog(adapter, timeout_s=timeout, stop=stop))
         beat = timestamp_t()

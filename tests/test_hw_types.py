@@ -93,7 +93,11 @@ def test_fixed_array_types_round_trip() -> None:
     imu.gyro, imu.accel, imu.mag = [0.5, 1.0, 1.5], [0.0, 0.0, 9.75], [0.25, 0.5, 0.75]
     imu.angles_rpy, imu.angles_quat, imu.temp = [0.0, 0.5, 1.0], [1.0, 0.0, 0.0, 0.0], 31.5
     back = m.mbot_imu_t.decode(imu.encode())
-    assert (list(back.accel), list(back.angles_quat), back.temp) == ([0.0, 0.0, 9.75], [1.0, 0.0, 0.0, 0.0], 31.5)
+    assert (list(back.accel), list(back.angles_quat), back.temp) == (
+        [0.0, 0.0, 9.75],
+        [1.0, 0.0, 0.0, 0.0],
+        31.5,
+    )
     assert len(imu.encode()) == 8 + 8 + 17 * 4
 
 
@@ -104,7 +108,7 @@ def test_decode_rejects_other_type() -> None:
 
 
 def test_committed_bindings_match_fresh_lcm_gen() -> None:
-    """hw/mbot_lcm_msgs is exactly what the bundled lcm-gen makes from hw/lcmtypes (no hand edits, not stale)."""
+    """hw/mbot_lcm_msgs is exactly what the bundled lcm-gen makes from hw/lcmtypes (no hand edits)."""
     try:
         regen_types.find_lcm_gen()
     except regen_types.LcmGenMissing as exc:

@@ -23,8 +23,12 @@ class Bus:
     def __init__(self) -> None:
         self.adapter = LcmAdapter("memq://")
         self.msgs: dict[str, list] = {MBOT_ODOMETRY: [], SLAM_POSE: [], MBOT_VEL: [], MBOT_TIMESYNC: []}
-        for ch, typ in ((MBOT_ODOMETRY, pose2D_t), (SLAM_POSE, pose2D_t), (MBOT_VEL, twist2D_t),
-                        (MBOT_TIMESYNC, timestamp_t)):
+        for ch, typ in (
+            (MBOT_ODOMETRY, pose2D_t),
+            (SLAM_POSE, pose2D_t),
+            (MBOT_VEL, twist2D_t),
+            (MBOT_TIMESYNC, timestamp_t),
+        ):
             self.adapter.subscribe(ch, typ, lambda msg, c: self.msgs[c].append(msg))
 
     def command(self, vx: float, vy: float = 0.0, wz: float = 0.0) -> None:
@@ -156,8 +160,13 @@ def slam_times(n: int) -> np.ndarray:
 
 def test_noise_is_seeded_and_has_configured_size() -> None:
     """Same seed gives identical runs, another seed differs; SLAM noise std matches the configured 2 cm."""
-    noise = NoiseConfig(actuation_scale=0.1, actuation_additive=0.01, odometry_drift=0.02, slam_xy_std=0.02,
-                        slam_theta_std=0.01)
+    noise = NoiseConfig(
+        actuation_scale=0.1,
+        actuation_additive=0.01,
+        odometry_drift=0.02,
+        slam_xy_std=0.02,
+        slam_theta_std=0.01,
+    )
 
     def run(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         b = Bus()
