@@ -2,10 +2,11 @@
 
     PYTHONPATH=. python benchmarks/bench_hw.py [--url memq://] [--messages 2000] [--robots 1 3 10 30]
 
-Latency: one asyncio task publishes a pose2D_t, the adapter's reader delivers it to a typed callback, which
-wakes the task; the round trip is one publish + one event-loop delivery + one decode. Use a udpm URL only inside
-a private network namespace (see docs/hw.md). World step: wall time of one 25 Hz tick for R robots, each with its
-own memq bus publishing odometry, velocity and (every 2.5 ticks) SLAM, i.e. the loopback swarm's load.
+Latency: one asyncio task publishes a pose2D_t, the adapter's reader delivers it to a typed callback,
+which wakes the task; the round trip is one publish + one event-loop delivery + one decode. Use a udpm URL
+only inside a private network namespace (see docs/hw.md). World step: wall time of one 25 Hz tick for R
+robots, each with its own memq bus publishing odometry, velocity and (every 2.5 ticks) SLAM: the loopback
+swarm's load.
 """
 
 from __future__ import annotations

@@ -1,8 +1,7 @@
 """Multi-process LCM scenarios over real udpm multicast, run by test_hw_netns.py INSIDE a private netns.
 
 Never run this on the host network: it uses udpm. Each scenario starts `steinswarm` processes, observes the
-bus,
-and prints one JSON line of measurements for the test to assert on.
+bus, and prints one JSON line of measurements for the test to assert on.
 
     python tests/netns_lcm_scenarios.py drive UNIT
     python tests/netns_lcm_scenarios.py watchdog UNIT
