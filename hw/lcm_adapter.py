@@ -23,8 +23,7 @@ import logging
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, Protocol, TypeVar
+from typing import Any, NamedTuple, Protocol, TypeVar
 
 import lcm
 
@@ -46,8 +45,7 @@ class LcmMessage(Protocol):
 M = TypeVar("M")
 
 
-@dataclass(frozen=True)
-class ChannelStats:
+class ChannelStats(NamedTuple):
     """A snapshot of one channel's traffic as seen by this adapter."""
 
     channel: str

@@ -291,6 +291,21 @@ class MBotInterface:
         self.last_command = twist
         self.last_command_time = self._clock()
 
+    def diagnostics(self) -> dict[str, object]:
+        """A snapshot for status displays: pose age and rate, last command, last stop reason, channel stats."""
+        pose = self.adapter.stats(self.config.pose_channel)
+        return {
+            "pose_channel": self.config.pose_channel,
+            "pose_age_s": self.pose_age,
+            "pose_rate_hz": pose.rate_hz,
+            "pose_undecodable": pose.undecodable,
+            "pose_msg_age_s": pose.msg_age_s,
+            "last_command": tuple(self.last_command),
+            "stop_reason": self.stop_reason,
+            "zero_count": self.zero_count,
+            "channels": {st.channel: st._asdict() for st in self.adapter.all_stats()},
+        }
+
     # ---- background tasks ----------------------------------------------------------------------------------
     def check_deadman(self) -> str | None:
         """Zero a moving robot if its pose is stale or commands stopped coming; returns the reason or None."""

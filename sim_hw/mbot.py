@@ -137,6 +137,10 @@ class SimMBot:
             self.odometry = (float(msg.x), float(msg.y), wrap_angle(float(msg.theta)))
 
     # ---- world callbacks -----------------------------------------------------------------------------------
+    def start_realtime(self) -> None:
+        # A robot built outside the event loop has a manually drained adapter: read it from the loop now.
+        self.adapter.attach()
+
     def before_step(self, world: World, dt: float) -> None:
         latency = self.config.noise.command_latency_s
         while self._pending and self._pending[0][0] + latency <= world.t + _EPS:

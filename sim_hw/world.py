@@ -79,6 +79,9 @@ class Controller(Protocol):
 
     def after_step(self, world: World, dt: float) -> None: ...
 
+    def start_realtime(self) -> None:
+        """Called by `World.run` on the event loop before the first real-time tick."""
+
 
 @dataclass
 class Body:
@@ -226,6 +229,8 @@ class World:
         `max_catchup` ticks behind, the missed ticks are dropped (and logged) rather than run in a burst.
         """
         loop = asyncio.get_running_loop()
+        for c in self.controllers:
+            c.start_realtime()
         self.epoch_utime = time.time_ns() // 1000 - round(self.t * 1e6)  # utimes track the wall clock
         start, start_tick = loop.time(), self.tick
         end_tick = None if duration is None else start_tick + round(duration / self.dt)

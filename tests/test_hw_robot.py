@@ -292,3 +292,16 @@ async def test_watchdog_zeroes_after_heartbeats_stop() -> None:
         core = await wd
         assert core.trips == 1 and len(zeros) == core.zero_repeats
         assert timeout <= zeros[0] - last_beat <= timeout + 0.1 * UNIT
+
+
+async def test_diagnostics_report_pose_rate_and_stop_reason(rig: Rig) -> None:
+    """diagnostics() reports the SLAM pose rate (10 Hz), a fresh pose age and the last stop reason."""
+    async with MBotInterface(rig.adapter) as robot:
+        await robot.wait_for_pose(timeout=2 * UNIT)
+        await asyncio.sleep(0.6 * UNIT)
+        robot.stop()
+        d = robot.diagnostics()
+        assert d["pose_channel"] == "SLAM_POSE" and d["stop_reason"] == "stop"
+        assert d["pose_rate_hz"] == pytest.approx(10.0, rel=0.15)
+        assert d["pose_age_s"] < 0.2 * UNIT
+        assert d["channels"]["SLAM_POSE"]["received"] >= 5

@@ -282,3 +282,22 @@ async def test_realtime_rates_within_ten_percent() -> None:
         assert adapter.stats(MBOT_ODOMETRY).rate_hz == pytest.approx(25.0, rel=0.1)
     finally:
         adapter.close()
+
+
+def test_robot_built_outside_a_loop_obeys_commands_in_real_time() -> None:
+    """A SimMBot built synchronously still receives MBOT_VEL_CMD once its world runs on an event loop."""
+    adapter = LcmAdapter("memq://")
+    try:
+        sim = SimMBot(adapter)
+        assert not adapter.attached
+
+        async def main() -> None:
+            t = twist2D_t()
+            t.vx = 0.5
+            adapter.publish(MBOT_VEL_CMD, t)
+            await sim.run(duration=0.4 * UNIT)
+
+        asyncio.run(main())
+        assert sim.commands_received == 1 and sim.true_pose[0] > 0.1 * UNIT
+    finally:
+        adapter.close()
