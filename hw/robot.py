@@ -292,7 +292,7 @@ class MBotInterface:
         self.last_command_time = self._clock()
 
     def diagnostics(self) -> dict[str, object]:
-        """A snapshot for status displays: pose age and rate, last command, last stop reason, channel stats."""
+        """A status snapshot: pose age and rate, last command, last stop reason, channel stats."""
         pose = self.adapter.stats(self.config.pose_channel)
         return {
             "pose_channel": self.config.pose_channel,
