@@ -334,11 +334,18 @@ class MBotInterface:
 
     async def _heartbeat_loop(self) -> None:
         period = 1.0 / self.config.heartbeat_hz
+        loop = asyncio.get_running_loop()
         msg = timestamp_t()
+        due = loop.time()
         while True:
             msg.utime = now_utime()
             try:
                 self.adapter.publish(self.config.heartbeat_channel, msg)
             except Exception:
                 log.exception("heartbeat publish failed")
-            await asyncio.sleep(period)
+            # Absolute deadlines keep the rate under load; after a long stall, restart from now (no burst).
+            due += period
+            now = loop.time()
+            if due < now - period:
+                due = now
+            await asyncio.sleep(max(0.0, due - now))

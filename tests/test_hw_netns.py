@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 from hwtest_util import REPO_ROOT, UNIT, netns_unavailable, run_in_netns
@@ -27,7 +28,10 @@ def test_sim_process_and_driving_process_over_udpm() -> None:
     assert drive["end"][0] - drive["start"][0] == pytest.approx(0.2 * UNIT, abs=0.03)
     assert drive["end"][1] == pytest.approx(2.0, abs=1e-6)
     assert drive["stop_reason"] == "shutdown" or drive["stop_reason"] == "stop"
-    assert "true pose (1.2" in out["sim"]
+    # The sim's own report of its true pose agrees with what SLAM_POSE told the driver (no noise configured).
+    match = re.search(r"true pose \(([-0-9.]+), ([-0-9.]+),", out["sim"])
+    assert match, out["sim"]
+    assert float(match[1]) == pytest.approx(drive["end"][0], abs=1e-3)
 
 
 def test_watchdog_zeroes_robot_after_agent_sigkill() -> None:
