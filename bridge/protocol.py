@@ -76,24 +76,42 @@ def encode_array(arr: np.ndarray) -> dict[str, Any]:
     return {"dtype": dtype, "shape": list(arr.shape), "data": arr.tobytes()}
 
 
-def decode_array(obj: Mapping[str, Any], where: str = "array") -> np.ndarray:
+_DTYPES: dict[str, np.dtype] = {}
+
+
+def _where(path: Any) -> str:
+    """Format a lazily built path `((("frame", "values"), "particles"), 3)` as `frame.values.particles[3]`."""
+    if isinstance(path, str):
+        return path
+    parts = []
+    while isinstance(path, tuple):
+        path, key = path
+        parts.append(f"[{key}]" if isinstance(key, int) else f".{key}")
+    return str(path) + "".join(reversed(parts))
+
+
+def decode_array(obj: Mapping[str, Any], where: Any = "array") -> np.ndarray:
     """A numpy array from its wire map, checking dtype, shape and byte count; raises ProtocolError."""
     dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
     if not isinstance(dtype, str) or dtype not in ARRAY_DTYPES:
-        raise ProtocolError(f"{where}: dtype {dtype!r} is not supported, expected one of {sorted(ARRAY_DTYPES)}")
-    if not isinstance(shape, list) or not all(type(n) is int and n >= 0 for n in shape):
-        raise ProtocolError(f"{where}: shape must be a list of non-negative ints, got {shape!r}")
-    if not isinstance(data, bytes):
-        raise ProtocolError(f"{where}: data must be bytes, got {type(data).__name__}")
-    itemsize = np.dtype(dtype).itemsize
-    count = math.prod(shape)
-    if count * itemsize != len(data):
         raise ProtocolError(
-            f"{where}: {len(data)} bytes do not match dtype {dtype} and shape {shape} "
-            f"(expected {count * itemsize} bytes)"
+            f"{_where(where)}: dtype {dtype!r} is not supported, expected one of {sorted(ARRAY_DTYPES)}"
+        )
+    if not isinstance(shape, list) or not all(type(n) is int and n >= 0 for n in shape):
+        raise ProtocolError(f"{_where(where)}: shape must be a list of non-negative ints, got {shape!r}")
+    if not isinstance(data, bytes):
+        raise ProtocolError(f"{_where(where)}: data must be bytes, got {type(data).__name__}")
+    dt = _DTYPES.get(dtype)
+    if dt is None:
+        dt = _DTYPES[dtype] = np.dtype(dtype)
+    count = math.prod(shape)
+    if count * dt.itemsize != len(data):
+        raise ProtocolError(
+            f"{_where(where)}: {len(data)} bytes do not match dtype {dtype} and shape {shape} "
+            f"(expected {count * dt.itemsize} bytes)"
         )
     # A copy, so the array is writable (torch.from_numpy warns on read-only arrays).
-    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+    return np.frombuffer(data, dtype=dt).reshape(shape).copy()
 
 
 def _default(obj: Any) -> Any:
@@ -110,17 +128,25 @@ def _default(obj: Any) -> Any:
     raise UsageError(f"cannot send a value of type {type(obj).__name__}")
 
 
-def _restore(obj: Any, where: str, depth: int = 0) -> Any:
-    """Turn array maps back into numpy arrays, everywhere in a decoded value."""
+def _restore(obj: Any, path: Any, depth: int = 0) -> Any:
+    """Turn array maps back into numpy arrays, everywhere in a decoded value.
+
+    `path` is built as nested tuples and only formatted into text for an error message: decoding a belief
+    summary visits every value, and formatting a path string for each one cost more than the decoding.
+    """
     if depth > MAX_DEPTH:
-        raise ProtocolError(f"{where}: nested deeper than {MAX_DEPTH} levels")
-    if isinstance(obj, dict):
-        if obj.keys() == _ARRAY_KEYS:
-            return decode_array(obj, where)
-        return {k: _restore(v, f"{where}.{k}", depth + 1) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_restore(v, f"{where}[{i}]", depth + 1) for i, v in enumerate(obj)]
+        raise ProtocolError(f"{_where(path)}: nested deeper than {MAX_DEPTH} levels")
+    t = type(obj)
+    if t is dict:
+        if len(obj) == 3 and obj.keys() == _ARRAY_KEYS:
+            return decode_array(obj, path)
+        return {k: _restore(v, (path, k), depth + 1) if type(v) in _CONTAINERS else v for k, v in obj.items()}
+    if t is list:
+        return [_restore(v, (path, i), depth + 1) if type(v) in _CONTAINERS else v for i, v in enumerate(obj)]
     return obj
+
+
+_CONTAINERS = (dict, list)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -151,7 +177,7 @@ def decode(data: bytes | str) -> dict[str, Any]:
         request_id = None
     try:
         # Only the values: a top-level map is a frame even if it happens to look like an array.
-        return {k: _restore(v, f"frame.{k}", 1) for k, v in obj.items()}
+        return {k: _restore(v, ("frame", k), 1) if type(v) in _CONTAINERS else v for k, v in obj.items()}
     except ProtocolError as exc:
         exc.request_id = request_id
         raise

@@ -90,6 +90,7 @@ class _Connection:
     in_flight: asyncio.Semaphore = field(default_factory=lambda: asyncio.Semaphore(MAX_IN_FLIGHT))
     tasks: set[asyncio.Task] = field(default_factory=set)
     closing: bool = False
+    sending: bool = False  # a send is in progress (writer or an inline reply): one writer at a time
 
     def enqueue(self, frame: bytes | tuple[int, str]) -> None:
         self.control.append(frame)
@@ -322,6 +323,9 @@ class BridgeServer:
         try:
             while True:
                 conn.wake.clear()
+                if conn.sending:  # an inline reply is on the wire; it wakes us when done
+                    await conn.wake.wait()
+                    continue
                 if conn.control:
                     item = conn.control.popleft()
                     if len(conn.control) < CONTROL_LIMIT:
@@ -329,7 +333,7 @@ class BridgeServer:
                     if isinstance(item, tuple):
                         await ws.close(*item)
                         return
-                    await ws.send(item)
+                    await self._send(conn, item)
                     continue
                 now = loop.time()
                 ready, wait = None, None
@@ -346,7 +350,7 @@ class BridgeServer:
                     frame = sub.queue.popleft()
                     sub.next_send = now + sub.throttle_s
                     sub.sent += 1
-                    await ws.send(frame)
+                    await self._send(conn, frame)
                     continue
                 if wait is None:
                     await conn.wake.wait()
@@ -355,6 +359,25 @@ class BridgeServer:
                         await asyncio.wait_for(conn.wake.wait(), wait)
         except ConnectionClosed:
             pass
+
+    @staticmethod
+    async def _send(conn: _Connection, data: bytes) -> None:
+        conn.sending = True
+        try:
+            await conn.ws.send(data)
+        finally:
+            conn.sending = False
+            conn.wake.set()
+
+    async def _reply(self, conn: _Connection, data: bytes) -> None:
+        """Send a service response at once when nothing else is queued or on the wire (saves the writer task's
+        wake-up, about a quarter of a call's round trip); otherwise queue it behind what is there, in order.
+        Awaiting the send here also applies the client's backpressure to its own requests."""
+        if conn.control or conn.sending or conn.closing:
+            conn.enqueue(data)
+            return
+        with contextlib.suppress(ConnectionClosed):
+            await self._send(conn, data)
 
     def _error(self, conn: _Connection, msg: str, request_id: Any = None, level: str = "error") -> None:
         log.debug("[%s] %s: %s", conn.cid, level, msg)
@@ -499,7 +522,7 @@ class BridgeServer:
         except p.UsageError as exc:
             log.error("[%s] service %r returned an unsendable value: %s", conn.cid, service.name, exc)
             data = p.encode({**_failed(service.name, f"internal error: {exc}"), "id": request_id})
-        conn.enqueue(data)
+        await self._reply(conn, data)
 
     # -- built-in services -------------------------------------------------------------------------
 
