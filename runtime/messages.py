@@ -144,3 +144,21 @@ def log_particle_density(cg: CompiledGraph, xs: list[torch.Tensor]) -> torch.Ten
     order = torch.cat([ids for _, ids in cg.dim_groups])
     out = torch.cat(parts)
     return out[torch.argsort(order)]
+
+
+def initial_messages(cg: CompiledGraph, xs: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Uniform starting messages `(2E, N)` (log 0) and equal log weights `(V, N)`."""
+    n = xs[0].shape[1]
+    return xs[0].new_zeros((cg.num_messages, n)), xs[0].new_full((cg.num_nodes, n), -math.log(n))
+
+
+def final_messages(
+    cg: CompiledGraph, xs: list[torch.Tensor], log_msgs: torch.Tensor, weighting: str, sweeps: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Message sweeps at a final particle set; returns the messages and the log beliefs `(V, N)`."""
+    with torch.no_grad():
+        log_phi = eval_unary(cg, xs)
+        pairwise = eval_pairwise(cg, xs)
+        density = log_particle_density(cg, xs) if weighting == "density" else None
+        log_msgs = sweep(cg, log_phi, log_msgs, pairwise, weighting, sweeps, log_density=density)
+        return log_msgs, log_phi + incoming(cg, log_msgs)

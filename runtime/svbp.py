@@ -87,9 +87,7 @@ class SVBP:
         self.opt = options
 
     def init(self, xs: list[torch.Tensor], gen: torch.Generator) -> SVBPState:
-        n = xs[0].shape[1]
-        log_msgs = xs[0].new_zeros((self.cg.num_messages, n))
-        lw = xs[0].new_full((self.cg.num_nodes, n), -math.log(n))
+        log_msgs, lw = msg.initial_messages(self.cg, xs)
         return SVBPState([x.detach() for x in xs], log_msgs, lw, None, 0, gen)
 
     def scores(self, state: SVBPState) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
@@ -183,14 +181,8 @@ class SVBP:
 
     def finalize(self, state: SVBPState) -> SVBPState:
         """Message sweeps at the final particles, then the belief weights w = phi * prod m."""
-        cg = self.cg
-        with torch.no_grad():
-            log_phi = msg.eval_unary(cg, state.xs)
-            pairwise = msg.eval_pairwise(cg, state.xs)
-            density = msg.log_particle_density(cg, state.xs) if self.opt.weighting == "density" else None
-            log_msgs = msg.sweep(
-                cg, log_phi, state.log_msgs, pairwise, self.opt.weighting, self.opt.final_sweeps, log_density=density
-            )
-            log_belief = log_phi + msg.incoming(cg, log_msgs)
-        check_finite(cg, log_belief)
+        log_msgs, log_belief = msg.final_messages(
+            self.cg, state.xs, state.log_msgs, self.opt.weighting, self.opt.final_sweeps
+        )
+        check_finite(self.cg, log_belief)
         return state._replace(log_msgs=log_msgs, log_weights=normalize_log_weights(log_belief))
