@@ -1,0 +1,366 @@
+"""SVBP-MPC (paper section VI): one graph node per robot whose particles are control sequences.
+
+Every iteration, for each robot s with particles U_s `(N, T, 2)` (controls, flattened to `(N, 2T)`):
+1. roll the controls out through the (linear) dynamics: positions `(N, T+1, 2)`;
+2. messages from each neighbour t through the collision factor, at s's particles (Eq. pbp_msg, log space):
+   log m_{t->s}(x_s^i) = logsumexp_j [c_t^j + log psi(x_t^j, x_s^i)] with, at t's particles,
+   - "uniform" (the paper): c_t^j = log phi_t + sum_{u != s} log m_{u->t} - log M,
+   - "belief" (importance-corrected, design.md): c_t^j = log_softmax_j(-log m_{s->t}(x_t^j));
+3. score = grad_U [log phi_s + sum_t log m_{t->s}] (analytic, through the transposed dynamics map);
+4. Stein direction with an RBF kernel on the control sequences (what is optimized; defect 2 of the reference code)
+   and an Adam step;
+5. roll out the moved particles and evaluate log phi and its gradient there, for the next iteration.
+
+Between control steps the particles are warm-started by shifting one step (`shift`), and the robot executes the
+first control of the highest-weight particle, w = phi * prod_t m_{t->s} (`best_control`).
+
+Two entry points compute the same update:
+- `Planner.robot_step(state, neighbours)`: ONE robot given its neighbours' belief summaries (what a decentralized
+  agent has: positions `(M, T+1, 2)`, log phi + sum of incoming log messages `(M,)`, and the message from this
+  robot `(M,)`, which the receiver divides out). It computes only the messages into itself.
+- `Planner.swarm_step(state, mask)`: all robots at once (simulation speed); each unordered pair is evaluated once
+  and serves both message directions.
+`robot_step` on robot s with summaries built by `neighbour_data(state, s, ...)` from a swarm state gives exactly
+the robot-s part of `swarm_step` (tested).
+
+State tensors carry a leading robot dimension B (B = 1 for one robot). Shapes: N particles, T horizon, S state
+dimension, K neighbour slots. Pure torch, no I/O, no globals.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import torch
+
+from runtime.costs import CostWeights, Obstacles, collision_messages, schedule, unary_value_and_grad
+from runtime.dynamics import make_dynamics
+from runtime.errors import GraphError
+from runtime.kernels import svgd_direction
+from runtime.optim import AdamState, ascent_step
+
+WEIGHTINGS = ("uniform", "belief")
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    particles: int = 50
+    iterations: int = 30  # SVBP iterations per control step
+    init_iterations: int = 0  # extra iterations before the first control (the real robots use 15)
+    horizon: int = 20
+    dt: float = 0.1
+    dynamics: str = "double"  # "double" (acceleration control) or "single" (velocity control)
+    lr: float = 0.01  # Adam step size
+    init_std: float = 0.5  # initial controls ~ N(0, init_std^2)
+    weighting: str = "uniform"
+    bandwidth: str | float = "median"
+    shift_fill: str = "zero"  # the control appended when shifting: "zero" or "last"
+    comm_radius: float = 10.0  # robots closer than this (start positions) are neighbours in swarm_step
+    costs: CostWeights = field(default_factory=CostWeights)
+
+    def __post_init__(self) -> None:
+        for name in ("particles", "horizon"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise GraphError(f"{name} must be an integer >= 1, got {v!r}")
+        if self.particles < 2:
+            raise GraphError(f"particles must be >= 2 (SVGD needs a set), got {self.particles}")
+        for name in ("iterations", "init_iterations"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 0):
+                raise GraphError(f"{name} must be an integer >= 0, got {v!r}")
+        for name in ("dt", "lr", "init_std", "comm_radius"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise GraphError(f"{name} must be a finite number > 0, got {v!r}")
+        if self.weighting not in WEIGHTINGS:
+            raise GraphError(f"weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
+        if self.shift_fill not in ("zero", "last"):
+            raise GraphError(f"shift_fill must be 'zero' or 'last', got {self.shift_fill!r}")
+        if isinstance(self.bandwidth, str) and self.bandwidth != "median":
+            raise GraphError(f"bandwidth must be 'median' or a number > 0, got {self.bandwidth!r}")
+        make_dynamics(self.dynamics, self.dt)
+
+
+class PlanState(NamedTuple):
+    controls: torch.Tensor  # B N 2T (time-major: u_0x, u_0y, u_1x, ...)
+    start: torch.Tensor  # B S
+    goal: torch.Tensor  # B 2
+    pos: torch.Tensor  # B N 2(T+1): rollout positions, k = 0..T
+    vel: torch.Tensor  # B N 2Tv
+    log_phi: torch.Tensor  # B N
+    score_phi: torch.Tensor  # B N 2T: grad_U log phi
+    log_in: torch.Tensor  # B K N: log m_{t->s} at s's particles, from the last iteration
+    opt: AdamState | None
+
+
+class NeighbourData(NamedTuple):
+    """What robot s needs from each of its K neighbours t (a stack of their belief summaries)."""
+
+    positions: torch.Tensor  # K M T+1 2: t's particle trajectories
+    log_total: torch.Tensor  # K M: log phi_t + sum_u log m_{u->t} at t's particles
+    log_from_receiver: torch.Tensor  # K M: log m_{s->t} at t's particles (as t computed it)
+
+
+class Summary(NamedTuple):
+    """One robot's belief summary (design.md "Decentralized SVBP"), without the time stamp and ids."""
+
+    positions: torch.Tensor  # N T+1 2
+    log_unary: torch.Tensor  # N
+    log_in: torch.Tensor  # K N: one row per neighbour, in the order given to robot_step
+
+    @property
+    def log_total(self) -> torch.Tensor:
+        return self.log_unary + self.log_in.sum(0)
+
+
+class Planner:
+    """Holds the fixed parts of the problem (dynamics maps, cost schedule, obstacles) and the pure steps."""
+
+    def __init__(self, config: MPCConfig, obstacles: Obstacles | None = None, dtype: torch.dtype = torch.float32):
+        self.config = config
+        self.dtype = dtype
+        self.dyn = make_dynamics(config.dynamics, config.dt)
+        t = config.horizon
+        self.maps = self.dyn.maps(t, dtype)
+        vel_steps = self.maps.vu.shape[1] // 2
+        self.sch = schedule(config.costs, t, vel_steps, dtype)
+        self.obstacles = (obstacles or Obstacles.make()).to(dtype)
+        self.pu_t = self.maps.pu.T.contiguous()  # 2(T+1) 2T
+        self.vu_t = self.maps.vu.T.contiguous()  # 2Tv 2T
+        self.pu1_t = self.maps.pu[:, 2:].T.contiguous()  # 2T 2T: positions k = 1..T
+        self.bandwidth = None if config.bandwidth == "median" else float(config.bandwidth)
+
+    # ------------------------------------------------------------------ state handling
+
+    def _check_states(self, start: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        start = torch.as_tensor(start, dtype=self.dtype)
+        goal = torch.as_tensor(goal, dtype=self.dtype)
+        s = self.dyn.state_dim
+        if start.dim() != 2 or start.shape[1] != s:
+            raise GraphError(f"start states must have shape (B, {s}), got {tuple(start.shape)}")
+        if goal.shape != (start.shape[0], 2):
+            raise GraphError(f"goals must have shape ({start.shape[0]}, 2), got {tuple(goal.shape)}")
+        if not (bool(torch.isfinite(start).all()) and bool(torch.isfinite(goal).all())):
+            raise GraphError("start states and goals must be finite")
+        return start, goal
+
+    def evaluate(self, controls: torch.Tensor, start: torch.Tensor, goal: torch.Tensor):
+        """Rollout and unary at the particles: `(pos, vel, log_phi, score_phi)`."""
+        m = self.maps
+        b, n, _ = controls.shape
+        flat = controls.reshape(b * n, -1)  # BN 2T
+        pos = torch.addmm((start @ m.p0).repeat_interleave(n, 0), flat, m.pu).view(b, n, -1)  # B N 2(T+1)
+        vel = torch.addmm((start @ m.v0).repeat_interleave(n, 0), flat, m.vu).view(b, n, -1)  # B N 2Tv
+        cost, g_pos, g_vel, g_u = unary_value_and_grad(
+            pos, vel, controls, goal, self.obstacles, self.config.costs, self.sch
+        )
+        # grad_U cost = PU^T... in row form: g_pos @ PU^T + g_vel @ VU^T + g_u
+        g = torch.addmm(g_u.reshape(b * n, -1), g_pos.reshape(b * n, -1), self.pu_t)
+        g = torch.addmm(g, g_vel.reshape(b * n, -1), self.vu_t)
+        return pos, vel, -cost, -g.view(b, n, -1)
+
+    def init(
+        self,
+        start: torch.Tensor,
+        goal: torch.Tensor,
+        gen: torch.Generator,
+        neighbour_slots: int | None = None,
+    ) -> PlanState:
+        """Fresh particles (controls ~ N(0, init_std^2)) for B robots. `neighbour_slots`: K (default B)."""
+        start, goal = self._check_states(start, goal)
+        c = self.config
+        b = start.shape[0]
+        u = torch.randn((b, c.particles, 2 * c.horizon), generator=gen, dtype=torch.float64).to(self.dtype)
+        u = u * c.init_std
+        k = b if neighbour_slots is None else neighbour_slots
+        pos, vel, log_phi, score = self.evaluate(u, start, goal)
+        log_in = u.new_zeros((b, k, c.particles))
+        return PlanState(u, start, goal, pos, vel, log_phi, score, log_in, None)
+
+    def shift(
+        self, state: PlanState, start: torch.Tensor, goal: torch.Tensor | None = None, steps: int = 1
+    ) -> PlanState:
+        """Warm start: drop the executed control(s), append `steps` fill controls, re-roll from the new start
+        states (`steps=0` only re-rolls, e.g. for a new goal)."""
+        goal = state.goal if goal is None else goal
+        start, goal = self._check_states(start, goal)
+        if not (isinstance(steps, int) and 0 <= steps <= self.config.horizon):
+            raise GraphError(f"steps must be an integer in [0, {self.config.horizon}], got {steps!r}")
+
+        def sh(x: torch.Tensor, last: bool) -> torch.Tensor:
+            if steps == 0:
+                return x
+            tail = x[..., -2:].repeat(1, 1, steps) if last else torch.zeros_like(x[..., : 2 * steps])
+            return torch.cat([x[..., 2 * steps :], tail], -1)
+
+        u = sh(state.controls, self.config.shift_fill == "last")
+        opt = state.opt
+        if opt is not None:
+            opt = AdamState([sh(x, False) for x in opt.m], [sh(x, False) for x in opt.v], opt.t)
+        pos, vel, log_phi, score = self.evaluate(u, start, goal)
+        return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt)
+
+    def _move(self, state: PlanState, pos_grad: torch.Tensor, log_in: torch.Tensor) -> PlanState:
+        """Stein direction + Adam on the controls, then evaluation at the moved particles."""
+        b, n, d = state.controls.shape
+        # positions k = 1..T, time-major (B T N 2) -> (B N 2T) -> through the dynamics map
+        g = pos_grad.transpose(1, 2).reshape(b * n, d)
+        score = torch.addmm(state.score_phi.reshape(b * n, d), g, self.pu1_t).view(b, n, d)  # B N 2T
+        direction, _ = svgd_direction(state.controls, score, self.bandwidth)  # B N 2T
+        (u,), opt = ascent_step([state.controls], [direction], state.opt, "adam", self.config.lr)
+        pos, vel, log_phi, score_phi = self.evaluate(u, state.start, state.goal)
+        return PlanState(u, state.start, state.goal, pos, vel, log_phi, score_phi, log_in, opt)
+
+    def time_major(self, pos: torch.Tensor) -> torch.Tensor:
+        """`(B, N, 2(T+1))` flat positions -> `(B, T, N, 2)` at k = 1..T."""
+        b, n, _ = pos.shape
+        return pos.view(b, n, -1, 2)[:, :, 1:, :].transpose(1, 2).contiguous()
+
+    # ------------------------------------------------------------------ the centralized step
+
+    def neighbour_mask(self, state: PlanState) -> torch.Tensor:
+        """Robots within the communication radius of each other (start positions): `(B, B)` bool."""
+        p = self.dyn.position(state.start)  # B 2
+        d = torch.cdist(p.double(), p.double())
+        mask = d <= self.config.comm_radius
+        mask.fill_diagonal_(False)
+        return mask
+
+    def coefficients(self, log_total: torch.Tensor, log_from_receiver: torch.Tensor) -> torch.Tensor:
+        """c^j of sender particles in a message to a receiver: `(..., M), (..., M) -> (..., M)`."""
+        # Normalized over the sender's particles: a message is defined up to a constant, and without this the
+        # constants of a loopy, fully connected graph grow without bound (log m would overflow in ~50 iterations).
+        # Normalized, log m is a log-average of psi in [-sum_k alpha_k, 0], and exactly 0 where no pair is near.
+        if self.config.weighting == "belief":
+            return torch.log_softmax(-log_from_receiver, -1)
+        return torch.log_softmax(log_total - log_from_receiver, -1)
+
+    def swarm_step(self, state: PlanState, mask: torch.Tensor | None = None) -> tuple[PlanState, dict]:
+        """One synchronous SVBP iteration of all B robots (neighbour slots K = B, slot t = sender t)."""
+        b, n, _ = state.controls.shape
+        if state.log_in.shape[1] != b:
+            raise GraphError(f"swarm state needs {b} neighbour slots, got {state.log_in.shape[1]}")
+        mask = self.neighbour_mask(state) if mask is None else mask
+        pairs = torch.triu(mask, diagonal=1).nonzero()  # P 2, a < b
+        if pairs.shape[0] == 0:
+            return self._move(state, state.pos.new_zeros(b, self.config.horizon, n, 2), state.log_in), {"slabs": 0}
+        ia, ib = pairs[:, 0], pairs[:, 1]
+        total = state.log_phi + state.log_in.sum(1)  # B N
+        c_ab = self.coefficients(total[ia], state.log_in[ia, ib])  # P N: a's particles, message a -> b
+        c_ba = self.coefficients(total[ib], state.log_in[ib, ia])  # P N
+        pt = self.time_major(state.pos)  # B T N 2
+        res = collision_messages(pt, pt, ia, ib, c_ab, c_ba, self.config.costs, self.sch.alpha)
+        log_in = torch.zeros_like(state.log_in).index_put_((ib, ia), res.log_m_b).index_put_((ia, ib), res.log_m_a)
+        new = self._move(state, res.grad_b + res.grad_a, log_in)
+        return new, {"slabs": res.slabs, "near": res.near}
+
+    # ------------------------------------------------------------------ the per-robot (decentralized) step
+
+    def robot_step(self, state: PlanState, neighbours: NeighbourData) -> tuple[PlanState, dict]:
+        """One SVBP iteration of ONE robot (state with B = 1) given its K neighbours' summaries.
+
+        Computes the messages into this robot only; the new `state.log_in` is `(1, K, N)` in the neighbours'
+        order, which is what this robot publishes (see `summary`).
+        """
+        if state.controls.shape[0] != 1:
+            raise GraphError(f"robot_step takes one robot's state (B = 1), got B = {state.controls.shape[0]}")
+        k = neighbours.positions.shape[0]
+        t = self.config.horizon
+        n = state.controls.shape[1]
+        if k == 0:
+            return self._move(state, state.pos.new_zeros(1, t, n, 2), state.pos.new_zeros(1, 0, n)), {"slabs": 0}
+        self.check_neighbours(neighbours)
+        c = self.coefficients(neighbours.log_total, neighbours.log_from_receiver)  # K M
+        pa = neighbours.positions[:, :, 1:, :].transpose(1, 2).to(self.dtype).contiguous()  # K T M 2
+        pb = self.time_major(state.pos)  # 1 T N 2
+        ia = torch.arange(k)
+        ib = torch.zeros(k, dtype=torch.long)
+        res = collision_messages(pa, pb, ia, ib, c.to(self.dtype), None, self.config.costs, self.sch.alpha)
+        new = self._move(state, res.grad_b, res.log_m_b.unsqueeze(0))
+        return new, {"slabs": res.slabs, "near": res.near}
+
+    def check_neighbours(self, nb: NeighbourData) -> None:
+        t = self.config.horizon
+        k = nb.positions.shape[0]
+        if nb.positions.dim() != 4 or nb.positions.shape[2:] != (t + 1, 2):
+            raise GraphError(f"neighbour positions must have shape (K, M, {t + 1}, 2), got {tuple(nb.positions.shape)}")
+        m = nb.positions.shape[1]
+        for name in ("log_total", "log_from_receiver"):
+            v = getattr(nb, name)
+            if v.shape != (k, m):
+                raise GraphError(f"neighbour {name} must have shape ({k}, {m}), got {tuple(v.shape)}")
+        if not (bool(torch.isfinite(nb.positions).all()) and not bool(torch.isnan(nb.log_total).any())):
+            raise GraphError("neighbour positions must be finite and log_total must not be NaN")
+
+    def summary(self, state: PlanState, robot: int = 0) -> Summary:
+        """The belief summary of robot `robot` of a state (what it publishes after an iteration)."""
+        n = state.controls.shape[1]
+        return Summary(state.pos[robot].view(n, -1, 2), state.log_phi[robot], state.log_in[robot])
+
+    @staticmethod
+    def neighbour_data(state: PlanState, receiver: int, senders: list[int]) -> NeighbourData:
+        """Neighbour summaries for `receiver` taken from a swarm state (slot t = robot t): what the decentralized
+        robot would receive from each sender."""
+        idx = torch.as_tensor(senders, dtype=torch.long)
+        n = state.controls.shape[1]
+        total = state.log_phi + state.log_in.sum(1)  # B N
+        return NeighbourData(
+            state.pos[idx].view(len(senders), n, -1, 2), total[idx], state.log_in[idx, receiver]
+        )
+
+    # ------------------------------------------------------------------ estimates
+
+    @staticmethod
+    def log_weights(state: PlanState) -> torch.Tensor:
+        """log w = log phi + sum_t log m_{t->s} (unnormalized): `(B, N)`."""
+        return state.log_phi + state.log_in.sum(1)
+
+    def best(self, state: PlanState) -> torch.Tensor:
+        """Index of the highest-weight particle of each robot: `(B,)`."""
+        return self.log_weights(state).argmax(-1)
+
+    def best_control(self, state: PlanState) -> torch.Tensor:
+        """First control of each robot's highest-weight particle: `(B, 2)`."""
+        i = self.best(state)
+        return state.controls[torch.arange(i.shape[0]), i, :2]
+
+    def best_trajectory(self, state: PlanState) -> torch.Tensor:
+        """Positions of each robot's highest-weight particle: `(B, T+1, 2)`."""
+        i = self.best(state)
+        b = i.shape[0]
+        return state.pos[torch.arange(b), i].view(b, -1, 2)
+
+
+class SVBPMPC:
+    """Centralized SVBP-MPC for simulation: `reset(starts, goals)`, then `control = mpc(states)` each step."""
+
+    def __init__(self, config: MPCConfig, obstacles: Obstacles | None = None, seed: int = 0):
+        self.planner = Planner(config, obstacles)
+        self.config = config
+        self.gen = torch.Generator().manual_seed(seed)
+        self.state: PlanState | None = None
+        self.last_info: dict = {}
+
+    def reset(self, starts: torch.Tensor, goals: torch.Tensor) -> None:
+        self.state = self.planner.init(starts, goals, self.gen)
+        self._first = True
+
+    def __call__(self, states: torch.Tensor) -> torch.Tensor:
+        if self.state is None:
+            raise GraphError("call reset(starts, goals) before planning")
+        p = self.planner
+        states = torch.as_tensor(states, dtype=p.dtype)
+        state = p.shift(self.state, states, steps=0 if self._first else 1)
+        iters = self.config.iterations + (self.config.init_iterations if self._first else 0)
+        self._first = False
+        mask = p.neighbour_mask(state)
+        slabs = 0
+        for _ in range(iters):
+            state, info = p.swarm_step(state, mask)
+            slabs += info["slabs"]
+        self.state = state
+        self.last_info = {"slabs": slabs}
+        return p.best_control(state)
