@@ -1,0 +1,122 @@
+"""`steinswarm plan`: the paper's simulated multi-robot planning experiments (section VI)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+DESCRIPTION = """\
+Simulate multi-robot planning on the paper's scenes with SVBP-MPC and the baselines, and write metrics and figures.
+
+Each run steps all robots of a scene (double integrators, acceleration clipped to 5 m/s^2, speed to 3 m/s) until
+every robot has arrived within 0.30 m and slowed down, or the time limit passes. A robot succeeds if it ends within
+0.30 m of its goal and never collided (centre distance <= 2 x robot radius). Results are written as runs finish:
+DIR/results.json (and --json FILE), DIR/pass_rate.png, DIR/path_time.png, one DIR/traj_<scene>_<method>.png per
+scene and method (its first run), and with --animate DIR/anim_<scene>_<method>.gif.
+
+methods: svbp (SVBP-MPC), gabp (Gaussian BP), orca (ORCA, radius 0.2 m), orca-0.4 (ORCA, radius 0.4 m),
+stein (single-robot Stein MPC, no inter-robot factors). Give several as a comma list, or "paper" for
+svbp,gabp,orca,orca-0.4.
+"""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "plan",
+        help="simulated multi-robot planning: SVBP-MPC vs GaBP and ORCA (paper section VI)",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--scene", default="all", help="scene file, shipped scene name, or 'all' for the paper's five")
+    p.add_argument("--method", default="svbp", help="method(s), comma-separated, or 'paper' (default: svbp)")
+    p.add_argument("--runs", type=int, default=10, help="runs per scene and method, seeds seed..seed+runs-1")
+    p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--particles", type=int, default=50, help="SVBP particles per robot (default 50)")
+    p.add_argument("--iterations", type=int, default=30, help="SVBP iterations per control step (default 30)")
+    p.add_argument("--weighting", choices=("uniform", "belief"), default="uniform", help="SVBP message weights")
+    p.add_argument("--radius", type=float, default=0.7, help="collision factor radius r in m (default 0.7)")
+    p.add_argument("--time-limit", type=float, default=None, help="simulated seconds per run (default: scene's, 60)")
+    p.add_argument("--out", default="results/planning", help="output folder (default results/planning)")
+    p.add_argument("--json", default=None, help="also write the results JSON here")
+    p.add_argument("--animate", action="store_true", help="write an animated GIF per scene and method")
+    p.add_argument("--quiet", action="store_true", help="only one line per run")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import time
+    from pathlib import Path
+
+    from experiments.errors import ExperimentError
+    from experiments.planning.controllers import METHODS, make_controller
+    from experiments.planning.plots import animation, summary_figures, trajectory_figure
+    from experiments.planning.scenes import load_scene, resolve
+    from experiments.planning.sim import robot_metrics, run_summary, simulate
+
+    methods = ["svbp", "gabp", "orca", "orca-0.4"] if args.method == "paper" else args.method.split(",")
+    for m in methods:
+        if m not in METHODS:
+            print(f"error: unknown method {m!r} (expected one of {', '.join(METHODS)} or 'paper')", file=sys.stderr)
+            return 2
+    if args.runs < 1 or args.particles < 2 or args.iterations < 1 or args.radius <= 0:
+        print("error: --runs and --iterations must be >= 1, --particles >= 2, --radius > 0", file=sys.stderr)
+        return 2
+    try:
+        scenes = [load_scene(s) for s in resolve(args.scene)]
+    except ExperimentError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict = {"command": " ".join(sys.argv), "runs": []}
+
+    def save() -> None:
+        text = json.dumps(results, indent=1)
+        (out / "results.json").write_text(text)
+        if args.json:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(text)
+        summary_figures(results["runs"], out)
+
+    total = len(scenes) * len(methods) * args.runs
+    done = 0
+    for scene in scenes:
+        for method in methods:
+            for r in range(args.runs):
+                seed = args.seed + r
+                options = {}
+                if method in ("svbp", "stein"):
+                    options = {"weighting": args.weighting, "costs": {"collision_radius": args.radius}}
+                ctrl = make_controller(method, args.particles, args.iterations, **options)
+                t0 = time.time()
+
+                def progress(k, t, dist, scene=scene, method=method, seed=seed):
+                    if not args.quiet:
+                        near = int((dist <= scene.goal_tolerance).sum())
+                        print(
+                            f"  {scene.name} {method} seed {seed}: t = {t:5.1f} s, {near}/{len(dist)} at goal, "
+                            f"max distance {dist.max():.2f} m",
+                            flush=True,
+                        )
+
+                rec = simulate(scene, ctrl, seed, args.time_limit, progress, record_plans=args.animate)
+                summary = run_summary(scene, rec)
+                summary["wall_s"] = round(time.time() - t0, 2)
+                results["runs"].append(summary)
+                done += 1
+                n_ok = sum(rb["reached"] for rb in summary["robots"])
+                n_col = sum(rb["collided"] for rb in summary["robots"])
+                print(
+                    f"[{done}/{total}] {scene.name} {method} seed {seed}: {n_ok}/{scene.num_robots} reached, "
+                    f"{n_col} collided, {summary['sim_time']:.1f} s simulated, step {summary['step_ms_median']:.1f} ms "
+                    f"median, {summary['wall_s']:.0f} s wall",
+                    flush=True,
+                )
+                if r == 0:
+                    trajectory_figure(scene, rec, robot_metrics(scene, rec), out / f"traj_{scene.name}_{method}.png")
+                    if args.animate:
+                        animation(scene, rec, out / f"anim_{scene.name}_{method}.gif")
+                save()
+    print(f"wrote {out / 'results.json'}" + (f" and {args.json}" if args.json else ""))
+    return 0
