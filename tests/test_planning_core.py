@@ -1,0 +1,247 @@
+"""Dynamics, costs and SVBP-MPC of the planning core (runtime/dynamics.py, costs.py, mpc.py)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from runtime.costs import (
+    CostWeights,
+    Obstacles,
+    collision_log_psi,
+    collision_messages,
+    schedule,
+    signed_distance,
+    unary_cost,
+    unary_value_and_grad,
+)
+from runtime.dynamics import DoubleIntegrator, SingleIntegrator
+from runtime.errors import GraphError
+from runtime.mpc import MPCConfig, NeighbourData, Planner, SVBPMPC
+
+F64 = torch.float64
+
+
+def test_double_integrator_matches_closed_form():
+    """Constant acceleration from (p0, v0): p(t) = p0 + v0 t + a t^2 / 2, v(t) = v0 + a t, in both views."""
+    dyn = DoubleIntegrator(0.1)
+    x0 = torch.tensor([1.0, -2.0, 0.5, 0.25], dtype=F64)
+    a = torch.tensor([0.3, -1.2], dtype=F64)
+    u = a.expand(20, 2)
+    states = dyn.rollout(x0, u)  # T+1 4
+    t = 0.1 * torch.arange(21, dtype=F64)[:, None]
+    torch.testing.assert_close(states[:, :2], x0[:2] + x0[2:] * t + 0.5 * a * t**2)
+    torch.testing.assert_close(states[:, 2:], x0[2:] + a * t)
+    m = dyn.maps(20, F64)
+    flat = u.reshape(-1)
+    torch.testing.assert_close((x0 @ m.p0 + flat @ m.pu).view(21, 2), states[:, :2])
+    torch.testing.assert_close((x0 @ m.v0 + flat @ m.vu).view(20, 2), states[1:, 2:])
+    torch.testing.assert_close(dyn.step(x0, a), states[1])
+
+
+def test_single_integrator_matches_closed_form():
+    """Velocity control: p_k = p0 + dt sum_{j<k} u_j, and the linear map agrees with the rollout."""
+    dyn = SingleIntegrator(0.25)
+    x0 = torch.tensor([0.5, 1.0], dtype=F64)
+    u = torch.randn(10, 2, dtype=F64, generator=torch.Generator().manual_seed(0))
+    p = dyn.rollout(x0, u)
+    torch.testing.assert_close(p[-1], x0 + 0.25 * u.sum(0))
+    m = dyn.maps(10, F64)
+    torch.testing.assert_close((x0 @ m.p0 + u.reshape(-1) @ m.pu).view(11, 2), p)
+    torch.testing.assert_close(u.reshape(-1) @ m.vu, u.reshape(-1))
+
+
+def test_signed_distance_known_points():
+    """Rectangle centre (5,5) size (1,2) and circle centre (0,0) radius 1: known distances, negative inside."""
+    obs = Obstacles.make([((5.0, 5.0), (1.0, 2.0))], [((0.0, 0.0), 1.0)], dtype=F64)
+    pts = torch.tensor([[5.0, 5.0], [7.0, 5.0], [6.5, 7.0], [5.0, 6.5], [5.2, 5.0], [3.0, 4.0], [0.0, 0.5]], dtype=F64)
+    sd = signed_distance(pts, obs)
+    expected_rect = torch.tensor([-0.5, 1.5, math.hypot(1.0, 1.0), 0.5, -0.3, math.hypot(1.5, 0.0)], dtype=F64)
+    torch.testing.assert_close(sd[:6, 0], expected_rect)
+    torch.testing.assert_close(sd[:, 1], pts.norm(dim=1) - 1.0)
+
+
+def _random_problem(seed: int, b: int = 2, n: int = 6, t: int = 8):
+    g = torch.Generator().manual_seed(seed)
+    dyn = DoubleIntegrator(0.1)
+    x0 = torch.cat([torch.rand(b, 2, generator=g, dtype=F64) * 2 + 4, torch.randn(b, 2, generator=g, dtype=F64)], 1)
+    u = torch.randn(b, n, t, 2, generator=g, dtype=F64) * 3.0  # large enough to hit the soft bounds
+    goal = torch.rand(b, 2, generator=g, dtype=F64) * 10
+    return dyn, x0, u, goal
+
+
+def test_unary_analytic_gradient_matches_autograd():
+    """The fast unary cost equals the readable one, and its analytic gradient equals autograd's (obstacles hit)."""
+    w = CostWeights()
+    obs = Obstacles.make([((5.0, 5.0), (1.0, 2.0))], [((4.0, 4.5), 0.6)], dtype=F64)
+    dyn, x0, u, goal = _random_problem(1)
+    b, n, t, _ = u.shape
+    m = dyn.maps(t, F64)
+    sch = schedule(w, t, t, F64)
+    uf = u.reshape(b, n, -1).requires_grad_(True)
+    pos = x0[:, None, :] @ m.p0 + uf @ m.pu  # B N 2(T+1)
+    vel = x0[:, None, :] @ m.v0 + uf @ m.vu
+    ref = unary_cost(pos.view(b, n, t + 1, 2), vel.view(b, n, t, 2), uf.view(b, n, t, 2), goal[:, None, :], obs, w)
+    (g_ref,) = torch.autograd.grad(ref.sum(), uf)
+    cost, g_pos, g_vel, g_u = unary_value_and_grad(pos.detach(), vel.detach(), uf.detach(), goal, obs, w, sch)
+    torch.testing.assert_close(cost, ref.detach())
+    g = g_pos @ m.pu.T + g_vel @ m.vu.T + g_u
+    torch.testing.assert_close(g, g_ref, rtol=1e-9, atol=1e-6)
+    pen = (w.obstacle_margin - signed_distance(pos.detach().view(b, n, t + 1, 2), obs)).clamp_min(0)
+    assert bool((pen > 0).any()), "the test must exercise the obstacle cost"
+
+
+def test_unary_gradient_matches_finite_differences():
+    """Central finite differences of the unary cost agree with the analytic gradient."""
+    w = CostWeights()
+    obs = Obstacles.make([((5.0, 5.0), (1.0, 2.0))], [((4.0, 4.5), 0.6)], dtype=F64)
+    dyn, x0, u, goal = _random_problem(2, b=1, n=1)
+    t = u.shape[2]
+    m = dyn.maps(t, F64)
+    sch = schedule(w, t, t, F64)
+
+    def f(uf):
+        pos = x0[:, None, :] @ m.p0 + uf @ m.pu
+        vel = x0[:, None, :] @ m.v0 + uf @ m.vu
+        return unary_value_and_grad(pos, vel, uf, goal, obs, w, sch)
+
+    uf = u.reshape(1, 1, -1)
+    _, gp, gv, gu = f(uf)
+    g = (gp @ m.pu.T + gv @ m.vu.T + gu).reshape(-1)
+    eps = 1e-6
+    for i in range(0, 2 * t, 3):
+        e = torch.zeros_like(uf).view(-1)
+        e[i] = eps
+        fd = (f(uf + e.view_as(uf))[0] - f(uf - e.view_as(uf))[0]).item() / (2 * eps)
+        assert fd == pytest.approx(g[i].item(), rel=1e-5, abs=1e-4)
+
+
+def test_collision_factor_zero_beyond_radius_and_known_value():
+    """log psi is exactly 0 when every step is farther than r, and -alpha (1 - (d/r)^beta) at one near step."""
+    w = CostWeights(collision_radius=0.5)
+    pa = torch.zeros(4, 2, dtype=F64)
+    pb = torch.tensor([[0.51, 0.0], [1.0, 0.0], [0.0, 3.0], [0.5000001, 0.0]], dtype=F64)
+    assert collision_log_psi(pa, pb, w).item() == 0.0
+    pb[1] = torch.tensor([0.2, 0.0])
+    alpha = torch.linspace(500.0, 50.0, 4, dtype=F64)[1].item()
+    assert collision_log_psi(pa, pb, w).item() == pytest.approx(-alpha * (1 - (0.2 / 0.5) ** 0.3))
+
+
+def test_collision_messages_match_dense_autograd():
+    """Culled messages and their analytic gradients equal logsumexp over the dense reference factor (both ways)."""
+    w = CostWeights()
+    g = torch.Generator().manual_seed(3)
+    r, n, t = 3, 7, 6
+    pos = torch.randn(r, n, t, 2, generator=g, dtype=F64) * 0.4
+    pos[2] += 5.0  # robot 2 is far: its pairs are culled and its messages are constants
+    ia, ib = torch.tensor([0, 0, 1]), torch.tensor([1, 2, 2])
+    c_ab = torch.log_softmax(torch.randn(3, n, generator=g, dtype=F64), -1)
+    c_ba = torch.log_softmax(torch.randn(3, n, generator=g, dtype=F64), -1)
+    alpha = torch.linspace(*w.collision_alpha, t, dtype=F64)
+    res = collision_messages(pos.transpose(1, 2), pos.transpose(1, 2), ia, ib, c_ab, c_ba, w, alpha)
+    x = pos.clone().requires_grad_(True)
+    # messages get gradients at the receiver only: detach the sender's particles
+    lp_b = collision_log_psi(x[ia].detach()[:, :, None], x[ib][:, None, :], w)  # P Na Nb
+    lp_a = collision_log_psi(x[ia][:, :, None], x[ib].detach()[:, None, :], w)
+    m_b = torch.logsumexp(c_ab[:, :, None] + lp_b, 1)
+    m_a = torch.logsumexp(c_ba[:, None, :] + lp_a, 2)
+    torch.testing.assert_close(res.log_m_b, m_b.detach())
+    torch.testing.assert_close(res.log_m_a, m_a.detach())
+    (expect,) = torch.autograd.grad(m_b.sum() + m_a.sum(), x)
+    got = (res.grad_b + res.grad_a).transpose(1, 2)
+    torch.testing.assert_close(got, expect, rtol=1e-9, atol=1e-9)
+    assert res.slabs > 0 and torch.all(res.log_m_b[1:] == 0)
+
+
+@pytest.mark.parametrize("weighting", ["uniform", "belief"])
+def test_robot_step_agrees_with_swarm_step(weighting):
+    """The per-robot (decentralized) update from neighbour summaries equals the centralized batched update."""
+    cfg = MPCConfig(particles=12, horizon=8, weighting=weighting)
+    obs = Obstacles.make([((2.0, 1.0), (0.6, 0.6))])
+    planner = Planner(cfg, obs, dtype=F64)
+    starts = torch.tensor([[0.0, 0.0, 0, 0], [1.2, 0.3, 0, 0], [0.6, 1.0, 0, 0]], dtype=F64)
+    goals = torch.tensor([[2.0, 2.0], [0.0, 0.0], [0.5, -1.0]], dtype=F64)
+    state = planner.init(starts, goals, torch.Generator().manual_seed(0))
+    for _ in range(4):  # a few iterations so messages and Adam moments are non-trivial
+        state, _ = planner.swarm_step(state)
+    new, info = planner.swarm_step(state)
+    assert info["slabs"] > 0
+    for s in range(3):
+        senders = [t for t in range(3) if t != s]
+        mine = PlanStateSlice(state, s)
+        nb = planner.neighbour_data(state, s, senders)
+        out, _ = planner.robot_step(mine, nb)
+        torch.testing.assert_close(out.controls[0], new.controls[s], rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(out.log_in[0], new.log_in[s, senders], rtol=1e-10, atol=1e-10)
+        summary = planner.summary(out)
+        torch.testing.assert_close(summary.log_total, planner.log_weights(new)[s])
+
+
+def PlanStateSlice(state, s):  # noqa: N802  (reads like the type it builds)
+    """Robot s's part of a swarm state as a B = 1 state (its neighbour slots are not used by robot_step)."""
+    from runtime.optim import AdamState
+
+    pick = lambda x: x[s : s + 1]  # noqa: E731
+    opt = None if state.opt is None else AdamState([pick(m) for m in state.opt.m], [pick(v) for v in state.opt.v], state.opt.t)
+    return state._replace(
+        controls=pick(state.controls),
+        start=pick(state.start),
+        goal=pick(state.goal),
+        pos=pick(state.pos),
+        vel=pick(state.vel),
+        log_phi=pick(state.log_phi),
+        score_phi=pick(state.score_phi),
+        log_in=pick(state.log_in),
+        opt=opt,
+    )
+
+
+def test_kernel_repulsion_reaches_the_controls():
+    """With a zero score, one Stein step spreads coinciding-ish control particles apart (defect 2 not repeated)."""
+    cfg = MPCConfig(particles=8, horizon=5, costs=CostWeights(goal_running=0, goal_terminal=0, velocity=0, control=0))
+    planner = Planner(cfg, None, dtype=F64)
+    start = torch.zeros(1, 4, dtype=F64)
+    state = planner.init(start, torch.zeros(1, 2, dtype=F64), torch.Generator().manual_seed(0))
+    state = state._replace(controls=state.controls * 1e-2)
+    state = planner.shift(state, start, steps=0)
+    before = torch.pdist(state.controls[0]).min()
+    new, _ = planner.swarm_step(state)
+    assert torch.pdist(new.controls[0]).min() > before
+
+
+def test_head_on_swap_without_collision():
+    """Two robots swapping places head-on both reach their goals and never come within 0.4 m."""
+    from experiments.planning.sim import step_double_integrator
+
+    cfg = MPCConfig(particles=24, iterations=15)
+    mpc = SVBPMPC(cfg, None, seed=0)
+    starts = torch.tensor([[0.0, 0.0, 0, 0], [4.0, 0.0, 0, 0]])
+    goals = torch.tensor([[4.0, 0.0], [0.0, 0.0]])
+    mpc.reset(starts, goals)
+    x = starts.double().numpy()
+    dmin = float("inf")
+    for _ in range(60):
+        x = step_double_integrator(x, mpc(torch.as_tensor(x, dtype=torch.float32)).double().numpy(), 0.1)
+        dmin = min(dmin, float(((x[0, :2] - x[1, :2]) ** 2).sum() ** 0.5))
+    final = ((x[:, :2] - goals.numpy()) ** 2).sum(1) ** 0.5
+    assert dmin > 0.4
+    assert (final < 0.3).all()
+
+
+def test_bad_inputs_raise_clear_errors():
+    """Wrong shapes, bad options and malformed neighbour data raise GraphError naming what was expected."""
+    with pytest.raises(GraphError, match="particles"):
+        MPCConfig(particles=1)
+    with pytest.raises(GraphError, match="weighting"):
+        MPCConfig(weighting="equal")
+    planner = Planner(MPCConfig(particles=4, horizon=5))
+    with pytest.raises(GraphError, match=r"shape \(B, 4\)"):
+        planner.init(torch.zeros(2, 3), torch.zeros(2, 2), torch.Generator())
+    state = planner.init(torch.zeros(1, 4), torch.ones(1, 2), torch.Generator())
+    bad = NeighbourData(torch.zeros(1, 4, 5, 2), torch.zeros(1, 4), torch.zeros(1, 4))
+    with pytest.raises(GraphError, match=r"\(K, M, 6, 2\)"):
+        planner.robot_step(state, bad)
+    with pytest.raises(GraphError, match="finite"):
+        planner.shift(state, torch.full((1, 4), float("nan")))
