@@ -107,7 +107,8 @@ class ORCAController:
             sim.set_agent_velocity(i, (float(x[2]), float(x[3])))
             to_goal = self.goals[i] - x[:2]
             d = float(np.linalg.norm(to_goal))
-            speed = min(self.max_speed, d / self.dt)  # arrive without overshoot
+            # arrive without overshoot: no faster than the simulator's deceleration (5 m/s^2) can stop in d
+            speed = min(self.max_speed, d / self.dt, math.sqrt(2.0 * 4.0 * d))
             pref = to_goal / d * speed if d > 1e-9 else np.zeros(2)
             sim.set_agent_pref_velocity(i, (float(pref[0]), float(pref[1])))
         sim.do_step()
