@@ -19,7 +19,7 @@ from runtime.costs import (
 )
 from runtime.dynamics import DoubleIntegrator, SingleIntegrator
 from runtime.errors import GraphError
-from runtime.mpc import MPCConfig, NeighbourData, Planner, SVBPMPC
+from runtime.mpc import SVBPMPC, MPCConfig, NeighbourData, Planner
 
 F64 = torch.float64
 
@@ -188,12 +188,16 @@ def test_robot_step_agrees_with_swarm_step(weighting):
         torch.testing.assert_close(summary.log_total, planner.log_weights(new)[s])
 
 
-def PlanStateSlice(state, s):  # noqa: N802  (reads like the type it builds)
+def PlanStateSlice(state, s):
     """Robot s's part of a swarm state as a B = 1 state (its neighbour slots are not used by robot_step)."""
     from runtime.optim import AdamState
 
     pick = lambda x: x[s : s + 1]  # noqa: E731
-    opt = None if state.opt is None else AdamState([pick(m) for m in state.opt.m], [pick(v) for v in state.opt.v], state.opt.t)
+    opt = (
+        None
+        if state.opt is None
+        else AdamState([pick(m) for m in state.opt.m], [pick(v) for v in state.opt.v], state.opt.t)
+    )
     return state._replace(
         controls=pick(state.controls),
         start=pick(state.start),

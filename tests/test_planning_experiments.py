@@ -159,5 +159,7 @@ def test_plan_command_end_to_end(tmp_path):
             assert set(rb) >= {"reached", "time_to_goal", "path_length", "final_distance", "min_separation", "collided"}
     for name in ("pass_rate.png", "path_time.png", "traj_tiny_svbp.png", "traj_tiny_orca.png"):
         assert (out / name).stat().st_size > 1000
-    bad = subprocess.run(cmd[:4] + ["--scene", "nope"], env=env, capture_output=True, text=True, timeout=60, check=False)
+    bad = subprocess.run(
+        [*cmd[:4], "--scene", "nope"], env=env, capture_output=True, text=True, timeout=60, check=False
+    )
     assert bad.returncode == 2 and "no shipped scene" in bad.stderr

@@ -121,14 +121,16 @@ class GaBPController:
                 inside = d < rad
                 ratio = (d / rad).clamp_max(1.0)
                 h = torch.where(inside, self.alpha * (1 - ratio.pow(self.w.collision_beta)), 0.0)  # P T
-                g = torch.where(inside, -self.alpha * self.w.collision_beta * ratio.pow(self.w.collision_beta) / d**2, 0.0)
+                g = torch.where(
+                    inside, -self.alpha * self.w.collision_beta * ratio.pow(self.w.collision_beta) / d**2, 0.0
+                )
                 ja = torch.einsum("pkc,ukc->pku", g[..., None] * dp, self.pu1)  # P T 2T; J_b = -J_a
                 s_c = 1.0 / self.sig_c**2
                 jj = s_c * ja.transpose(1, 2) @ ja  # P 2T 2T: blocks [[jj, -jj], [-jj, jj]]
                 resid = torch.einsum("pku,pu->pk", ja, mu[ia] - mu[ib]) - h  # P T
                 e_a = s_c * torch.einsum("pku,pk->pu", ja, resid)  # P 2T; e_b = -e_a
                 new_lam, new_eta = [], []
-                for side, (me, other, sign) in enumerate(((ia, ib, 1.0), (ib, ia, -1.0))):
+                for side, (_me, other, sign) in enumerate(((ia, ib, 1.0), (ib, ia, -1.0))):
                     # message from the other variable into the factor: its belief without this factor
                     o = 1 - side
                     lam_in = lam_b[other] - msg_lam[o]
