@@ -4,7 +4,7 @@ Every iteration, for each robot s with particles U_s `(N, T, 2)` (controls, flat
 1. roll the controls out through the (linear) dynamics: positions `(N, T+1, 2)`;
 2. messages from each neighbour t through the collision factor, at s's particles (Eq. pbp_msg, log space):
    log m_{t->s}(x_s^i) = logsumexp_j [c_t^j + log psi(x_t^j, x_s^i)] with, at t's particles,
-   - "uniform" (the paper): c_t^j = log phi_t + sum_{u != s} log m_{u->t} - log M,
+   - "uniform" (the paper): c_t^j = log_softmax_j(log phi_t + sum_{u != s} log m_{u->t}) (normalized),
    - "belief" (importance-corrected, design.md): c_t^j = log_softmax_j(-log m_{s->t}(x_t^j));
 3. score = grad_U [log phi_s + sum_t log m_{t->s}] (analytic, through the transposed dynamics map);
 4. Stein direction with an RBF kernel on the control sequences (what is optimized; defect 2 of the reference code)
