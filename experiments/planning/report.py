@@ -1,6 +1,6 @@
 """Merge `steinswarm plan` result files into one summary table (markdown) and the summary figures.
 
-    PYTHONPATH=. python -m experiments.planning.report results/planning/*/results.json --out docs/figures/planning
+PYTHONPATH=. python -m experiments.planning.report results/planning/*/results.json --out docs/figures/planning
 """
 
 from __future__ import annotations
@@ -34,7 +34,9 @@ def table(runs: list[dict]) -> str:
         robots = [rb for r in runs if r["method"] == method for rb in r["robots"]]
         ok = sum(rb["reached"] for rb in robots)
         col = sum(rb["collided"] for rb in robots)
-        rows.append(f"| **all** | **{method}** | | **{ok}/{len(robots)} ({100 * ok / len(robots):.0f} %)** | {col} | | |")
+        rows.append(
+            f"| **all** | **{method}** | | **{ok}/{len(robots)} ({100 * ok / len(robots):.0f} %)** | {col} | | |"
+        )
     return "\n".join(rows)
 
 
