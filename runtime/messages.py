@@ -6,7 +6,7 @@ With the neighbour t's current particles x_t^j as samples, the message into s at
 
 and the two weightings differ only in the coefficients c (detached: they are not a function of x_s):
 - "uniform" (the paper): equal proposal weights, c^j = log phi_t(x_t^j) + sum_{u in rho(t)\\s} log m_{u->t}(x_t^j)
-  - log M. Because x_t^j already follow t's belief, this counts that belief twice (over-confident).
+  - log M (normalized over j: constants grow without bound on loopy graphs otherwise). Because x_t^j already follow t's belief, this counts that belief twice (over-confident).
 - "belief" (importance-corrected): the belief of t is the proposal, so phi_t prod_{u != s} m_{u->t} / W_t reduces
   to 1 / m_{s->t}(x_t^j): c^j = log_softmax_j(-log m_{s->t}(x_t^j)). Exact in the limit on trees, once the
   particles follow the belief.
@@ -80,7 +80,9 @@ def coefficients(
         s = incoming(cg, log_msgs)  # V N
         c = log_phi[cg.src] + s[cg.src] - back
         if weighting == "uniform":
-            return c - math.log(n)
+            # Normalized over the sender's particles (instead of - log M): a message is defined up to a constant,
+            # and on loopy graphs unnormalized constants grow every iteration until log m overflows.
+            return torch.log_softmax(c, dim=-1)
         if log_density is None:
             raise GraphError("the 'density' weighting needs the particles' log density")
         return torch.log_softmax(c - log_density[cg.src], dim=-1)
