@@ -6,7 +6,8 @@ With the neighbour t's current particles x_t^j as samples, the message into s at
 
 and the two weightings differ only in the coefficients c (detached: they are not a function of x_s):
 - "uniform" (the paper): equal proposal weights, c^j = log phi_t(x_t^j) + sum_{u in rho(t)\\s} log m_{u->t}(x_t^j)
-  - log M (normalized over j: constants grow without bound on loopy graphs otherwise). Because x_t^j already follow t's belief, this counts that belief twice (over-confident).
+  - log M (normalized over j: constants grow without bound on loopy graphs otherwise). Because x_t^j
+  already follow t's belief, this counts that belief twice (over-confident).
 - "belief" (importance-corrected): the belief of t is the proposal, so phi_t prod_{u != s} m_{u->t} / W_t reduces
   to 1 / m_{s->t}(x_t^j): c^j = log_softmax_j(-log m_{s->t}(x_t^j)). Exact in the limit on trees, once the
   particles follow the belief.
