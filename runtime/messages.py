@@ -77,7 +77,6 @@ def coefficients(
     if weighting == "belief":
         return torch.log_softmax(-back, dim=-1)
     if weighting in ("uniform", "density"):
-        n = log_phi.shape[-1]
         s = incoming(cg, log_msgs)  # V N
         c = log_phi[cg.src] + s[cg.src] - back
         if weighting == "uniform":
