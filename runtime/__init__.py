@@ -10,12 +10,24 @@
 This package imports none of agent/bridge/hw/sim_hw and does no I/O (no asyncio, sockets, LCM, files).
 """
 
-from runtime.beliefs import Beliefs
-from runtime.errors import GraphError
-from runtime.factors import DistancePairwise, GaussianMixture, GaussianPairwise, Potential, gaussian
-from runtime.graph import FactorGraph
-from runtime.infer import infer
+from __future__ import annotations
 
+import importlib
+from typing import TYPE_CHECKING
+
+# Public names and the module that defines each. Loaded on first use (PEP 562), so that importing
+# `runtime.cli` for `steinswarm --help` does not pay torch's import time.
+_EXPORTS = {
+    "Beliefs": "runtime.beliefs",
+    "GraphError": "runtime.errors",
+    "DistancePairwise": "runtime.factors",
+    "GaussianMixture": "runtime.factors",
+    "GaussianPairwise": "runtime.factors",
+    "Potential": "runtime.factors",
+    "gaussian": "runtime.factors",
+    "FactorGraph": "runtime.graph",
+    "infer": "runtime.infer",
+}
 __all__ = [
     "Beliefs",
     "DistancePairwise",
@@ -27,3 +39,18 @@ __all__ = [
     "gaussian",
     "infer",
 ]
+
+if TYPE_CHECKING:
+    from runtime.beliefs import Beliefs
+    from runtime.errors import GraphError
+    from runtime.factors import DistancePairwise, GaussianMixture, GaussianPairwise, Potential, gaussian
+    from runtime.graph import FactorGraph
+    from runtime.infer import infer
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'runtime' has no attribute {name!r}")
