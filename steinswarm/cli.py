@@ -17,6 +17,8 @@ from steinswarm import __version__
 COMMAND_MODULES = [
     "runtime.cli",  # demo, bench core
     "bridge.cli",  # bridge list|info|echo|hz|call|pub|serve
+    "hw.cli",  # drive, watchdog
+    "sim_hw.cli",  # sim
 ]
 
 
