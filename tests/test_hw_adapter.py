@@ -7,7 +7,7 @@ import subprocess
 
 import lcm
 import pytest
-from hwtest_util import UNIT
+from tests.hwtest_util import UNIT
 
 from hw.errors import AdapterClosed, ConfigError
 from hw.lcm_adapter import LcmAdapter
@@ -178,7 +178,7 @@ def test_hw_and_sim_hw_import_without_torch() -> None:
     import os
     import sys
 
-    from hwtest_util import REPO_ROOT
+    from tests.hwtest_util import REPO_ROOT
 
     code = (
         "import sys, hw.robot, hw.watchdog, hw.record, hw.cli, sim_hw.mbot, sim_hw.world, sim_hw.cli; "

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from hwtest_util import REPO_ROOT, UNIT, netns_unavailable, run_in_netns
+from tests.hwtest_util import REPO_ROOT, UNIT, netns_unavailable, run_in_netns
 
 SCENARIOS = str(REPO_ROOT / "tests" / "netns_lcm_scenarios.py")
 _reason = netns_unavailable()

@@ -7,7 +7,7 @@ import contextlib
 import math
 
 import pytest
-from hwtest_util import UNIT
+from tests.hwtest_util import UNIT
 
 from hw.channels import MBOT_VEL_CMD, STEINSWARM_HEARTBEAT
 from hw.errors import CommandError, ConfigError, PoseTimeout

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hwtest_util import UNIT
+from tests.hwtest_util import UNIT
 
 from hw.channels import MBOT_ODOMETRY, MBOT_ODOMETRY_RESET, MBOT_TIMESYNC, MBOT_VEL, MBOT_VEL_CMD, SLAM_POSE
 from hw.lcm_adapter import LcmAdapter
