@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "bridge.cli",  # bridge list|info|echo|hz|call|pub|serve
     "hw.cli",  # drive, watchdog
     "sim_hw.cli",  # sim
+    "agent.cli",  # agent, swarm
 ]
 
 

@@ -1,0 +1,98 @@
+"""Subcommands of the agent: `steinswarm agent` (one robot) and `steinswarm swarm` (a loopback swarm).
+
+argparse only here; the handlers import torch, websockets and lcm.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _start(text: str) -> tuple[float, float, float]:
+    parts = [float(v) for v in text.split(",")]
+    if len(parts) == 2:
+        parts.append(0.0)
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected X,Y[,THETA], got {text!r}")
+    return tuple(parts)  # type: ignore[return-value]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    ag = subparsers.add_parser(
+        "agent",
+        help="run the SVBP-MPC agent of one robot (plans with its neighbours over the bridge, drives its MBot)",
+        description=(
+            "Run one robot's agent: plans with decentralized SVBP-MPC, exchanges belief summaries with the "
+            "neighbours listed in the config over the websocket bridge, and drives the MBot over LCM "
+            "(deadman included; run `steinswarm watchdog` next to it on a real robot). Services: goal, stop, "
+            "resume (commanding, need the token), belief, plan, status. Ctrl-C or SIGTERM stops the robot."
+        ),
+    )
+    ag.add_argument("--config", required=True, metavar="FILE", help="agent config (TOML); see docs/agent.md")
+    ag.add_argument("--sim", type=_start, metavar="X,Y[,THETA]", help="simulate the MBot in-process at this start")
+    ag.add_argument("--sim-seed", type=int, default=0, help="seed of the simulated MBot")
+    ag.add_argument("--record", metavar="PATH", help="record this process's LCM traffic to an LCM log")
+    ag.add_argument("--ready-file", metavar="PATH", help="write the bound bridge port here once serving")
+    ag.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    ag.set_defaults(handler=_agent)
+
+    sw = subparsers.add_parser(
+        "swarm",
+        help="run a loopback swarm: one agent process per simulated MBot on 127.0.0.1, with a monitor",
+        description=(
+            "Start one agent process per robot on 127.0.0.1, each with its simulated MBot on an in-process LCM "
+            "bus (memq://), plus a monitor that watches every robot through the bridge and stops when all robots "
+            "reached their goals or at the timeout. Default scene: the paper's real-robot experiment, 3 omni "
+            "MBots crossing paths in a 3 m x 3 m room. Writes a trajectory plot, distance-to-goal over time, "
+            "metrics.json and each robot's LCM log to --out."
+        ),
+    )
+    sw.add_argument("--scene", default="crossing", help="scene: 'crossing' (default), 'circle', or a scene TOML file")
+    sw.add_argument("--robots", type=int, default=None, help="number of robots (default: the scene's, 3)")
+    sw.add_argument("--obstacle", action="store_true", help="put a 0.4 m box in the middle of the room")
+    sw.add_argument("--runs", type=int, default=1, help="repeat the run R times with seeds S, S+1, ...")
+    sw.add_argument("--seed", type=int, default=0, help="planner seed of the first run (default 0)")
+    sw.add_argument("--latency", type=float, default=0.0, help="s of extra delay on every belief message")
+    sw.add_argument("--drop", type=float, default=0.0, help="probability of dropping each belief message")
+    sw.add_argument("--out", default="swarm_out", metavar="DIR", help="output folder (default swarm_out)")
+    sw.add_argument("--json", metavar="FILE", help="also write the metrics JSON here")
+    sw.add_argument("--timeout", type=float, default=40.0, help="s per run before giving up (default 40)")
+    sw.add_argument("--iterations", type=int, default=None, help="SVBP iterations per control step")
+    sw.add_argument("--particles", type=int, default=None, help="particles per robot (default 50)")
+    sw.add_argument("--stale-policy", choices=("absent", "predict"), default=None)
+    sw.add_argument("--no-plots", action="store_true", help="skip the plots")
+    sw.add_argument("--quiet", action="store_true", help="no progress lines")
+    sw.set_defaults(handler=_swarm)
+
+
+def _agent(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+    import sys
+
+    from agent.config import load_config
+    from agent.errors import ConfigError
+    from agent.runner import run_agent
+
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return asyncio.run(
+        run_agent(config, sim_start=args.sim, record=args.record, ready_file=args.ready_file, sim_seed=args.sim_seed)
+    )
+
+
+def _swarm(args: argparse.Namespace) -> int:
+    import sys
+
+    from agent.errors import AgentError
+    from agent.swarm import main
+
+    try:
+        return main(args)
+    except AgentError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,62 @@
+"""Closed-loop velocity tracking of a planned trajectory (pure; the agent runs it faster than the planner).
+
+The plan is a position trajectory `p_k` at times `t0 + k dt`, k = 0..T. At time t the command is
+
+    v = v_ff(t) + gain * (p_ref(t) - p)      clamped to |v| <= max_speed
+
+with p_ref the plan linearly interpolated at t and v_ff the velocity of the plan's segment containing t (the
+planned control). Past the plan's end the reference holds the last state with no feed-forward, so a robot whose
+planner stalls slows to a stop at its last planned position instead of driving on. Within `goal_tolerance` of
+the goal, with the plan also ending there, it commands zero (no dithering at the goal).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Tracker:
+    gain: float = 2.0  # 1/s
+    max_speed: float = 0.5  # m/s
+    goal_tolerance: float = 0.1  # m
+    max_plan_age: float | None = None  # s past t0 after which the plan is not followed at all (None: horizon end)
+
+    def reference(self, plan: np.ndarray, t0: float, dt: float, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Reference position and feed-forward velocity of `plan` `(T+1, 2)` at time t: `((2,), (2,))`."""
+        steps = plan.shape[0] - 1
+        tau = (t - t0) / dt
+        if tau >= steps:
+            return plan[-1].copy(), np.zeros(2)
+        tau = max(tau, 0.0)
+        i = min(int(math.floor(tau)), steps - 1)
+        seg = plan[i + 1] - plan[i]  # 2
+        return plan[i] + (tau - i) * seg, seg / dt
+
+    def command(
+        self,
+        plan: np.ndarray,
+        t0: float,
+        dt: float,
+        t: float,
+        pose: tuple[float, float],
+        goal: tuple[float, float] | None = None,
+    ) -> np.ndarray:
+        """World-frame velocity `(2,)` to send at time t from the current position `pose`."""
+        p = np.asarray(pose[:2], dtype=np.float64)
+        limit = self.max_plan_age if self.max_plan_age is not None else dt * (plan.shape[0] - 1)
+        if not np.isfinite(plan).all() or t - t0 > limit:
+            return np.zeros(2)
+        if goal is not None:
+            g = np.asarray(goal, dtype=np.float64)
+            if np.linalg.norm(p - g) < self.goal_tolerance and np.linalg.norm(plan[-1] - g) < 2 * self.goal_tolerance:
+                return np.zeros(2)
+        ref, ff = self.reference(np.asarray(plan, dtype=np.float64), t0, dt, t)
+        v = ff + self.gain * (ref - p)  # 2
+        speed = float(np.linalg.norm(v))
+        if speed > self.max_speed:
+            v = v * (self.max_speed / speed)
+        return v

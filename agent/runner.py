@@ -1,0 +1,96 @@
+"""Run one agent process: on a robot (LCM to the real MBot), or with its simulated MBot in-process (loopback).
+
+With `sim_start` the process also holds a `SimMBot` in its own `World` on the agent's LCM bus (use a `memq://`
+URL), steps it in real time, and adds a loopback-only topic `true_pose` (the simulator's ground truth, 20 Hz)
+that the swarm monitor watches. `record` writes the process's LCM traffic to an LCM log.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import time
+from pathlib import Path
+
+from agent.agent import Agent
+from agent.config import AgentConfig
+
+log = logging.getLogger("agent.runner")
+
+
+async def run_agent(
+    config: AgentConfig,
+    *,
+    sim_start: tuple[float, float, float] | None = None,
+    record: str | None = None,
+    ready_file: str | None = None,
+    sim_seed: int = 0,
+) -> int:
+    from hw.lcm_adapter import LcmAdapter
+    from hw.record import LcmRecorder
+    from hw.robot import MBotInterface, RobotConfig
+
+    adapter = LcmAdapter(config.lcm_url)
+    recorder = LcmRecorder(adapter, record, overwrite=True) if record else None
+    world = sim = None
+    if sim_start is not None:
+        from sim_hw.mbot import SimConfig, SimMBot
+        from sim_hw.world import Circle, Rect, World
+
+        obstacles = []
+        for ob in config.obstacles:
+            if ob.shape == "rectangle":
+                (cx, cy), (w, h) = ob.center, ob.size
+                obstacles.append(Rect(cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2))
+            else:
+                obstacles.append(Circle(ob.center[0], ob.center[1], ob.radius))
+        world = World(dt=1 / 25, obstacles=obstacles)
+        sim = SimMBot(adapter, SimConfig(seed=sim_seed), robot_id=config.robot_id, start=sim_start, world=world)
+    robot_cfg = RobotConfig(
+        kinematics=config.kinematics,
+        pose_source=config.pose_source,
+        max_linear=config.max_speed,
+        stale_pose_s=0.5,
+        command_timeout_s=0.5,
+    )
+    stop_sim = asyncio.Event()
+    tasks: list[asyncio.Task] = []
+    async with MBotInterface(adapter, robot_cfg) as robot:
+        agent = Agent(config, robot)
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, agent.shutdown)
+        if sim is not None:
+            agent.server.add_topic("true_pose", "steinswarm/TruePose", description="simulator ground truth")
+            tasks.append(asyncio.create_task(world.run(stop=stop_sim), name="sim-world"))
+
+            async def truth() -> None:
+                while True:
+                    x, y, th = sim.true_pose
+                    agent.server.publish("true_pose", {"t": time.time(), "x": x, "y": y, "theta": th})
+                    await asyncio.sleep(0.05)
+
+            tasks.append(asyncio.create_task(truth(), name="sim-truth"))
+        try:
+
+            def started(a: Agent) -> None:
+                if ready_file:
+                    Path(ready_file).write_text(f"{a.server.port}\n")
+                log.info("agent %d on %s", config.robot_id, a.server.url)
+
+            await agent.run(started)
+        except Exception:
+            log.exception("agent %d failed", config.robot_id)
+            return 1
+        finally:
+            stop_sim.set()
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            if recorder is not None:
+                recorder.close()
+    adapter.close()
+    return 0

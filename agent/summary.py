@@ -1,0 +1,228 @@
+"""Belief summaries: what robots exchange (design.md, "Decentralized SVBP"), as pure functions.
+
+A summary is robot t's belief after one SVBP iteration: its particle trajectory positions `(M, T+1, 2)`, log phi_t
+at each particle `(M,)`, log m_{u->t} at each particle for each of its neighbours u `(K, M)` with their ids `(K,)`,
+the time of the first state `t0` (wall clock of the sender, seconds), `dt`, a sequence number and the robot id.
+
+- `encode` / `decode`: summary <-> bridge message (a msgpack map; arrays travel as numpy arrays). `decode`
+  validates everything and raises `SummaryError` naming what was expected and what arrived.
+- `align`: resample a neighbour's positions onto the receiver's time grid (linear interpolation, holding the
+  first state before t0 and the last state past the horizon, or extrapolating the last segment's velocity).
+- `neighbour_data`: stack aligned summaries into the planner's `NeighbourData`, picking in each summary the row
+  of the message from the receiver (the divide-out that forms the "all but me" product).
+
+No I/O, no asyncio.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from agent.errors import SummaryError
+from runtime.mpc import NeighbourData
+
+KEYS = ("robot_id", "seq", "t0", "dt", "positions", "log_unary", "log_in", "neighbour_ids")
+
+
+@dataclass(frozen=True)
+class BeliefSummary:
+    robot_id: int
+    seq: int
+    t0: float  # s, sender's wall clock at the first state
+    dt: float  # s between states
+    positions: np.ndarray  # M T+1 2, float32
+    log_unary: np.ndarray  # M
+    log_in: np.ndarray  # K M: log m_{u->t} at t's particles, row i from neighbour_ids[i]
+    neighbour_ids: np.ndarray  # K, int64
+
+    @property
+    def particles(self) -> int:
+        return self.positions.shape[0]
+
+    @property
+    def horizon(self) -> int:
+        return self.positions.shape[1] - 1
+
+    @property
+    def log_total(self) -> np.ndarray:
+        """log phi_t + sum_u log m_{u->t}: `(M,)`."""
+        return self.log_unary + self.log_in.sum(0)  # M
+
+    def position_now(self, t: float) -> np.ndarray:
+        """Mean particle position at time t (receiver's clock = sender's here): `(2,)`."""
+        return align(self.positions, self.t0, self.dt, t, self.dt, 1).mean(0)[0]
+
+
+def encode(s: BeliefSummary) -> dict[str, Any]:
+    """A summary as a bridge message (numpy arrays travel as dtype + shape + raw bytes)."""
+    return {
+        "robot_id": int(s.robot_id),
+        "seq": int(s.seq),
+        "t0": float(s.t0),
+        "dt": float(s.dt),
+        "positions": np.ascontiguousarray(s.positions, dtype=np.float32),
+        "log_unary": np.ascontiguousarray(s.log_unary, dtype=np.float32),
+        "log_in": np.ascontiguousarray(s.log_in, dtype=np.float32),
+        "neighbour_ids": np.ascontiguousarray(s.neighbour_ids, dtype=np.int64),
+    }
+
+
+def _num(msg: dict[str, Any], key: str, who: str) -> float:
+    v = msg[key]
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise SummaryError(f"belief {who}: {key} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _array(msg: dict[str, Any], key: str, who: str, ndim: int) -> np.ndarray:
+    v = msg[key]
+    if not isinstance(v, np.ndarray):
+        raise SummaryError(f"belief {who}: {key} must be an array, got {type(v).__name__}")
+    if v.ndim != ndim:
+        raise SummaryError(f"belief {who}: {key} has shape {v.shape}, expected {ndim} dimensions")
+    return v
+
+
+def decode(msg: Any, expect_particles: int | None = None) -> BeliefSummary:
+    """Check a received belief message and return the summary; `SummaryError` says what is wrong."""
+    if not isinstance(msg, dict):
+        raise SummaryError(f"belief must be a map, got {type(msg).__name__}")
+    missing = [k for k in KEYS if k not in msg]
+    rid = msg.get("robot_id")
+    who = f"from robot {rid}" if isinstance(rid, int) and not isinstance(rid, bool) else "(no robot id)"
+    if missing:
+        raise SummaryError(f"belief {who} lacks {', '.join(missing)}")
+    for key in ("robot_id", "seq"):
+        v = msg[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise SummaryError(f"belief {who}: {key} must be a non-negative integer, got {v!r}")
+    t0 = _num(msg, "t0", who)
+    dt = _num(msg, "dt", who)
+    if dt <= 0:
+        raise SummaryError(f"belief {who}: dt must be > 0, got {dt}")
+    pos = _array(msg, "positions", who, 3)
+    m = pos.shape[0]
+    if pos.shape[1] < 2 or pos.shape[2] != 2 or m < 1:
+        raise SummaryError(f"belief {who} has positions of shape {pos.shape}, expected (M, T+1, 2) with T >= 1")
+    if expect_particles is not None and m != expect_particles:
+        raise SummaryError(f"belief {who} has {m} particles, expected {expect_particles}")
+    log_unary = _array(msg, "log_unary", who, 1)
+    if log_unary.shape != (m,):
+        raise SummaryError(f"belief {who}: log_unary has shape {log_unary.shape}, expected ({m},)")
+    log_in = _array(msg, "log_in", who, 2)
+    ids = _array(msg, "neighbour_ids", who, 1)
+    k = ids.shape[0]
+    if log_in.shape != (k, m):
+        raise SummaryError(f"belief {who}: log_in has shape {log_in.shape}, expected ({k}, {m})")
+    if ids.dtype.kind not in "iu":
+        raise SummaryError(f"belief {who}: neighbour_ids must be integers, got dtype {ids.dtype}")
+    if len(set(ids.tolist())) != k:
+        raise SummaryError(f"belief {who}: neighbour_ids has duplicates: {ids.tolist()}")
+    for key, arr in (("positions", pos), ("log_unary", log_unary), ("log_in", log_in)):
+        if arr.dtype.kind != "f":
+            raise SummaryError(f"belief {who}: {key} must be floating point, got dtype {arr.dtype}")
+    if not np.isfinite(pos).all():
+        raise SummaryError(f"belief {who}: positions contain NaN or inf")
+    # log values may be -inf (a zero density) but never NaN or +inf
+    for key, arr in (("log_unary", log_unary), ("log_in", log_in)):
+        if np.isnan(arr).any() or np.isposinf(arr).any():
+            raise SummaryError(f"belief {who}: {key} contains NaN or +inf")
+    return BeliefSummary(
+        int(msg["robot_id"]),
+        int(msg["seq"]),
+        t0,
+        dt,
+        pos.astype(np.float32, copy=False),
+        log_unary.astype(np.float32, copy=False),
+        log_in.astype(np.float32, copy=False),
+        ids.astype(np.int64, copy=False),
+    )
+
+
+def align(
+    positions: np.ndarray,
+    t0_src: float | np.ndarray,
+    dt_src: float | np.ndarray,
+    t0_dst: float,
+    dt_dst: float,
+    steps: int,
+    extrapolate: bool | np.ndarray = False,
+) -> np.ndarray:
+    """Resample trajectories sampled at `t0_src + j dt_src` onto `t0_dst + k dt_dst`, k < steps:
+    `(..., M, J, 2) -> (..., M, steps, 2)`, with `t0_src`, `dt_src`, `extrapolate` scalars or of shape `(...)`
+    (one per leading index, e.g. per neighbour). Linear interpolation; before the first state the first is
+    held; past the last state the last is held, or (extrapolate) the last segment's velocity continues (a
+    constant-velocity prediction). Where the grids coincide the result equals the input exactly."""
+    pos = np.asarray(positions)
+    lead = pos.shape[:-3]
+    j = pos.shape[-2]
+    if j < 2:
+        raise SummaryError(f"cannot align trajectories with {j} state(s); need at least 2")
+    t0s = np.broadcast_to(np.asarray(t0_src, dtype=np.float64), lead)[..., None]  # ... 1
+    dts = np.broadcast_to(np.asarray(dt_src, dtype=np.float64), lead)[..., None]  # ... 1
+    ext = np.broadcast_to(np.asarray(extrapolate, dtype=bool), lead)[..., None]  # ... 1
+    tau = np.maximum((t0_dst + dt_dst * np.arange(steps) - t0s) / dts, 0.0)  # ... steps: source index
+    i0 = np.minimum(np.floor(tau).astype(np.int64), j - 2)  # ... steps
+    frac = tau - i0  # ... steps; > 1 only past the last state
+    frac = np.where(ext, frac, np.minimum(frac, 1.0))
+    idx = i0[..., None, :, None]  # ... 1 steps 1
+    a = np.take_along_axis(pos, idx, axis=-2)  # ... M steps 2
+    b = np.take_along_axis(pos, idx + 1, axis=-2)  # ... M steps 2
+    return a + frac[..., None, :, None].astype(pos.dtype) * (b - a)  # ... M steps 2
+
+
+def is_stale(s: BeliefSummary, now: float, max_age: float, offset: float = 0.0) -> bool:
+    """A summary is stale when its first state is older than `max_age` in the receiver's clock.
+
+    `offset` = sender clock - receiver clock (estimated with the bridge's `time` service)."""
+    return (now - (s.t0 - offset)) > max_age
+
+
+def neighbour_data(
+    receiver: int,
+    summaries: list[BeliefSummary],
+    t0: float,
+    dt: float,
+    horizon: int,
+    offsets: list[float] | None = None,
+    predict: list[bool] | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> NeighbourData:
+    """The planner's view of K neighbours' summaries on the receiver's grid `t0 + k dt`, k = 0..horizon.
+
+    For each summary, the row of `log_in` sent by `receiver` is the message the receiver itself sent, which is
+    divided out (subtracted in log space by the planner) to form the "all but me" product; a neighbour that has
+    not yet heard from the receiver has no such row, and nothing is divided out (zeros).
+    """
+    k = len(summaries)
+    if k == 0:
+        return NeighbourData(
+            torch.zeros(0, 0, horizon + 1, 2, dtype=dtype),
+            torch.zeros(0, 0, dtype=dtype),
+            torch.zeros(0, 0, dtype=dtype),
+        )
+    shapes = {s.positions.shape for s in summaries}
+    if len(shapes) != 1:
+        raise SummaryError(f"neighbour summaries differ in shape: {sorted(shapes)}; cannot stack them")
+    off = np.zeros(k) if offsets is None else np.asarray(offsets, dtype=np.float64)  # K
+    ext = np.zeros(k, bool) if predict is None else np.asarray(predict, dtype=bool)  # K
+    t0s = np.array([s.t0 for s in summaries]) - off  # K: first-state times in the receiver's clock
+    dts = np.array([s.dt for s in summaries])  # K
+    stacked = np.stack([s.positions for s in summaries])  # K M J 2
+    pos = align(stacked, t0s, dts, t0, dt, horizon + 1, ext)  # K M T+1 2
+    total = np.stack([s.log_total for s in summaries])  # K M
+    # The divide-out: row of each neighbour's log_in that holds the message from the receiver (zeros if none).
+    ids = [s.neighbour_ids for s in summaries]
+    mine = np.zeros_like(total)  # K M
+    for i, s in enumerate(summaries):  # K is small; this only picks one row per neighbour
+        rows = np.nonzero(ids[i] == receiver)[0]
+        if rows.size:
+            mine[i] = s.log_in[rows[0]]
+    return NeighbourData(
+        torch.from_numpy(pos).to(dtype), torch.from_numpy(total).to(dtype), torch.from_numpy(mine).to(dtype)
+    )
