@@ -1,0 +1,178 @@
+"""Belief summaries: encoding, validation, time alignment, staleness, and the divide-out against centralized SVBP."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from agent import summary as sm
+from agent.agent import mpc_config
+from agent.config import AgentConfig
+from agent.errors import SummaryError
+from bridge import protocol as bp
+from runtime.mpc import Planner, PlanState
+from runtime.optim import AdamState
+
+
+def _wire(s: sm.BeliefSummary) -> dict:
+    """Through real bridge bytes, as a subscriber receives it."""
+    return bp.decode(bp.encode({"op": "publish", "topic": "belief", "msg": sm.encode(s)}))["msg"]
+
+
+def _summary(m: int = 4, t: int = 3, k: int = 2, seed: int = 0) -> sm.BeliefSummary:
+    rng = np.random.default_rng(seed)
+    return sm.BeliefSummary(
+        7,
+        12,
+        1000.25,
+        0.25,
+        rng.standard_normal((m, t + 1, 2)).astype(np.float32),
+        rng.standard_normal(m).astype(np.float32),
+        rng.standard_normal((k, m)).astype(np.float32),
+        np.arange(k, dtype=np.int64),
+    )
+
+
+def test_encode_decode_round_trip():
+    """A summary survives encode -> bridge frame bytes -> decode exactly."""
+    s = _summary()
+    d = sm.decode(_wire(s), expect_particles=4)
+    assert (d.robot_id, d.seq, d.t0, d.dt) == (7, 12, 1000.25, 0.25)
+    for name in ("positions", "log_unary", "log_in", "neighbour_ids"):
+        np.testing.assert_array_equal(getattr(d, name), getattr(s, name))
+
+
+@pytest.mark.parametrize(
+    ("mutate", "text"),
+    [
+        (lambda m: m.pop("log_in"), "lacks log_in"),
+        (lambda m: m.update(positions=np.zeros((4, 4, 3), np.float32)), "expected (M, T+1, 2)"),
+        (lambda m: m.update(log_unary=np.zeros(5, np.float32)), "log_unary has shape (5,), expected (4,)"),
+        (lambda m: m.update(log_in=np.zeros((3, 4), np.float32)), "log_in has shape (3, 4), expected (2, 4)"),
+        (lambda m: m["positions"].__setitem__((0, 0, 0), np.nan), "positions contain NaN"),
+        (lambda m: m["log_unary"].__setitem__(0, np.nan), "log_unary contains NaN"),
+        (lambda m: m.update(dt=0.0), "dt must be > 0"),
+        (lambda m: m.update(t0=float("inf")), "t0 must be a finite number"),
+        (lambda m: m.update(seq=-1), "seq must be a non-negative integer"),
+        (lambda m: m.update(neighbour_ids=np.array([1, 1])), "duplicates"),
+        (lambda m: m.update(positions=[[0, 0]]), "positions must be an array"),
+    ],
+)
+def test_decode_rejects_bad_summaries(mutate, text):
+    """Malformed summaries raise SummaryError saying what was expected and what arrived."""
+    msg = _wire(_summary())
+    msg = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in msg.items()}
+    mutate(msg)
+    with pytest.raises(SummaryError, match=None) as err:
+        sm.decode(msg)
+    assert text in str(err.value)
+
+
+def test_decode_rejects_wrong_particle_count_and_non_map():
+    """The particle count is checked against the receiver's; a non-map is refused."""
+    with pytest.raises(SummaryError, match="has 4 particles, expected 50"):
+        sm.decode(_wire(_summary()), expect_particles=50)
+    with pytest.raises(SummaryError, match="must be a map"):
+        sm.decode([1, 2])
+
+
+def test_align_known_answers():
+    """Linear trajectories resample exactly; before t0 the first state holds, past the horizon the last holds
+    (or, extrapolating, the last velocity continues)."""
+    dt = 0.25
+    k = np.arange(5)  # 5 states
+    vel = np.array([[1.0, -2.0], [0.5, 0.0]])  # 2 particles
+    pos = (np.array([[0.0, 1.0], [2.0, 2.0]])[:, None] + vel[:, None] * (k[None, :, None] * dt)).astype(np.float64)
+    # grid shifted by 0.1 s: every point inside the horizon is on the line
+    out = sm.align(pos, 10.0, dt, 10.1, dt, 4)
+    expect = pos[:, :1] + vel[:, None] * (0.1 + dt * np.arange(4))[None, :, None]
+    np.testing.assert_allclose(out, expect, atol=1e-12)
+    # identical grid: exact copy
+    np.testing.assert_array_equal(sm.align(pos, 3.0, dt, 3.0, dt, 5), pos)
+    # starting before t0: hold the first state
+    np.testing.assert_allclose(sm.align(pos, 10.0, dt, 9.0, dt, 2), np.repeat(pos[:, :1], 2, 1))
+    # past the horizon (t0 + 1.0 is the last state): hold, or extrapolate the last segment's velocity
+    late = sm.align(pos, 10.0, dt, 10.5, dt, 4)
+    np.testing.assert_allclose(late[:, 2:], np.repeat(pos[:, -1:], 2, 1))
+    ext = sm.align(pos, 10.0, dt, 10.5, dt, 4, extrapolate=True)
+    np.testing.assert_allclose(ext, pos[:, :1] + vel[:, None] * (0.5 + dt * np.arange(4))[None, :, None])
+    # a different source dt (0.5 s) is resampled onto the receiver's 0.25 s grid
+    coarse = pos[:, ::2]  # 3 states at 0.5 s
+    np.testing.assert_allclose(sm.align(coarse, 10.0, 0.5, 10.0, dt, 5), pos, atol=1e-12)
+
+
+def test_staleness_uses_clock_offset():
+    """A summary is stale once its first state is older than max_age on the receiver's clock."""
+    s = _summary()  # t0 = 1000.25 in the sender's clock
+    assert not sm.is_stale(s, 1000.9, 1.0)
+    assert sm.is_stale(s, 1001.5, 1.0)
+    # the sender's clock runs 2 s ahead: its t0 is 998.25 on ours
+    assert sm.is_stale(s, 1000.9, 1.0, offset=2.0)
+
+
+def test_divide_out_picks_my_row():
+    """NeighbourData takes log_total = log phi + sum of incoming, and the receiver's own row as the divide-out."""
+    a, b = _summary(seed=1), _summary(seed=2)
+    b = sm.BeliefSummary(8, 1, a.t0, a.dt, b.positions, b.log_unary, b.log_in, np.array([5, 1]))
+    nd = sm.neighbour_data(1, [a, b], a.t0, a.dt, 3)
+    np.testing.assert_allclose(nd.log_total[0].numpy(), a.log_unary + a.log_in.sum(0), rtol=1e-6)
+    np.testing.assert_array_equal(nd.log_from_receiver[0].numpy(), a.log_in[1])  # a's ids are [0, 1]
+    np.testing.assert_array_equal(nd.log_from_receiver[1].numpy(), b.log_in[1])  # b's ids are [5, 1]
+    nd = sm.neighbour_data(9, [a], a.t0, a.dt, 3)  # not heard from 9 yet: nothing to divide out
+    assert float(nd.log_from_receiver.abs().sum()) == 0.0
+
+
+def _slice(state: PlanState, s: int, others: list[int]) -> PlanState:
+    opt = state.opt
+    if opt is not None:
+        opt = AdamState([x[s : s + 1] for x in opt.m], [x[s : s + 1] for x in opt.v], opt.t)
+    return PlanState(
+        state.controls[s : s + 1],
+        state.start[s : s + 1],
+        state.goal[s : s + 1],
+        state.pos[s : s + 1],
+        state.vel[s : s + 1],
+        state.log_phi[s : s + 1],
+        state.score_phi[s : s + 1],
+        state.log_in[s : s + 1, others],
+        opt,
+    )
+
+
+def test_decentralized_equals_centralized():
+    """Each robot's robot_step on decoded wire summaries (with the divide-out) gives the same particles and
+    messages as the centralized swarm_step; without the divide-out it does not."""
+    cfg = mpc_config(AgentConfig(robot_id=0))
+    planner = Planner(cfg)
+    r = 0.5  # close together: every pair interacts through the collision factor
+    ang = [math.pi / 2 + 2 * math.pi * i / 3 for i in range(3)]
+    starts = torch.tensor([[r * math.cos(a), r * math.sin(a)] for a in ang])
+    state = planner.init(starts, -starts, torch.Generator().manual_seed(3))
+    mask = ~torch.eye(3, dtype=torch.bool)
+    for _ in range(4):
+        state, info = planner.swarm_step(state, mask)
+    assert info["near"] != 0
+    new, _ = planner.swarm_step(state, mask)
+    n = cfg.particles
+    differs = False
+    for s in range(3):
+        others = [t for t in range(3) if t != s]
+        sums = []
+        for t in others:
+            t_nb = [u for u in range(3) if u != t]
+            pub = sm.BeliefSummary(
+                t, 5, 100.0, cfg.dt, state.pos[t].view(n, -1, 2).numpy(), state.log_phi[t].numpy(),
+                state.log_in[t, t_nb].numpy(), np.array(t_nb),
+            )  # fmt: skip
+            sums.append(sm.decode(_wire(pub), n))
+        nd = sm.neighbour_data(s, sums, 100.0, cfg.dt, cfg.horizon)
+        out, _ = planner.robot_step(_slice(state, s, others), nd)
+        torch.testing.assert_close(out.controls[0], new.controls[s], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(out.log_in[0], new.log_in[s, others], atol=1e-4, rtol=1e-5)
+        no_div = nd._replace(log_from_receiver=torch.zeros_like(nd.log_from_receiver))
+        wrong, _ = planner.robot_step(_slice(state, s, others), no_div)
+        differs |= not torch.allclose(wrong.controls[0], new.controls[s], atol=1e-5)
+    assert differs
