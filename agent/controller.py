@@ -32,7 +32,7 @@ class Tracker:
         if tau >= steps:
             return plan[-1].copy(), np.zeros(2)
         tau = max(tau, 0.0)
-        i = min(int(math.floor(tau)), steps - 1)
+        i = min(math.floor(tau), steps - 1)
         seg = plan[i + 1] - plan[i]  # 2
         return plan[i] + (tau - i) * seg, seg / dt
 

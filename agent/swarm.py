@@ -239,6 +239,13 @@ def spawn_agent(cfg: AgentConfig, start: tuple[float, float, float], run_dir: Pa
     return Proc(i, popen, cfg_path, ready, log_path, start)
 
 
+def respawn_agent(proc: Proc, start: tuple[float, float, float], run_dir: Path) -> Proc:
+    """Start a killed agent again from its config file (same id and port), its robot at `start`."""
+    from agent.config import load_config
+
+    return spawn_agent(load_config(proc.config_path), start, run_dir)
+
+
 def stop_agents(procs: list[Proc], timeout: float = 5.0) -> None:
     for p in procs:
         if p.popen.poll() is None:

@@ -1,0 +1,113 @@
+"""The loopback swarm end to end: one agent process per simulated MBot on 127.0.0.1, watched over the bridge."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from agent.swarm import circle_scene, metrics, respawn_agent, run_swarm
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _check(result: dict, n: int) -> None:
+    assert len(result["robots"]) == n
+    for r in result["robots"]:
+        assert r["reached"], r
+        assert not r["collided"], r
+        assert r["min_separation"] > 0.205
+        assert 0.8 * 2.2 < r["path_length"] < 2.0 * 2.2
+    for a in result["agents"]:
+        assert a["step_ms_median"] > 0 and a["steps"] > 0
+
+
+def test_metrics_known_answers():
+    """Path length, time to goal, separation, collisions and stop-and-go counts on hand-made tracks."""
+    t = 0.05 * np.arange(101)  # 5 s at 20 Hz
+
+    x = np.clip(t * 0.5, 0, 2.0)  # 0.5 m/s for 4 s, then still at the goal
+    a = np.stack([t, x, np.zeros_like(t)], -1)
+    # robot 1: drives, stops for 1 s far from its goal, drives again; passes 0.15 m from robot 0 at t=1
+    x1 = np.interp(t, [0, 1, 2, 3, 5], [0.5, 0.5, 0.5, 1.0, 2.0])
+    y1 = np.interp(t, [0, 1, 2, 3, 5], [1.0, 0.15, 0.15, 0.15, 1.0])
+    b = np.stack([t, x1, y1], -1)
+    robots, _grid, _ = metrics({0: a, 1: b}, {0: (2.0, 0.0), 1: (5.0, 5.0)}, 0.0, 5.0)
+    r0, r1 = robots
+    assert abs(r0["path_length"] - 2.0) < 1e-9
+    assert abs(r0["time_to_goal"] - (2.0 - 0.15) / 0.5) < 0.051
+    assert r0["reached"] and not r1["reached"] and r1["time_to_goal"] is None
+    assert abs(r0["min_separation"] - 0.15) < 1e-9 and r0["collided"] and r1["collided"]
+    assert r1["stops"] == 1 and r0["stops"] == 0
+
+
+def test_two_robot_swarm_reaches_goals(tmp_path):
+    """Two robots swapping places through the bridge both reach their goals without collision."""
+    result = asyncio.run(run_swarm(circle_scene(2), tmp_path, timeout=30, progress=False, plots=False))
+    _check(result, 2)
+    assert json.loads((tmp_path / "metrics.json").read_text())["robots"][0]["id"] == 0
+    assert all((tmp_path / f"robot{i}.lcmlog").stat().st_size > 1000 for i in range(2))
+
+
+def test_three_robot_swarm_via_cli(tmp_path):
+    """`steinswarm swarm` (default scene: 3 crossing robots) succeeds and writes the issue's JSON and plots."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "steinswarm", "swarm", "--out", str(out), "--json", str(tmp_path / "m.json")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "distance to goal" in proc.stdout
+    doc = json.loads((tmp_path / "m.json").read_text())
+    _check(doc, 3)
+    for key in ("id", "reached", "time_to_goal", "path_length", "min_separation", "collided", "stops"):
+        assert key in doc["robots"][0]
+    for key in ("id", "step_ms_median", "step_ms_p95", "missed_deadlines"):
+        assert key in doc["agents"][0]
+    assert (out / "trajectories.png").stat().st_size > 5000
+    assert (out / "distance_to_goal.png").stat().st_size > 5000
+
+
+def test_neighbour_killed_and_restarted(tmp_path):
+    """SIGKILL one agent mid-run and start it again on the same port: the others drop it as stale, reconnect,
+    plan with it again, and every robot still reaches its goal."""
+    events: dict[str, float] = {}
+
+    async def chaos(procs, monitor, t):
+        if "killed" not in events and t > 1.0:
+            procs[1].popen.send_signal(signal.SIGKILL)
+            procs[1].popen.wait()
+            events["killed"] = t
+        elif "killed" in events and "restarted" not in events and t > events["killed"] + 1.5:
+            # the robot stays where it stopped; its new agent starts from there
+            _, x, y = monitor.tracks[1][-1]
+            g = (-procs[1].start[0], -procs[1].start[1])
+            procs[1] = respawn_agent(procs[1], (x, y, math.atan2(g[1] - y, g[0] - x)), tmp_path)
+            events["restarted"] = t
+        elif "restarted" in events and "resumed" not in events:
+            st = await monitor.poll()
+            s1 = st.get(1, {})
+            if s1.get("initialized") and s1.get("seq", 0) > 0 and monitor.clients[1].connected:
+                try:
+                    await monitor.clients[1].call("resume", timeout=1.0)
+                    events["resumed"] = t
+                except Exception:
+                    pass
+
+    result = asyncio.run(run_swarm(circle_scene(3), tmp_path, timeout=45, progress=False, plots=False, chaos=chaos))
+    assert {"killed", "restarted", "resumed"} <= set(events)
+    for r in result["robots"]:
+        assert r["reached"], r
+    status0 = result["agents"][0]
+    assert status0["steps"] > 0
