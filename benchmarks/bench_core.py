@@ -24,10 +24,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from runtime import DistancePairwise, FactorGraph, GaussianMixture
-from runtime.beliefs import initial_particles
-from runtime.graph import compile_graph
-from runtime.svbp import SVBP, SVBPOptions
+from runtime import DistancePairwise, FactorGraph, GaussianMixture  # noqa: E402
+from runtime.beliefs import initial_particles  # noqa: E402
+from runtime.graph import compile_graph  # noqa: E402
+from runtime.svbp import SVBP, SVBPOptions  # noqa: E402
 
 
 def eight_node_graph(seed: int = 0) -> FactorGraph:

@@ -70,7 +70,9 @@ def main() -> None:
     )
     for r in args.robots:
         dt = world_step(r, args.ticks)
-        print(f"world step, {r:3d} robots: {dt * 1e3:.3f} ms per tick ({dt / 0.04 * 100:.1f} % of a 25 Hz tick)")
+        print(
+            f"world step, {r:3d} robots: {dt * 1e3:.3f} ms per tick ({dt / 0.04 * 100:.1f} % of a 25 Hz tick)"
+        )
 
 
 if __name__ == "__main__":

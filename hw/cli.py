@@ -17,21 +17,33 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     drive.add_argument("--lcm", default=DEFAULT_URL, metavar="URL", help=f"LCM URL (default {DEFAULT_URL})")
-    drive.add_argument("--vx", type=float, default=0.0, help="m/s (body x forward, or world x with --frame world)")
+    drive.add_argument(
+        "--vx", type=float, default=0.0, help="m/s (body x forward, or world x with --frame world)"
+    )
     drive.add_argument("--vy", type=float, default=0.0, help="m/s (body y left, or world y)")
     drive.add_argument("--wz", type=float, default=0.0, help="rad/s, counter-clockwise")
-    drive.add_argument("--frame", choices=("body", "world"), default="body", help="frame of vx, vy (default body)")
+    drive.add_argument(
+        "--frame", choices=("body", "world"), default="body", help="frame of vx, vy (default body)"
+    )
     drive.add_argument("--duration", type=float, default=1.0, help="seconds to drive (default 1)")
     drive.add_argument("--rate", type=float, default=10.0, help="command rate in Hz (default 10)")
     drive.add_argument("--kinematics", choices=("omni", "differential"), default="omni")
     drive.add_argument("--pose-source", choices=("slam", "odometry"), default="slam")
     drive.add_argument("--max-linear", type=float, default=0.6, help="m/s limit (default 0.6)")
     drive.add_argument("--max-angular", type=float, default=2.0, help="rad/s limit (default 2)")
-    drive.add_argument("--stale-pose", type=float, default=0.5, help="s without pose before stopping (default 0.5)")
+    drive.add_argument(
+        "--stale-pose", type=float, default=0.5, help="s without pose before stopping (default 0.5)"
+    )
     drive.add_argument("--no-pose", action="store_true", help="drive without waiting for or checking a pose")
-    drive.add_argument("--wait-pose", type=float, default=5.0, help="s to wait for the first pose (default 5)")
-    drive.add_argument("--settle", type=float, default=0.3, help="s to wait after stopping before reading the pose")
-    drive.add_argument("--record", metavar="PATH", help="record this process's LCM traffic to an LCM log file")
+    drive.add_argument(
+        "--wait-pose", type=float, default=5.0, help="s to wait for the first pose (default 5)"
+    )
+    drive.add_argument(
+        "--settle", type=float, default=0.3, help="s to wait after stopping before reading the pose"
+    )
+    drive.add_argument(
+        "--record", metavar="PATH", help="record this process's LCM traffic to an LCM log file"
+    )
     drive.set_defaults(handler=_drive)
 
     wd = subparsers.add_parser(
@@ -44,10 +56,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     wd.add_argument("--lcm", default=DEFAULT_URL, metavar="URL", help=f"LCM URL (default {DEFAULT_URL})")
-    wd.add_argument("--timeout", type=float, default=0.5, help="s without heartbeat before zeroing (default 0.5)")
+    wd.add_argument(
+        "--timeout", type=float, default=0.5, help="s without heartbeat before zeroing (default 0.5)"
+    )
     wd.add_argument("--heartbeat-channel", default="STEINSWARM_HEARTBEAT")
     wd.add_argument("--command-channel", default="MBOT_VEL_CMD")
-    wd.add_argument("--duration", type=float, help="exit after this many seconds (default: run until signalled)")
+    wd.add_argument(
+        "--duration", type=float, help="exit after this many seconds (default: run until signalled)"
+    )
     wd.set_defaults(handler=_watchdog)
 
 
@@ -104,7 +120,9 @@ def _drive(args: argparse.Namespace) -> int:
                         robot.drive(args.vx, args.vy, args.wz)
                     sent += 1
                     with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(stop.wait(), timeout=min(1.0 / args.rate, end_at - loop.time()))
+                        await asyncio.wait_for(
+                            stop.wait(), timeout=min(1.0 / args.rate, end_at - loop.time())
+                        )
                 robot.stop()
                 result["commands"] = sent
                 result["interrupted"] = stop.is_set()
@@ -153,7 +171,9 @@ def _watchdog(args: argparse.Namespace) -> int:
                 heartbeat_channel=args.heartbeat_channel,
                 command_channel=args.command_channel,
                 stop=stop,
-                on_trip=lambda n: print(f"watchdog: heartbeat lost, zeroed {args.command_channel} ({n})", flush=True),
+                on_trip=lambda n: print(
+                    f"watchdog: heartbeat lost, zeroed {args.command_channel} ({n})", flush=True
+                ),
             )
         except HwError as exc:
             print(f"error: {exc}", file=sys.stderr)

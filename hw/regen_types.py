@@ -75,7 +75,9 @@ def differences(generated: Path, committed: Path = BINDINGS_DIR) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hw.regen_types", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--check", action="store_true", help="only compare; exit 1 when the bindings are stale")
+    parser.add_argument(
+        "--check", action="store_true", help="only compare; exit 1 when the bindings are stale"
+    )
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         fresh = generate(Path(tmp))

@@ -82,7 +82,9 @@ class RobotConfig:
                 raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
         for name in ("stale_pose_s", "command_timeout_s"):
             value = getattr(self, name)
-            if value is not None and not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            if value is not None and not (
+                isinstance(value, int | float) and math.isfinite(value) and value > 0
+            ):
                 raise ConfigError(f"{name} must be a positive number or None, got {value!r}")
         if not (isinstance(self.heartbeat_hz, int | float) and 0 <= self.heartbeat_hz < 1000):
             raise ConfigError(f"heartbeat_hz must be in [0, 1000), got {self.heartbeat_hz!r}")

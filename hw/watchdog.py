@@ -39,8 +39,12 @@ class WatchdogCore:
     trips: int = 0
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.timeout_s, int | float) and math.isfinite(self.timeout_s) and self.timeout_s > 0):
-            raise ConfigError(f"watchdog timeout must be a positive number of seconds, got {self.timeout_s!r}")
+        if not (
+            isinstance(self.timeout_s, int | float) and math.isfinite(self.timeout_s) and self.timeout_s > 0
+        ):
+            raise ConfigError(
+                f"watchdog timeout must be a positive number of seconds, got {self.timeout_s!r}"
+            )
         if not (isinstance(self.zero_repeats, int) and self.zero_repeats >= 1):
             raise ConfigError(f"zero_repeats must be an int >= 1, got {self.zero_repeats!r}")
 

@@ -17,6 +17,7 @@ so one code path serves both. Pure torch, no I/O.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple

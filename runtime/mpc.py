@@ -307,7 +307,9 @@ class Planner:
         idx = torch.as_tensor(senders, dtype=torch.long)
         n = state.controls.shape[1]
         total = state.log_phi + state.log_in.sum(1)  # B N
-        return NeighbourData(state.pos[idx].view(len(senders), n, -1, 2), total[idx], state.log_in[idx, receiver])
+        return NeighbourData(
+            state.pos[idx].view(len(senders), n, -1, 2), total[idx], state.log_in[idx, receiver]
+        )
 
     # ------------------------------------------------------------------ estimates
 

@@ -34,7 +34,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--actuation-scale", type=float, default=0.0, help="relative std of realized velocity")
     p.add_argument("--actuation-additive", type=float, default=0.0, help="additive velocity std (m/s, rad/s)")
-    p.add_argument("--odometry-drift", type=float, default=0.0, help="odometry velocity error std (m/s, rad/s)")
+    p.add_argument(
+        "--odometry-drift", type=float, default=0.0, help="odometry velocity error std (m/s, rad/s)"
+    )
     p.add_argument("--slam-xy-std", type=float, default=0.0, help="SLAM position noise std (m)")
     p.add_argument("--slam-theta-std", type=float, default=0.0, help="SLAM heading noise std (rad)")
     p.add_argument("--command-latency", type=float, default=0.0, help="s before a command takes effect")

@@ -188,7 +188,9 @@ class World:
         rad = np.array([self.bodies[i].radius for i in ids])  # R
         touching: set[tuple[str, int, int]] = set()
         if len(ids) > 1:
-            gap = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1) - (rad[:, None] + rad[None, :])  # R R
+            gap = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1) - (
+                rad[:, None] + rad[None, :]
+            )  # R R
             a_idx, b_idx = np.triu_indices(len(ids), k=1)  # P, P
             pair_gap = gap[a_idx, b_idx]  # P
             if self._pair_ids != ids:
@@ -218,7 +220,9 @@ class World:
         a_idx, b_idx = np.triu_indices(len(ids), k=1)
         return {(ids[a], ids[b]): float(g) for a, b, g in zip(a_idx, b_idx, self._min_gap, strict=True)}
 
-    async def run(self, duration: float | None = None, stop: asyncio.Event | None = None, max_catchup: int = 5) -> None:
+    async def run(
+        self, duration: float | None = None, stop: asyncio.Event | None = None, max_catchup: int = 5
+    ) -> None:
         """Step in real time on the event loop until `duration` seconds passed or `stop` is set.
 
         Ticks are scheduled on absolute deadlines, so the rate does not drift. If the loop falls more than

@@ -21,7 +21,9 @@ def netns_unavailable() -> str | None:
     """None if `unshare -n` works here, else the reason to skip."""
     if shutil.which("unshare") is None or shutil.which("ip") is None:
         return "unshare or ip not installed: cannot make a private network namespace for udpm"
-    probe = subprocess.run(["unshare", "-n", "sh", "-c", NETNS_SETUP], capture_output=True, text=True, timeout=10)
+    probe = subprocess.run(
+        ["unshare", "-n", "sh", "-c", NETNS_SETUP], capture_output=True, text=True, timeout=10
+    )
     if probe.returncode != 0:
         return f"cannot create a private network namespace (unshare -n): {probe.stderr.strip()[:200]}"
     return None

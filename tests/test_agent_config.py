@@ -78,5 +78,5 @@ def test_bad_file_names_the_file(tmp_path):
         load_config(tmp_path / "missing.toml")
     p = tmp_path / "bad.toml"
     p.write_text("robot_id = = 3")
-    with pytest.raises(ConfigError, match="bad.toml: not valid TOML"):
+    with pytest.raises(ConfigError, match=r"bad\.toml: not valid TOML"):
         load_config(p)

@@ -7,13 +7,13 @@ import subprocess
 
 import lcm
 import pytest
+from tests.hwtest_util import UNIT
 
 from hw.errors import AdapterClosed, ConfigError
 from hw.lcm_adapter import LcmAdapter
 from hw.mbot_lcm_msgs import pose2D_t, twist2D_t
 from hw.record import LcmRecorder
 from hw.regen_types import LcmGenMissing, find_lcm_tool
-from tests.hwtest_util import UNIT
 
 
 def pose(x: float, utime: int = 0) -> pose2D_t:
@@ -167,7 +167,9 @@ def test_recorder_writes_a_log_lcm_logplayer_plays(tmp_path) -> None:
     except LcmGenMissing as exc:
         pytest.skip(str(exc))
     replay = tmp_path / "replay.lcmlog"
-    subprocess.run([player, "-s", "100", "-l", f"file://{replay}?mode=w", str(path)], check=True, timeout=30 * UNIT)
+    subprocess.run(
+        [player, "-s", "100", "-l", f"file://{replay}?mode=w", str(path)], check=True, timeout=30 * UNIT
+    )
     assert [(e.channel, e.data) for e in lcm.EventLog(str(replay), "r")] == sent
 
 

@@ -6,7 +6,6 @@ import json
 import re
 
 import pytest
-
 from tests.hwtest_util import REPO_ROOT, UNIT, netns_unavailable, run_in_netns
 
 SCENARIOS = str(REPO_ROOT / "tests" / "netns_lcm_scenarios.py")

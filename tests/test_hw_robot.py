@@ -7,6 +7,7 @@ import contextlib
 import math
 
 import pytest
+from tests.hwtest_util import UNIT
 
 from hw.channels import MBOT_VEL_CMD, STEINSWARM_HEARTBEAT
 from hw.errors import CommandError, ConfigError, PoseTimeout
@@ -17,7 +18,6 @@ from hw.robot import MBotInterface, RobotConfig
 from hw.watchdog import WatchdogCore, run_watchdog
 from sim_hw.mbot import SimConfig, SimMBot
 from sim_hw.world import World
-from tests.hwtest_util import UNIT
 
 
 class Rig:
@@ -137,7 +137,9 @@ async def test_velocity_limits(rig: Rig) -> None:
         assert sent == pytest.approx((0.3, 0.4, -1.0))
         await asyncio.sleep(0.05 * UNIT)
         assert any(tw == pytest.approx((0.3, 0.4, -1.0)) for _, tw in rig.commands)
-        assert all(math.hypot(vx, vy) <= 0.5 + 1e-6 and abs(wz) <= 1.0 + 1e-6 for _, (vx, vy, wz) in rig.commands)
+        assert all(
+            math.hypot(vx, vy) <= 0.5 + 1e-6 and abs(wz) <= 1.0 + 1e-6 for _, (vx, vy, wz) in rig.commands
+        )
 
 
 async def test_stale_pose_zeroes_within_configured_time(rig: Rig) -> None:

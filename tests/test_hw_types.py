@@ -61,7 +61,9 @@ def test_variable_length_and_nested_round_trip() -> None:
         path.path.append(p)
     back = m.path2D_t.decode(path.encode())
     assert back.path_length == 4
-    assert [(q.utime, q.x, q.y, q.theta) for q in back.path] == [(k, k * 0.5, -k * 0.25, k * 0.125) for k in range(4)]
+    assert [(q.utime, q.x, q.y, q.theta) for q in back.path] == [
+        (k, k * 0.5, -k * 0.25, k * 0.125) for k in range(4)
+    ]
     lidar = m.lidar_t()
     lidar.utime, lidar.num_ranges = 9, 3
     lidar.ranges, lidar.thetas = [1.0, 2.5, 4.0], [0.0, 0.5, 1.0]

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from tests.hwtest_util import UNIT
 
 from hw.channels import MBOT_ODOMETRY, MBOT_ODOMETRY_RESET, MBOT_TIMESYNC, MBOT_VEL, MBOT_VEL_CMD, SLAM_POSE
 from hw.lcm_adapter import LcmAdapter
@@ -14,7 +15,6 @@ from hw.mbot_lcm_msgs import pose2D_t, timestamp_t, twist2D_t
 from sim_hw.errors import SimConfigError
 from sim_hw.mbot import NoiseConfig, SimConfig, SimMBot
 from sim_hw.world import Circle, Rect, World
-from tests.hwtest_util import UNIT
 
 
 class Bus:

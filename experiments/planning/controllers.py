@@ -40,7 +40,7 @@ class SVBPController:
         import torch
 
         from runtime.costs import CostWeights
-        from runtime.mpc import SVBPMPC, MPCConfig
+        from runtime.mpc import MPCConfig, SVBPMPC
 
         torch.set_num_threads(1)
         opts = dict(self.options)
@@ -95,9 +95,7 @@ class ORCAController:
             else:  # circumscribed 16-gon, counter-clockwise
                 n = 16
                 rr = o.radius / math.cos(math.pi / n)
-                poly = [
-                    (cx + rr * math.cos(2 * math.pi * k / n), cy + rr * math.sin(2 * math.pi * k / n)) for k in range(n)
-                ]
+                poly = [(cx + rr * math.cos(2 * math.pi * k / n), cy + rr * math.sin(2 * math.pi * k / n)) for k in range(n)]
             sim.add_obstacle(poly)
         sim.process_obstacles()
         self.sim = sim

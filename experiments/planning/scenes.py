@@ -79,9 +79,7 @@ def load_scene(name_or_path: str | Path) -> Scene:
     if path.suffix != ".toml" and not path.exists():
         shipped = resources.files("experiments.planning") / "scenes" / f"{name_or_path}.toml"
         if not shipped.is_file():
-            raise SceneError(
-                f"no scene file {name_or_path!r} and no shipped scene of that name (have: {scene_names()})"
-            )
+            raise SceneError(f"no scene file {name_or_path!r} and no shipped scene of that name (have: {scene_names()})")
         return parse_scene(shipped.read_text(), str(name_or_path))
     try:
         text = path.read_text()
