@@ -40,7 +40,7 @@ class SVBPController:
         import torch
 
         from runtime.costs import CostWeights
-        from runtime.mpc import MPCConfig, SVBPMPC
+        from runtime.mpc import SVBPMPC, MPCConfig
 
         torch.set_num_threads(1)
         opts = dict(self.options)
@@ -95,7 +95,9 @@ class ORCAController:
             else:  # circumscribed 16-gon, counter-clockwise
                 n = 16
                 rr = o.radius / math.cos(math.pi / n)
-                poly = [(cx + rr * math.cos(2 * math.pi * k / n), cy + rr * math.sin(2 * math.pi * k / n)) for k in range(n)]
+                poly = [
+                    (cx + rr * math.cos(2 * math.pi * k / n), cy + rr * math.sin(2 * math.pi * k / n)) for k in range(n)
+                ]
             sim.add_obstacle(poly)
         sim.process_obstacles()
         self.sim = sim
@@ -107,7 +109,8 @@ class ORCAController:
             sim.set_agent_velocity(i, (float(x[2]), float(x[3])))
             to_goal = self.goals[i] - x[:2]
             d = float(np.linalg.norm(to_goal))
-            speed = min(self.max_speed, d / self.dt)  # arrive without overshoot
+            # arrive without overshoot: no faster than the simulator's deceleration (5 m/s^2) can stop in d
+            speed = min(self.max_speed, d / self.dt, math.sqrt(2.0 * 4.0 * d))
             pref = to_goal / d * speed if d > 1e-9 else np.zeros(2)
             sim.set_agent_pref_velocity(i, (float(pref[0]), float(pref[1])))
         sim.do_step()
