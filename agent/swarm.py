@@ -268,7 +268,7 @@ class Monitor:
         self.tracks: dict[int, list[tuple[float, float, float]]] = {i: [] for i in urls}
         self.status: dict[int, dict] = {}
 
-    async def connect(self, timeout: float) -> None:
+    async def connect(self, timeout: float, procs: list[Proc] | None = None) -> None:
         from bridge.client import BridgeClient
         from bridge.protocol import BridgeError
 
@@ -282,6 +282,11 @@ class Monitor:
                     break
                 except BridgeError as exc:
                     await c.close()
+                    for p in procs or []:
+                        if p.popen.poll() is not None:
+                            raise AgentError(
+                                f"agent {p.id} exited with {p.popen.returncode}; see {p.log_path}"
+                            ) from exc
                     if time.monotonic() > deadline:
                         raise AgentError(f"robot {i} at {url} did not come up: {exc}") from exc
                     await asyncio.sleep(0.2)
@@ -346,7 +351,7 @@ async def run_swarm(
     monitor = Monitor({i: f"ws://127.0.0.1:{ports[i]}" for i in range(n)}, token)
     t0 = time.time()
     try:
-        await monitor.connect(startup_timeout)
+        await monitor.connect(startup_timeout, procs)
         # Start together once every agent is initialized and has heard every neighbour.
         deadline = time.monotonic() + startup_timeout
         while True:
@@ -414,7 +419,10 @@ async def run_swarm(
     }
     (run_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     if plots:
-        plot_run(scene, grid, pos, goals, run_dir)
+        try:
+            plot_run(scene, grid, pos, goals, run_dir)
+        except ImportError:
+            print("matplotlib is not installed (pip install 'steinswarm[experiments]'): no plots", file=sys.stderr)
     if progress:
         ok = "all reached" if result["all_reached"] else "NOT all reached"
         col = "collision!" if result["any_collision"] else "no collision"
