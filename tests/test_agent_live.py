@@ -100,8 +100,9 @@ async def test_bad_beliefs_are_dropped_and_counted():
     try:
         await _until(lambda: agent.links[0].client is not None)
         await asyncio.sleep(0.1)
+        pos = np.zeros((50, 11, 2), np.float32) + np.array([0.5, 0.0], np.float32)  # 0.5 m ahead
         good = sm.BeliefSummary(
-            1, 1, agent.clock(), 0.25, [*np.zeros((50, 11, 2), np.float32), 0.5, 0.0],
+            1, 1, agent.clock(), 0.25, pos,
             np.zeros(50, np.float32), np.zeros((1, 50), np.float32), np.array([0]),
         )  # fmt: skip
         bad_shape = dict(sm.encode(good), positions=np.zeros((50, 9, 3), np.float32))
