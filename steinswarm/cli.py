@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "hw.cli",  # drive, watchdog
     "sim_hw.cli",  # sim
     "experiments.planning.cli",  # plan
+    "agent.cli",  # agent, swarm
 ]
 
 
