@@ -16,6 +16,7 @@ from steinswarm import __version__
 # Modules that contribute subcommands, in the order `--help` lists them.
 COMMAND_MODULES = [
     "runtime.cli",  # demo, bench core
+    "experiments.perception.cli",  # perception (paper section V)
 ]
 
 
