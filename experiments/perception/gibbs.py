@@ -7,6 +7,9 @@ whole colour class of every chain in one batched step. Each update is one Metrop
 - an independence proposal from the node's own unary mixture, accepted with the ratio of the pairwise terms only
   (phi cancels against the proposal), which lets a node jump between far-apart modes in one move;
 - a Gaussian random walk, accepted with the ratio of the full conditional, which explores inside a mode.
+After each sweep one neighbourhood (a node and its neighbours, in turn) is redrawn jointly from its unaries and
+accepted on the pairwise terms: that move lets a group of robots leave a consistently misplaced joint mode, which
+single-site moves only escape after thousands of sweeps.
 
 Convergence check: the chains are split into two halves started differently (half A from the unaries, half B
 uniformly over the map); `SampleSet.diagnostics` holds the MMD^2 between the two halves per node, next to the MMD^2
@@ -40,6 +43,7 @@ class GibbsSettings:
     rw_std: float = 0.3
     p_independent: float = 0.5
     floor_n: int = 50
+    block_moves: bool = True  # one neighbourhood redraw per sweep (see `_block_move`)
 
     def __post_init__(self) -> None:
         if self.chains < 4 or self.chains % 2:
@@ -183,7 +187,8 @@ def run_chains(mrf: MixtureMRF, x: torch.Tensor, sweeps: int, settings: GibbsSet
     c = x.shape[0]
     accepted = x.new_zeros(mrf.num_nodes)
     x = x.clone()
-    for _ in range(sweeps):
+    blocks = _blocks(mrf)
+    for sweep in range(sweeps):
         for p in plans:
             cur = x[:, p.nodes]  # C Vc D
             vc = len(p.nodes)
@@ -202,7 +207,32 @@ def run_chains(mrf: MixtureMRF, x: torch.Tensor, sweeps: int, settings: GibbsSet
             take = log_u < log_ratio  # C Vc
             x[:, p.nodes] = torch.where(take.unsqueeze(-1), prop, cur)
             accepted[p.nodes] += take.sum(0)
+        if settings.block_moves:
+            x = _block_move(mrf, x, blocks[sweep % len(blocks)], gen)
     return x, accepted / (c * sweeps)
+
+
+def _blocks(mrf: MixtureMRF) -> list[torch.Tensor]:
+    """One block per node: the node and its neighbours."""
+    nbrs = [{v} for v in range(mrf.num_nodes)]
+    for a, b in mrf.edges.tolist():
+        nbrs[a].add(b)
+        nbrs[b].add(a)
+    return [torch.tensor(sorted(n)) for n in nbrs]
+
+
+def _block_move(mrf: MixtureMRF, x: torch.Tensor, block: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Redraw a whole neighbourhood from its unaries at once; the unaries cancel, so the pairwise terms of the
+    whole graph decide. Single-site moves cannot leave a joint mode in which a group of robots is consistently
+    misplaced (each robot alone would break its ranges to the others); this move can."""
+    c = x.shape[0]
+    prop = x.clone()
+    prop[:, block] = mrf.sample_unary(c, gen, block)  # C B D
+    a, b = mrf.edges[:, 0], mrf.edges[:, 1]
+    idx = torch.arange(mrf.edges.shape[0])
+    log_ratio = (mrf.log_pairwise(prop[:, a], prop[:, b], idx) - mrf.log_pairwise(x[:, a], x[:, b], idx)).sum(-1)
+    take = torch.log(torch.rand(c, generator=gen, dtype=x.dtype)) < log_ratio  # C
+    return torch.where(take[:, None, None], prop, x)
 
 
 @dataclass
