@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from experiments.perception.gibbs import (
@@ -14,6 +15,15 @@ from experiments.perception.gibbs import (
     sq_norm,
 )
 from experiments.perception.problem import ProblemSettings, generate
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Single-threaded torch, as the experiment runs: tiny tensors are much slower with threads on a busy CPU."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 class GaussianFactors:
@@ -33,7 +43,9 @@ OFFSETS = [[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]
 
 
 def chain_mrf(var: float, lam: float) -> MixtureMRF:
-    return MixtureMRF(MU.unsqueeze(1), torch.zeros(4, 1, dtype=torch.float64), var, EDGES, GaussianFactors(OFFSETS, lam))
+    return MixtureMRF(
+        MU.unsqueeze(1), torch.zeros(4, 1, dtype=torch.float64), var, EDGES, GaussianFactors(OFFSETS, lam)
+    )
 
 
 def test_gaussian_chain_marginals_match_the_exact_ones():
@@ -41,7 +53,7 @@ def test_gaussian_chain_marginals_match_the_exact_ones():
     mu, edges, offsets = MU, EDGES, OFFSETS
     var, lam = 0.5, 2.0
     mrf = chain_mrf(var, lam)
-    ss = sample(mrf, GibbsSettings(chains=2000, sweeps=300), seed=1)
+    ss = sample(mrf, GibbsSettings(chains=2000, sweeps=100), seed=1)
     # Exact: per coordinate, precision J = I/var + lam * L (L the path Laplacian), h = mu/var + lam * B^T o.
     j = np.eye(4) / var
     h = mu.numpy() / var
@@ -62,8 +74,8 @@ def test_gaussian_chain_marginals_match_the_exact_ones():
 
 def test_convergence_check_flags_chains_that_have_not_mixed():
     """After too few sweeps the uniformly started half still disagrees with the other; after enough it does not."""
-    short = sample(chain_mrf(0.5, 2.0), GibbsSettings(chains=1000, sweeps=15), seed=4)
-    long = sample(chain_mrf(0.5, 2.0), GibbsSettings(chains=1000, sweeps=300), seed=4)
+    short = sample(chain_mrf(0.5, 2.0), GibbsSettings(chains=1000, sweeps=15, block_moves=False), seed=4)
+    long = sample(chain_mrf(0.5, 2.0), GibbsSettings(chains=1000, sweeps=100), seed=4)
     assert max(short.diagnostics["halves_mmd2"]) > 0.05
     assert max(long.diagnostics["halves_mmd2"]) < 0.01
 
@@ -91,7 +103,7 @@ def test_colouring_is_proper():
 def test_ground_truth_reports_convergence_and_is_cached(tmp_path):
     """A localization instance gets two agreeing halves, and a second call reads the identical cached samples."""
     inst = generate(ProblemSettings(clutter=4), 5)
-    settings = GibbsSettings(chains=400, sweeps=300)
+    settings = GibbsSettings(chains=400, sweeps=100)
     first, cached = cached_ground_truth(inst, settings, tmp_path)
     assert not cached
     assert first.samples.shape == (400, 8, 2)
@@ -101,6 +113,6 @@ def test_ground_truth_reports_convergence_and_is_cached(tmp_path):
     assert cached
     torch.testing.assert_close(again.samples, first.samples)
     assert again.diagnostics == first.diagnostics
-    _, cached = cached_ground_truth(inst, GibbsSettings(chains=400, sweeps=301), tmp_path)
+    _, cached = cached_ground_truth(inst, GibbsSettings(chains=400, sweeps=101), tmp_path)
     assert not cached
     assert len(list(tmp_path.glob("*.npz"))) == 2

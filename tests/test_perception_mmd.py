@@ -11,6 +11,15 @@ from experiments.perception.mmd import GroundTruthKernel, keep_mask, median_sq_b
 from experiments.perception.problem import PerceptionError, ProblemSettings, build_graph, generate
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Single-threaded torch, as the experiment runs: tiny tensors are much slower with threads on a busy CPU."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def test_mmd_is_zero_in_expectation_for_one_distribution():
     """Over many draws from one law the unbiased MMD^2 averages to 0 within 4 standard errors."""
     gen = torch.Generator().manual_seed(0)
@@ -78,8 +87,7 @@ def test_normalized_uniform_messages_change_nothing_but_the_scale():
 
 def test_normalized_uniform_messages_stay_finite_on_a_loopy_graph():
     """With the work-around, 100 uniform-weighted SVBP iterations on an 8-robot instance give finite weights."""
-    from runtime import infer
-    from runtime import messages
+    from runtime import infer, messages
 
     original = messages.coefficients
     inst = generate(ProblemSettings(clutter=8), 0)

@@ -53,7 +53,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="particle counts of the particle sweep, run without clutter and at --particle-clutter "
         "(default 25,50,100; '' to skip)",
     )
-    p.add_argument("--particle-clutter", type=int, default=None, help="noisy level of the particle sweep (default: max)")
+    p.add_argument(
+        "--particle-clutter", type=int, default=None, help="noisy level of the particle sweep (default: max)"
+    )
     p.add_argument("--seed", type=int, default=0, help="base seed: with the run index it fixes each instance")
     p.add_argument(
         "--methods",

@@ -38,8 +38,15 @@ def plot_vs_clutter(summary: list[dict], particles: int, metric: str, path: Path
     for m in _methods(rows):
         rs = sorted((s for s in rows if s["method"] == m), key=lambda s: s["clutter"])
         x = [s["clutter"] for s in rs]
-        ax.errorbar(x, [s[metric] for s in rs], yerr=[s[f"{metric}_sem"] for s in rs], marker="o", capsize=3,
-                    label=m, color=COLOURS.get(m))
+        ax.errorbar(
+            x,
+            [s[metric] for s in rs],
+            yerr=[s[f"{metric}_sem"] for s in rs],
+            marker="o",
+            capsize=3,
+            label=m,
+            color=COLOURS.get(m),
+        )
     if metric == "mmd2":
         floor = sorted({(s["clutter"], s["gt_floor_mmd2"]) for s in rows})
         ax.plot([f[0] for f in floor], [f[1] for f in floor], "k:", label="50 true samples")
@@ -63,9 +70,16 @@ def plot_vs_particles(summary: list[dict], noisy: int, path: Path) -> None:
         rows = _rows(summary, clutter=clutter)
         for m in _methods(rows):
             rs = sorted((s for s in rows if s["method"] == m), key=lambda s: s["particles"])
-            ax.errorbar([s["particles"] for s in rs], [s["error"] for s in rs], yerr=[s["error_sem"] for s in rs],
-                        linestyle=style, marker="o", capsize=3, color=COLOURS.get(m),
-                        label=f"{m}, clutter {clutter}")
+            ax.errorbar(
+                [s["particles"] for s in rs],
+                [s["error"] for s in rs],
+                yerr=[s["error_sem"] for s in rs],
+                linestyle=style,
+                marker="o",
+                capsize=3,
+                color=COLOURS.get(m),
+                label=f"{m}, clutter {clutter}",
+            )
         if clutter == noisy == 0:
             break
     ax.set_xlabel("particles per node")

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from experiments.perception.mmd import median_sq_bandwidth, mmd2_unbiased
-from experiments.perception.problem import Instance, PerceptionError, distance_log_pairwise
+from experiments.perception.problem import Instance, PerceptionError
 
 
 @dataclass(frozen=True)

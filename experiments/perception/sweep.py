@@ -201,6 +201,17 @@ def load_records(path: Path) -> list[dict]:
     return records
 
 
+def _drop_torn_tail(path: Path) -> None:
+    """Cut a last line without its newline (a write interrupted mid-record), so appends start on a fresh line."""
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    data = path.read_bytes()
+    if data.endswith(b"\n"):
+        return
+    with path.open("r+b") as fh:
+        fh.truncate(data.rfind(b"\n") + 1)
+
+
 def run_sweep(
     cfg: SweepConfig,
     out: Path,
@@ -213,6 +224,7 @@ def run_sweep(
     results = out / "runs.jsonl"
     cache_dir = out / "gibbs" if cache_dir is None else cache_dir
     existing = {r["key"]: r for r in load_records(results) if "key" in r}
+    _drop_torn_tail(results)
     todo = tasks(cfg)
     keys = {t: task_key(cfg, t) for t in todo}
     pending = [t for t in todo if keys[t] not in existing]
@@ -229,8 +241,9 @@ def run_sweep(
             t0 = time.perf_counter()
             gt, cached = cached_ground_truth(inst, cfg.gibbs, cache_dir)
             halves = max(gt.diagnostics["halves_mmd2"])
+            took = "cached" if cached else f"{time.perf_counter() - t0:.1f} s"
             log(
-                f"  ground truth clutter={clutter} run={run}: {'cached' if cached else f'{time.perf_counter() - t0:.1f} s'}"
+                f"  ground truth clutter={clutter} run={run}: {took}"
                 f", halves MMD^2 max {halves:.4f}, 50-sample floor {np.mean(gt.diagnostics['floor_mmd2']):.4f}"
             )
             kernels = [GroundTruthKernel(gt.node(v), gt.bandwidth[v]) for v in range(inst.num_nodes)]
@@ -278,6 +291,7 @@ def summarize(records: list[dict]) -> list[dict]:
     for r in records:
         groups.setdefault((r["method"], r["clutter"], r["particles"]), []).append(r)
     out = []
+
     def order(item):
         method, clutter, particles = item[0]
         rank = METHOD_NAMES.index(method) if method in METHOD_NAMES else len(METHOD_NAMES)
