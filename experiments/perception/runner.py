@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 from experiments.perception.gibbs import GibbsSettings, cached_ground_truth
@@ -101,7 +102,7 @@ def run_command(args: argparse.Namespace) -> int:
             "noisy_level": cfg.noisy_level,
             "seed": cfg.seed,
             "methods": {m: cfg.specs[m].as_dict() for m in cfg.methods},
-            "gibbs": vars(cfg.gibbs) if hasattr(cfg.gibbs, "__dict__") else None,
+            "gibbs": asdict(cfg.gibbs),
         },
     }
     text = json.dumps(payload, indent=1)
