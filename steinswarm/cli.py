@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "sim_hw.cli",  # sim
     "experiments.planning.cli",  # plan
     "agent.cli",  # agent, swarm
+    "experiments.perception.cli",  # perception (paper section V)
 ]
 
 
