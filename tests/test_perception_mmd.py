@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from experiments.perception.compat import normalized_uniform_messages
 from experiments.perception.mmd import GroundTruthKernel, keep_mask, median_sq_bandwidth, mmd2_unbiased
-from experiments.perception.problem import PerceptionError, ProblemSettings, build_graph, generate
+from experiments.perception.problem import PerceptionError
 
 
 @pytest.fixture(autouse=True)
@@ -68,30 +67,3 @@ def test_mmd_rejects_bad_shapes():
     """Mismatched dimensions raise a PerceptionError naming both shapes."""
     with pytest.raises(PerceptionError, match=r"\(3, 2\)"):
         mmd2_unbiased(torch.zeros(3, 2), torch.zeros(4, 3), 1.0)
-
-
-def test_normalized_uniform_messages_change_nothing_but_the_scale():
-    """On a tree and few iterations the normalized uniform messages give the runtime's own beliefs."""
-    from runtime import infer
-
-    inst = generate(ProblemSettings(nodes=4, clutter=3), 11)
-    g = build_graph(inst)
-    kw = {"method": "svbp", "weighting": "uniform", "iterations": 5, "num_particles": 20, "seed": 3}
-    ref = infer(g, dtype=torch.float64, **kw)
-    with normalized_uniform_messages():
-        got = infer(g, dtype=torch.float64, **kw)
-    for name in ref.particles:
-        torch.testing.assert_close(got.particles[name], ref.particles[name], rtol=1e-6, atol=1e-8)
-        torch.testing.assert_close(got.log_weights[name], ref.log_weights[name], rtol=1e-6, atol=1e-6)
-
-
-def test_normalized_uniform_messages_stay_finite_on_a_loopy_graph():
-    """With the work-around, 100 uniform-weighted SVBP iterations on an 8-robot instance give finite weights."""
-    from runtime import infer, messages
-
-    original = messages.coefficients
-    inst = generate(ProblemSettings(clutter=8), 0)
-    with normalized_uniform_messages():
-        b = infer(build_graph(inst), method="svbp", weighting="uniform", iterations=100, num_particles=20, seed=0)
-    assert messages.coefficients is original  # restored after the block
-    assert all(bool(torch.isfinite(w).all()) for w in b.log_weights.values())

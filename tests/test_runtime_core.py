@@ -270,3 +270,28 @@ def test_nan_during_inference_names_the_node():
     g.add_node("x", 1, lambda x: torch.where(x > 0.5, torch.full_like(x, float("nan")), x).sum(-1))
     with pytest.raises(GraphError, match="node 'x' is NaN"):
         infer(g, "svbp", num_particles=4, iterations=50, init={"x": torch.zeros(4, 1)}, step_size=0.2)
+
+
+def test_uniform_messages_stay_bounded_on_a_loopy_graph():
+    """Equal-weight (paper) messages are normalized over the sender's particles, so on a graph with loops they
+    stay bounded: a log-average of psi (unnormalized, log m grows geometrically, ~1e29 after 100 iterations on
+    8 robots, then NaN)."""
+    gen = torch.Generator().manual_seed(0)
+    pos = torch.rand(8, 2, generator=gen) * 4.0
+    g = FactorGraph()
+    for s in range(8):
+        means = torch.cat([pos[s : s + 1], torch.rand(3, 2, generator=gen) * 4])
+        g.add_node(s, 2, GaussianMixture(means, cov=0.1), init=(0.0, 4.0))
+    for a in range(8):
+        for b in range(a + 1, 8):
+            g.add_edge(a, b, DistancePairwise(float((pos[a] - pos[b]).norm())))
+    cg = compile_graph(g)
+    xs = initial_particles(g, cg, 20, None, gen, torch.float32)
+    algo = SVBP(cg, SVBPOptions(weighting="uniform"))
+    state = algo.init(xs, gen)
+    for _ in range(100):
+        state, _ = algo.step(state)
+    worst_log_psi = 32.0  # alpha (max distance 4 sqrt 2)^2
+    assert float(state.log_msgs.abs().max()) <= worst_log_psi
+    b = infer(g, "pbp", num_particles=20, iterations=100, seed=0, weighting="uniform")
+    assert all(bool(torch.isfinite(w).all()) for w in b.log_weights.values())

@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from experiments.perception.compat import normalized_uniform_messages
 from experiments.perception.gibbs import GibbsSettings, cached_ground_truth
 from experiments.perception.mmd import GroundTruthKernel, keep_mask
 from experiments.perception.problem import (
@@ -31,7 +30,7 @@ from experiments.perception.problem import (
     node_name,
 )
 
-METHOD_NAMES = ("svbp", "svbp-uniform", "pbp", "pbp-uniform")
+METHOD_NAMES = ("svbp", "svbp-uniform", "svbp-density", "pbp", "pbp-uniform")
 
 
 @dataclass(frozen=True)
@@ -59,12 +58,14 @@ def method_specs(
 
     SVBP: Adam, step 0.05, particles under 1 % of the best weight re-seeded every 20 iterations (the settings
     chosen by the tuning in docs/perception.md); PBP: jitter 0.05 then multinomial resampling every iteration.
-    `-uniform` variants use the paper's equal-weight messages, the others importance-corrected (belief) ones.
+    `-uniform` variants use the paper's equal-weight messages, `-density` the runtime's density-corrected ones
+    (proposal = the particles' kernel density), the others importance-corrected (belief) ones.
     """
     svbp = {"optimizer": optimizer, "step_size": step_size, "reset_every": reset_every, "reset_threshold": 0.01}
     return {
         "svbp": MethodSpec("svbp", "svbp", svbp_iterations, {**svbp, "weighting": "belief"}),
         "svbp-uniform": MethodSpec("svbp-uniform", "svbp", svbp_iterations, {**svbp, "weighting": "uniform"}),
+        "svbp-density": MethodSpec("svbp-density", "svbp", svbp_iterations, {**svbp, "weighting": "density"}),
         "pbp": MethodSpec("pbp", "pbp", pbp_iterations, {"weighting": "belief", "jitter": jitter}),
         "pbp-uniform": MethodSpec("pbp-uniform", "pbp", pbp_iterations, {"weighting": "uniform", "jitter": jitter}),
     }
@@ -154,15 +155,14 @@ def solve(inst: Instance, spec: MethodSpec, particles: int, seed: int):
     """Run one solver on an instance (uniform initialization over the map): the runtime's `Beliefs`."""
     from runtime import infer
 
-    with normalized_uniform_messages():
-        return infer(
-            build_graph(inst),
-            method=spec.method,
-            num_particles=particles,
-            iterations=spec.iterations,
-            seed=seed,
-            **spec.options,
-        )
+    return infer(
+        build_graph(inst),
+        method=spec.method,
+        num_particles=particles,
+        iterations=spec.iterations,
+        seed=seed,
+        **spec.options,
+    )
 
 
 def evaluate(inst: Instance, beliefs, kernels: list[GroundTruthKernel] | None) -> dict:
