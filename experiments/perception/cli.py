@@ -12,7 +12,7 @@ DESCRIPTION = """\
 Multi-robot localization (paper section V): N robots in an 8 m map observe their own position as a Gaussian
 mixture (true position + clutter components) and the ranges to neighbours within 2 m. SVBP and PBP estimate every
 robot's marginal; a Metropolis-within-Gibbs sampler gives the true marginals (cached per instance), and each method
-is scored by the error of its highest-weight particle and the unbiased MMD^2 of its particles (those above 1 %% of
+is scored by the error of its highest-weight particle and the unbiased MMD^2 of its particles (those above 1 % of
 the best weight) to the true samples. Runs append to OUT/runs.jsonl as they finish; rerunning the same command
 resumes. Writes OUT/summary.md, OUT/summary.json and figures under OUT/figures/.
 
@@ -61,7 +61,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--methods",
         type=_names,
         default=("svbp", "svbp-uniform", "pbp"),
-        help="comma-separated, from svbp, svbp-uniform, pbp, pbp-uniform (default svbp,svbp-uniform,pbp)",
+        help="comma-separated, from svbp, svbp-uniform, svbp-density, pbp, pbp-uniform (default svbp,svbp-uniform,pbp)",
     )
     p.add_argument("--alpha", type=float, default=1.0, help="range factor coefficient (default 1)")
     p.add_argument("--svbp-iterations", type=int, default=100)
