@@ -315,12 +315,14 @@ def collision_messages(
     d2 = dx * dx + dy * dy  # S Na Nb
     # Dense within the culled slabs: (d/r)^beta = exp(beta/2 log(d^2/r^2)), clamped at 1 so that the factor is
     # exactly 0 beyond r (log 1 = 0). exp and log are several times cheaper than pow on CPU.
-    x = (d2 * (1.0 / r2)).clamp(1e-12, 1.0)
-    pw = torch.exp(torch.log(x) * (0.5 * beta))  # S Na Nb
+    log_x = torch.log((d2 * (1.0 / r2)).clamp(1e-12, 1.0))  # S Na Nb: log (d/r)^2, <= 0
+    pw = torch.exp(log_x * (0.5 * beta))  # S Na Nb
     al = alpha[sk][:, None, None]  # S 1 1
     log_psi = al * (pw - 1.0)  # S Na Nb
-    # grad_{p_b} log psi = alpha beta (d/r)^beta / d^2 (p_b - p_a), zero beyond r
-    scale = torch.where(x < 1.0, (al * beta) * pw / d2.clamp_min(1e-8), 0.0)  # S Na Nb
+    # grad_{p_b} log psi = alpha beta (d/r)^beta / d^2 (p_b - p_a), zero beyond r. With x = (d/r)^2,
+    # (d/r)^beta / d^2 = x^(beta/2 - 1) / r^2: one more exp instead of a division, and the mask (a multiply) is
+    # much cheaper than torch.where with a scalar on CPU.
+    scale = torch.exp(log_x * (0.5 * beta - 1.0)) * (log_x < 0.0) * (al * (beta / r2))  # S Na Nb
     hit_count = -1
     lp = pb.new_zeros(ap.shape[0], na, nb).index_add_(0, sp, log_psi)  # Pa Na Nb: log psi summed over time
 
