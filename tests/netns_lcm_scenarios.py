@@ -5,6 +5,7 @@ bus, and prints one JSON line of measurements for the test to assert on.
 
     python tests/netns_lcm_scenarios.py drive UNIT
     python tests/netns_lcm_scenarios.py watchdog UNIT
+    python tests/netns_lcm_scenarios.py agent_watchdog UNIT
 """
 
 from __future__ import annotations
@@ -135,6 +136,86 @@ def watchdog(unit: float) -> dict:
     }
 
 
+AGENT_CONFIG = """
+robot_id = 7
+lcm_url = "udpm://239.255.76.67:7667?ttl=0"
+goal = [3.0, 0.0]
+autostart = true
+[bridge]
+host = "127.0.0.1"
+port = 0
+[planner]
+init_iterations = 5
+iterations = 1
+"""
+
+
+def agent_watchdog(unit: float) -> dict:
+    """The real agent (`steinswarm agent`) drives a `steinswarm sim` robot towards a goal 3 m away, each its own
+    process on udpm; the agent is SIGKILLed mid-drive, and `steinswarm watchdog` must zero the latched command."""
+    import tempfile
+
+    timeout = 0.5 * unit
+    lc = lcm.LCM(URL)
+    cmds: list[tuple[float, tuple[float, float, float]]] = []
+    vels: list[tuple[float, float]] = []
+    lc.subscribe(
+        "MBOT_VEL_CMD",
+        lambda c, d: cmds.append(
+            (time.monotonic(), tuple(getattr(twist2D_t.decode(d), k) for k in ("vx", "vy", "wz")))
+        ),
+    )
+    lc.subscribe("MBOT_VEL", lambda c, d: vels.append((time.monotonic(), abs(twist2D_t.decode(d).vx))))
+
+    def pump(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            lc.handle_timeout(20)
+
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
+        f.write(AGENT_CONFIG)
+    sim = steinswarm("sim", "--lcm", URL)
+    wd = steinswarm("watchdog", "--lcm", URL, "--timeout", str(timeout))
+    agent = None
+    try:
+        wait_line(sim, "sim:", 10 * unit)
+        wait_line(wd, "watchdog:", 10 * unit)
+        agent = steinswarm("agent", "--config", f.name)
+        deadline = time.monotonic() + 60 * unit
+        while time.monotonic() < deadline and not (vels and vels[-1][1] > 0.1):
+            pump(0.05)
+        moving_before_kill = bool(vels and vels[-1][1] > 0.1)
+        pump(0.3 * unit)
+        agent.send_signal(signal.SIGKILL)
+        killed_at = time.monotonic()
+        agent.wait(timeout=5)
+        pump(timeout + 1.0 * unit)
+    finally:
+        agent_out = ""
+        if agent is not None:
+            if agent.poll() is None:
+                agent.kill()
+            agent_out = agent.communicate(timeout=10)[0]
+        wd_out = finish(wd)
+        finish(sim)
+        os.unlink(f.name)
+    zero_after = [t - killed_at for t, tw in cmds if t > killed_at and tw == (0.0, 0.0, 0.0)]
+    nonzero_after = [t - killed_at for t, tw in cmds if t > killed_at and tw != (0.0, 0.0, 0.0)]
+    stopped_after = [t - killed_at for t, vx in vels if t > killed_at and vx == 0.0]
+    moving_late = [vx for t, vx in vels if t > killed_at + timeout + 0.3 * unit and vx != 0.0]
+    return {
+        "agent_rc": agent.returncode if agent is not None else None,
+        "moving_before_kill": moving_before_kill,
+        "first_zero_after_kill_s": zero_after[0] if zero_after else None,
+        "nonzero_commands_after_kill": len(nonzero_after),
+        "first_stopped_after_kill_s": stopped_after[0] if stopped_after else None,
+        "moving_samples_late": len(moving_late),
+        "watchdog": wd_out[-500:],
+        "agent": agent_out[-1500:],
+    }
+
+
 if __name__ == "__main__":
     name, unit = sys.argv[1], float(sys.argv[2])
-    print(json.dumps({"drive": drive, "watchdog": watchdog}[name](unit)), flush=True)
+    scenarios = {"drive": drive, "watchdog": watchdog, "agent_watchdog": agent_watchdog}
+    print(json.dumps(scenarios[name](unit)), flush=True)

@@ -48,3 +48,18 @@ def test_watchdog_zeroes_robot_after_agent_sigkill() -> None:
     assert out["first_stopped_after_kill_s"] <= timeout + 0.25 * UNIT
     assert out["late_pose_spread_m"] == pytest.approx(0.0, abs=1e-6)  # robot no longer moving
     assert "heartbeat lost" in out["watchdog"]
+
+
+def test_watchdog_stops_robot_after_real_agent_sigkill() -> None:
+    """`steinswarm agent` driving a `steinswarm sim` robot over udpm is SIGKILLed mid-drive: the watchdog zeroes
+    the latched command within its timeout and the robot stops (issue 6: a robot is never left driving)."""
+    out = scenario("agent_watchdog", timeout=150 * UNIT)
+    assert out["moving_before_kill"], out
+    assert out["agent_rc"] == -9
+    timeout = 0.5 * UNIT
+    assert out["first_zero_after_kill_s"] is not None, out
+    assert out["first_zero_after_kill_s"] <= timeout + 0.2 * UNIT, out
+    assert out["nonzero_commands_after_kill"] == 0
+    assert out["first_stopped_after_kill_s"] <= timeout + 0.3 * UNIT
+    assert out["moving_samples_late"] == 0
+    assert "heartbeat lost" in out["watchdog"]
