@@ -79,25 +79,42 @@ def drive(unit: float) -> dict:
     return {"rc": out.returncode, "drive": result, "stderr": out.stderr[-500:], "sim": sim_out[-500:]}
 
 
-def watchdog(unit: float) -> dict:
-    timeout = 0.5 * unit
-    lc = lcm.LCM(URL)
-    cmds: list[tuple[float, tuple[float, float, float]]] = []
-    vels: list[tuple[float, float]] = []
-    poses: list[tuple[float, float]] = []
-    lc.subscribe(
-        "MBOT_VEL_CMD",
-        lambda c, d: cmds.append(
-            (time.monotonic(), tuple(getattr(twist2D_t.decode(d), k) for k in ("vx", "vy", "wz")))
-        ),
-    )
-    lc.subscribe("MBOT_VEL", lambda c, d: vels.append((time.monotonic(), twist2D_t.decode(d).vx)))
-    lc.subscribe("SLAM_POSE", lambda c, d: poses.append((time.monotonic(), pose2D_t.decode(d).x)))
+class Bus:
+    """Records MBOT_VEL_CMD twists, MBOT_VEL speeds and SLAM_POSE x with their arrival times."""
 
-    def pump(seconds: float) -> None:
+    def __init__(self) -> None:
+        self.lc = lcm.LCM(URL)
+        self.cmds: list[tuple[float, tuple[float, float, float]]] = []
+        self.vels: list[tuple[float, float]] = []
+        self.poses: list[tuple[float, float]] = []
+        self.lc.subscribe("MBOT_VEL_CMD", self._cmd)
+        self.lc.subscribe("MBOT_VEL", lambda c, d: self.vels.append((time.monotonic(), twist2D_t.decode(d).vx)))
+        self.lc.subscribe("SLAM_POSE", lambda c, d: self.poses.append((time.monotonic(), pose2D_t.decode(d).x)))
+
+    def _cmd(self, channel: str, data: bytes) -> None:
+        tw = twist2D_t.decode(data)
+        self.cmds.append((time.monotonic(), (tw.vx, tw.vy, tw.wz)))
+
+    def pump(self, seconds: float) -> None:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            lc.handle_timeout(20)
+            self.lc.handle_timeout(20)
+
+    def after_kill(self, killed_at: float) -> dict:
+        zero = [t - killed_at for t, tw in self.cmds if t > killed_at and tw == (0.0, 0.0, 0.0)]
+        nonzero = [t - killed_at for t, tw in self.cmds if t > killed_at and tw != (0.0, 0.0, 0.0)]
+        stopped = [t - killed_at for t, vx in self.vels if t > killed_at and vx == 0.0]
+        return {
+            "first_zero_after_kill_s": zero[0] if zero else None,
+            "nonzero_commands_after_kill": len(nonzero),
+            "first_stopped_after_kill_s": stopped[0] if stopped else None,
+        }
+
+
+def watchdog(unit: float) -> dict:
+    timeout = 0.5 * unit
+    bus = Bus()
+    vels, poses, pump = bus.vels, bus.poses, bus.pump
 
     sim = steinswarm("sim", "--lcm", URL)
     wd = steinswarm("watchdog", "--lcm", URL, "--timeout", str(timeout))
@@ -120,16 +137,11 @@ def watchdog(unit: float) -> dict:
             agent.kill()
         wd_out = finish(wd)
         sim_out = finish(sim)
-    zero_after = [t - killed_at for t, tw in cmds if t > killed_at and tw == (0.0, 0.0, 0.0)]
-    nonzero_after = [t - killed_at for t, tw in cmds if t > killed_at and tw != (0.0, 0.0, 0.0)]
-    stopped_after = [t - killed_at for t, vx in vels if t > killed_at and vx == 0.0]
     late = [x for t, x in poses if t > killed_at + timeout + 0.3 * unit]
     return {
         "agent_rc": agent.returncode,
         "moving_before_kill": moving_before_kill,
-        "first_zero_after_kill_s": zero_after[0] if zero_after else None,
-        "nonzero_commands_after_kill": len(nonzero_after),
-        "first_stopped_after_kill_s": stopped_after[0] if stopped_after else None,
+        **bus.after_kill(killed_at),
         "late_pose_spread_m": (max(late) - min(late)) if late else None,
         "watchdog": wd_out[-500:],
         "sim": sim_out[-300:],
@@ -156,21 +168,8 @@ def agent_watchdog(unit: float) -> dict:
     import tempfile
 
     timeout = 0.5 * unit
-    lc = lcm.LCM(URL)
-    cmds: list[tuple[float, tuple[float, float, float]]] = []
-    vels: list[tuple[float, float]] = []
-    lc.subscribe(
-        "MBOT_VEL_CMD",
-        lambda c, d: cmds.append(
-            (time.monotonic(), tuple(getattr(twist2D_t.decode(d), k) for k in ("vx", "vy", "wz")))
-        ),
-    )
-    lc.subscribe("MBOT_VEL", lambda c, d: vels.append((time.monotonic(), abs(twist2D_t.decode(d).vx))))
-
-    def pump(seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            lc.handle_timeout(20)
+    bus = Bus()
+    vels, pump = bus.vels, bus.pump
 
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write(AGENT_CONFIG)
@@ -182,9 +181,9 @@ def agent_watchdog(unit: float) -> dict:
         wait_line(wd, "watchdog:", 10 * unit)
         agent = steinswarm("agent", "--config", f.name)
         deadline = time.monotonic() + 60 * unit
-        while time.monotonic() < deadline and not (vels and vels[-1][1] > 0.1):
+        while time.monotonic() < deadline and not (vels and abs(vels[-1][1]) > 0.1):
             pump(0.05)
-        moving_before_kill = bool(vels and vels[-1][1] > 0.1)
+        moving_before_kill = bool(vels and abs(vels[-1][1]) > 0.1)
         pump(0.3 * unit)
         agent.send_signal(signal.SIGKILL)
         killed_at = time.monotonic()
@@ -199,16 +198,11 @@ def agent_watchdog(unit: float) -> dict:
         wd_out = finish(wd)
         finish(sim)
         os.unlink(f.name)
-    zero_after = [t - killed_at for t, tw in cmds if t > killed_at and tw == (0.0, 0.0, 0.0)]
-    nonzero_after = [t - killed_at for t, tw in cmds if t > killed_at and tw != (0.0, 0.0, 0.0)]
-    stopped_after = [t - killed_at for t, vx in vels if t > killed_at and vx == 0.0]
     moving_late = [vx for t, vx in vels if t > killed_at + timeout + 0.3 * unit and vx != 0.0]
     return {
         "agent_rc": agent.returncode if agent is not None else None,
         "moving_before_kill": moving_before_kill,
-        "first_zero_after_kill_s": zero_after[0] if zero_after else None,
-        "nonzero_commands_after_kill": len(nonzero_after),
-        "first_stopped_after_kill_s": stopped_after[0] if stopped_after else None,
+        **bus.after_kill(killed_at),
         "moving_samples_late": len(moving_late),
         "watchdog": wd_out[-500:],
         "agent": agent_out[-1500:],

@@ -3,7 +3,6 @@
 import math
 
 import numpy as np
-import pytest
 import torch
 
 from experiments.perception.gibbs import (
@@ -15,15 +14,6 @@ from experiments.perception.gibbs import (
     sq_norm,
 )
 from experiments.perception.problem import ProblemSettings, generate
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Single-threaded torch, as the experiment runs: tiny tensors are much slower with threads on a busy CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 class GaussianFactors:

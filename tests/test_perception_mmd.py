@@ -10,15 +10,6 @@ from experiments.perception.mmd import GroundTruthKernel, keep_mask, median_sq_b
 from experiments.perception.problem import PerceptionError
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Single-threaded torch, as the experiment runs: tiny tensors are much slower with threads on a busy CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def test_mmd_is_zero_in_expectation_for_one_distribution():
     """Over many draws from one law the unbiased MMD^2 averages to 0 within 4 standard errors."""
     gen = torch.Generator().manual_seed(0)

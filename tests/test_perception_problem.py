@@ -15,15 +15,6 @@ from experiments.perception.problem import (
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Single-threaded torch, as the experiment runs: tiny tensors are much slower with threads on a busy CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.mark.parametrize("seed", range(25))
 def test_instances_are_connected_spaced_and_inside_the_map(seed):
     """Every generated instance is connected at 2 m, spaced >= 1 m, degree <= 4 and inside [0, 8]^2."""
