@@ -6,7 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
-COLOURS = {"svbp": "tab:blue", "svbp-uniform": "tab:cyan", "pbp": "tab:red", "pbp-uniform": "tab:orange"}
+COLOURS = {
+    "svbp": "tab:blue",
+    "svbp-uniform": "tab:cyan",
+    "svbp-density": "tab:green",
+    "pbp": "tab:red",
+    "pbp-uniform": "tab:orange",
+}
 
 
 def _plt():
