@@ -43,9 +43,15 @@ def ascent_step(
         state = adam_init(params)
     b1, b2 = betas
     t = state.t + 1
-    m = [b1 * mi + (1 - b1) * d for mi, d in zip(state.m, directions, strict=True)]
-    v = [b2 * vi + (1 - b2) * d * d for vi, d in zip(state.v, directions, strict=True)]
     c1 = 1 - b1**t
     c2 = 1 - b2**t
-    new = [p + lr * (mi / c1) / ((vi / c2).sqrt() + eps) for p, mi, vi in zip(params, m, v, strict=True)]
+    m, v, new = [], [], []
+    for p, d, mi, vi in zip(params, directions, state.m, state.v, strict=True):
+        # Fresh moment tensors (the caller may hold the old state), updated in place after one allocation each.
+        mi = torch.lerp(mi, d, 1 - b1)  # b1 m + (1 - b1) d
+        vi = (vi * b2).addcmul_(d, d, value=1 - b2)
+        denom = (vi / c2).sqrt_().add_(eps)
+        new.append(torch.addcdiv(p, mi, denom, value=lr / c1))
+        m.append(mi)
+        v.append(vi)
     return new, AdamState(m, v, t)
