@@ -42,12 +42,12 @@ def median_bandwidth(sq: torch.Tensor, floor: float = 1e-6) -> torch.Tensor:
     gamma = 1 / sqrt(0.5 median d^2). `floor` keeps h positive when all particles of a set coincide.
     """
     n = sq.shape[-1]
-    flat = sq.detach().flatten(-2)  # ... N*N
-    # numpy's partition finds the median several times faster than torch.median on CPU.
+    flat = sq.detach().cpu().numpy().reshape(*sq.shape[:-2], n * n)  # ... N*N
+    # numpy's partition finds the median several times faster than torch.median on CPU; the little arithmetic
+    # left is done in numpy too (each torch op costs more than these tiny arrays).
     k = flat.shape[-1] // 2
-    med = torch.from_numpy(np.partition(flat.cpu().numpy(), k, axis=-1)[..., k]).to(flat)  # ...
-    h = med / math.log(max(n, 2))
-    return h.clamp_min(floor)[..., None, None]
+    h = np.maximum(np.partition(flat, k, axis=-1)[..., k] / math.log(max(n, 2)), floor)  # ...
+    return torch.from_numpy(np.ascontiguousarray(h[..., None, None])).to(device=sq.device, dtype=sq.dtype)
 
 
 def rbf_kernel(x: torch.Tensor, h: torch.Tensor | float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
