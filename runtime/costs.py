@@ -312,17 +312,19 @@ def collision_messages(
     xb = pb[ib[ap][sp], sk]  # S Nb 2
     dx = xa[:, :, None, 0] - xb[:, None, :, 0]  # S Na Nb: p_a - p_b
     dy = xa[:, :, None, 1] - xb[:, None, :, 1]
-    d2 = dx * dx + dy * dy  # S Na Nb
+    d2 = (dx * dx).addcmul_(dy, dy)  # S Na Nb
     # Dense within the culled slabs: (d/r)^beta = exp(beta/2 log(d^2/r^2)), clamped at 1 so that the factor is
     # exactly 0 beyond r (log 1 = 0). exp and log are several times cheaper than pow on CPU.
-    log_x = torch.log((d2 * (1.0 / r2)).clamp(1e-12, 1.0))  # S Na Nb: log (d/r)^2, <= 0
+    d2c = d2.clamp_(1e-12 * r2, r2)  # in place: d2 is not needed unclamped
+    log_x = torch.log(d2c * (1.0 / r2))  # S Na Nb: log (d/r)^2 in [log 1e-12, 0]
     pw = torch.exp(log_x * (0.5 * beta))  # S Na Nb
     al = alpha[sk][:, None, None]  # S 1 1
     log_psi = al * (pw - 1.0)  # S Na Nb
-    # grad_{p_b} log psi = alpha beta (d/r)^beta / d^2 (p_b - p_a), zero beyond r. With x = (d/r)^2,
-    # (d/r)^beta / d^2 = x^(beta/2 - 1) / r^2: one more exp instead of a division, and the mask (a multiply) is
-    # much cheaper than torch.where with a scalar on CPU.
-    scale = torch.exp(log_x * (0.5 * beta - 1.0)) * (log_x < 0.0) * (al * (beta / r2))  # S Na Nb
+    # grad_{p_b} log psi = alpha beta (d/r)^beta / d^2 (p_b - p_a), zero beyond r. The mask is built from log_x
+    # (0 exactly beyond r) with a scale and a clamp: a comparison to bool and a bool x float product cost several
+    # times more on CPU.
+    inside = (log_x * -1e30).clamp_max_(1.0)  # S Na Nb: 1 within r, 0 beyond
+    scale = (pw / d2c).mul_(inside).mul_(al * beta)  # S Na Nb
     hit_count = -1
     lp = pb.new_zeros(ap.shape[0], na, nb).index_add_(0, sp, log_psi)  # Pa Na Nb: log psi summed over time
 
