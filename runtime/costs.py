@@ -185,8 +185,8 @@ def unary_value_and_grad(
     pos `(B, N, 2(T+1))`, vel `(B, N, 2Tv)`, u `(B, N, 2T)`, goal `(B, 2)`. Returns
     `(cost (B, N), d cost/d pos, d cost/d vel, d cost/d u)` with the shapes of the inputs.
     """
-    t = u.shape[-1] // 2
-    dg = pos - goal.repeat(1, t + 1)[:, None, :]  # B N 2(T+1)
+    b, n = pos.shape[:2]
+    dg = (pos.view(b, n, -1, 2) - goal[:, None, None, :]).view(b, n, -1)  # B N 2(T+1)
     g_pos = sch.goal * dg
     g_vel = sch.vel * vel
     g_u = sch.ctrl * u

@@ -152,8 +152,9 @@ class Planner:
         m = self.maps
         b, n, _ = controls.shape
         flat = controls.reshape(b * n, -1)  # BN 2T
-        pos = torch.addmm((start @ m.p0).repeat_interleave(n, 0), flat, m.pu).view(b, n, -1)  # B N 2(T+1)
-        vel = torch.addmm((start @ m.v0).repeat_interleave(n, 0), flat, m.vu).view(b, n, -1)  # B N 2Tv
+        # x0 P0 broadcast over the particles (cheaper than repeat_interleave + addmm for these sizes)
+        pos = (flat @ m.pu).view(b, n, -1).add_((start @ m.p0).unsqueeze(1))  # B N 2(T+1)
+        vel = (flat @ m.vu).view(b, n, -1).add_((start @ m.v0).unsqueeze(1))  # B N 2Tv
         cost, g_pos, g_vel, g_u = unary_value_and_grad(
             pos, vel, controls, goal, self.obstacles, self.config.costs, self.sch
         )
