@@ -41,6 +41,20 @@ def test_pbp_means_match_exact_marginals(name):
     assert (s / std).mean() < 0.75
 
 
+@pytest.mark.parametrize("name", sorted(GRAPHS))
+def test_uniform_weighting_is_over_confident_on_the_exact_graphs(name):
+    """On the same chain and tree as the exact-marginal tests, equal-weight messages give narrower particle
+    clouds than the exact marginals and than the importance-corrected weighting (measured: 0.83 vs 0.91)."""
+    edges, n = GRAPHS[name]
+    g, _, std = gaussian_mrf(edges, n, dim=2, seed=3)
+    ratio = {}
+    for w in ("belief", "uniform"):
+        b = infer(g, "svbp", num_particles=50, iterations=300, seed=0, weighting=w, dtype=torch.float64)
+        ratio[w] = (_moments(b, n)[1] / std).mean()
+    assert ratio["uniform"] < 0.87
+    assert ratio["uniform"] < ratio["belief"] - 0.05, ratio
+
+
 def test_uniform_weighting_is_over_confident():
     """The paper's equal-weight messages count each neighbour's belief twice: stds shrink below the exact ones
     and below those of the importance-corrected weighting on the same graph and particles."""
