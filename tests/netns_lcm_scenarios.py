@@ -111,41 +111,53 @@ class Bus:
         }
 
 
-def watchdog(unit: float) -> dict:
+def kill_while_driving(unit: float, driver: list[str], moving_speed: float, wait_s: float) -> dict:
+    """Start `steinswarm sim` and `steinswarm watchdog`, then the driving process `steinswarm *driver`; once the
+    robot moves faster than `moving_speed`, SIGKILL the driver and watch the bus for the watchdog's timeout plus
+    a margin. Returns what happened after the kill."""
     timeout = 0.5 * unit
     bus = Bus()
-    vels, poses, pump = bus.vels, bus.poses, bus.pump
-
     sim = steinswarm("sim", "--lcm", URL)
     wd = steinswarm("watchdog", "--lcm", URL, "--timeout", str(timeout))
-    agent = None
+    proc = None
+    driver_out = ""
     try:
         wait_line(sim, "sim:", 10 * unit)
         wait_line(wd, "watchdog:", 10 * unit)
-        agent = steinswarm("drive", "--lcm", URL, "--vx", "0.2", "--duration", "60")
-        deadline = time.monotonic() + 15 * unit
-        while time.monotonic() < deadline and not (vels and vels[-1][1] > 0.19):
-            pump(0.05)
-        moving_before_kill = bool(vels and vels[-1][1] > 0.19)
-        pump(0.3 * unit)
-        agent.send_signal(signal.SIGKILL)
+        proc = steinswarm(*driver)
+        deadline = time.monotonic() + wait_s * unit
+        while time.monotonic() < deadline and not (bus.vels and abs(bus.vels[-1][1]) > moving_speed):
+            bus.pump(0.05)
+        moving_before_kill = bool(bus.vels and abs(bus.vels[-1][1]) > moving_speed)
+        bus.pump(0.3 * unit)
+        proc.send_signal(signal.SIGKILL)
         killed_at = time.monotonic()
-        agent.wait(timeout=5)
-        pump(timeout + 1.0 * unit)
+        proc.wait(timeout=5)
+        bus.pump(timeout + 1.0 * unit)
     finally:
-        if agent is not None and agent.poll() is None:
-            agent.kill()
+        if proc is not None:
+            if proc.poll() is None:
+                proc.kill()
+            driver_out = proc.communicate(timeout=10)[0]
         wd_out = finish(wd)
         sim_out = finish(sim)
-    late = [x for t, x in poses if t > killed_at + timeout + 0.3 * unit]
+    late_from = killed_at + timeout + 0.3 * unit
+    late_poses = [x for t, x in bus.poses if t > late_from]
     return {
-        "agent_rc": agent.returncode,
+        "agent_rc": proc.returncode if proc is not None else None,
         "moving_before_kill": moving_before_kill,
         **bus.after_kill(killed_at),
-        "late_pose_spread_m": (max(late) - min(late)) if late else None,
+        "late_pose_spread_m": (max(late_poses) - min(late_poses)) if late_poses else None,
+        "moving_samples_late": sum(1 for t, vx in bus.vels if t > late_from and vx != 0.0),
         "watchdog": wd_out[-500:],
         "sim": sim_out[-300:],
+        "agent": driver_out[-1500:],
     }
+
+
+def watchdog(unit: float) -> dict:
+    """`steinswarm drive` (a stand-in agent) SIGKILLed while driving at 0.2 m/s."""
+    return kill_while_driving(unit, ["drive", "--lcm", URL, "--vx", "0.2", "--duration", "60"], 0.19, 15)
 
 
 AGENT_CONFIG = """
@@ -167,46 +179,12 @@ def agent_watchdog(unit: float) -> dict:
     process on udpm; the agent is SIGKILLed mid-drive, and `steinswarm watchdog` must zero the latched command."""
     import tempfile
 
-    timeout = 0.5 * unit
-    bus = Bus()
-    vels, pump = bus.vels, bus.pump
-
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write(AGENT_CONFIG)
-    sim = steinswarm("sim", "--lcm", URL)
-    wd = steinswarm("watchdog", "--lcm", URL, "--timeout", str(timeout))
-    agent = None
     try:
-        wait_line(sim, "sim:", 10 * unit)
-        wait_line(wd, "watchdog:", 10 * unit)
-        agent = steinswarm("agent", "--config", f.name)
-        deadline = time.monotonic() + 60 * unit
-        while time.monotonic() < deadline and not (vels and abs(vels[-1][1]) > 0.1):
-            pump(0.05)
-        moving_before_kill = bool(vels and abs(vels[-1][1]) > 0.1)
-        pump(0.3 * unit)
-        agent.send_signal(signal.SIGKILL)
-        killed_at = time.monotonic()
-        agent.wait(timeout=5)
-        pump(timeout + 1.0 * unit)
+        return kill_while_driving(unit, ["agent", "--config", f.name], 0.1, 60)
     finally:
-        agent_out = ""
-        if agent is not None:
-            if agent.poll() is None:
-                agent.kill()
-            agent_out = agent.communicate(timeout=10)[0]
-        wd_out = finish(wd)
-        finish(sim)
         os.unlink(f.name)
-    moving_late = [vx for t, vx in vels if t > killed_at + timeout + 0.3 * unit and vx != 0.0]
-    return {
-        "agent_rc": agent.returncode if agent is not None else None,
-        "moving_before_kill": moving_before_kill,
-        **bus.after_kill(killed_at),
-        "moving_samples_late": len(moving_late),
-        "watchdog": wd_out[-500:],
-        "agent": agent_out[-1500:],
-    }
 
 
 if __name__ == "__main__":
