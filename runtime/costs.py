@@ -24,6 +24,7 @@ from typing import NamedTuple
 import torch
 
 from runtime.errors import GraphError
+from runtime.fused import collision_kernel, unary_kernel
 
 
 @dataclass(frozen=True)
@@ -171,6 +172,11 @@ def collision_log_psi(pa: torch.Tensor, pb: torch.Tensor, w: CostWeights) -> tor
 # ------------------------------------------------------------------------------------------------ fast forms
 
 
+def _np(x: torch.Tensor):
+    """A contiguous numpy view (no copy when already contiguous) for the fused kernels."""
+    return x.detach().contiguous().numpy()
+
+
 def unary_value_and_grad(
     pos: torch.Tensor,
     vel: torch.Tensor,
@@ -180,78 +186,34 @@ def unary_value_and_grad(
     w: CostWeights,
     sch: Schedule,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Cost and its analytic gradients on flattened trajectories of B robots x N particles.
+    """Cost and its analytic gradients on flattened trajectories of B robots x N particles (fused kernel).
 
     pos `(B, N, 2(T+1))`, vel `(B, N, 2Tv)`, u `(B, N, 2T)`, goal `(B, 2)`. Returns
     `(cost (B, N), d cost/d pos, d cost/d vel, d cost/d u)` with the shapes of the inputs.
+    Obstacles are evaluated only for robots whose particle bounding box comes within reach of them, and only at
+    points within the margin.
     """
-    b, n = pos.shape[:2]
-    dg = (pos.view(b, n, -1, 2) - goal[:, None, None, :]).view(b, n, -1)  # B N 2(T+1)
-    g_pos = sch.goal * dg
-    g_vel = sch.vel * vel
-    g_u = sch.ctrl * u
-    cost = 0.5 * ((g_pos * dg).sum(-1) + (g_vel * vel).sum(-1) + (g_u * u).sum(-1))  # B N
-    for x, g, limit in ((vel, g_vel, w.max_speed), (u, g_u, w.max_control)):
-        n2 = x[..., 0::2].square() + x[..., 1::2].square()  # B N T
-        if float(n2.max()) > limit * limit:
-            n = n2.sqrt()
-            ex = (n - limit).clamp_min(0.0)  # B N T
-            cost = cost + w.bound_weight * ex.square().sum(-1)
-            s = (2.0 * w.bound_weight) * ex / n.clamp_min(1e-12)  # B N T
-            g[..., 0::2] += s * x[..., 0::2]
-            g[..., 1::2] += s * x[..., 1::2]
-    if len(obs):
-        cost = cost + _obstacles(pos, g_pos, obs, w, sch.obstacle)
+    dt = pos.dtype
+    out = unary_kernel(
+        _np(pos),
+        _np(vel.to(dt)),
+        _np(u.to(dt)),
+        _np(goal.to(dt)),
+        _np(sch.goal.to(dt)),
+        _np(sch.vel.to(dt)),
+        _np(sch.ctrl.to(dt)),
+        _np(sch.obstacle.to(dt)),
+        _np(obs.center.to(dt)),
+        _np(obs.half.to(dt)),
+        _np(obs.radius.to(dt)),
+        float(w.max_speed),
+        float(w.max_control),
+        float(w.bound_weight),
+        float(w.obstacle_margin),
+        float(w.obstacle_power),
+    )
+    cost, g_pos, g_vel, g_u = (torch.from_numpy(x) for x in out)
     return cost, g_pos, g_vel, g_u
-
-
-def _obstacles(pos: torch.Tensor, g_pos: torch.Tensor, obs: Obstacles, w: CostWeights, wk: torch.Tensor):
-    """Obstacle cost per particle, adding its gradient into g_pos in place. Only (robot, obstacle) pairs whose
-    particle bounding box comes within the margin of the obstacle are evaluated."""
-    x = pos[..., 2::2]  # B N T (k = 1..T)
-    y = pos[..., 3::2]
-    b = pos.shape[0]
-    lo = torch.stack([x.amin((1, 2)), y.amin((1, 2))], -1)  # B 2
-    hi = torch.stack([x.amax((1, 2)), y.amax((1, 2))], -1)  # B 2
-    reach = obs.half + (obs.radius + w.obstacle_margin)[:, None]  # O 2
-    near = ((lo[:, None, :] < obs.center + reach) & (hi[:, None, :] > obs.center - reach)).all(-1)  # B O
-    pairs = near.nonzero()  # A 2
-    cost = pos.new_zeros(b, pos.shape[1])
-    if pairs.shape[0] == 0:
-        return cost
-    ib, io = pairs[:, 0], pairs[:, 1]
-    c = obs.center[io][:, None, None, :]  # A 1 1 2
-    h = obs.half[io][:, None, None, :]
-    dx = x[ib] - c[..., 0]  # A N T
-    dy = y[ib] - c[..., 1]
-    qx = dx.abs() - h[..., 0]
-    qy = dy.abs() - h[..., 1]
-    ox, oy = qx.clamp_min(0.0), qy.clamp_min(0.0)
-    out = (ox.square() + oy.square()).sqrt()  # A N T
-    sd = out + torch.maximum(qx, qy).clamp_max(0.0) - obs.radius[io][:, None, None]
-    pen = (w.obstacle_margin - sd).clamp_min(0.0)  # A N T
-    hit = pen > 0
-    # pen^(p-1) via exp/log: pow is several times slower on CPU; where pen = 0 the mask zeroes the value.
-    pw1 = torch.exp((w.obstacle_power - 1.0) * torch.log(pen.clamp_min(1e-30))) * hit  # A N T
-    cost = cost.index_add(0, ib, (wk * pen * pw1).sum(-1))
-    # d sd / d p: outside, the direction from the nearest box point; inside, the axis of the nearest face.
-    is_out = out > 0
-    inv = 1.0 / out.clamp_min(1e-12)
-    sx, sy = torch.sign(dx), torch.sign(dy)
-    gx = torch.where(is_out, sx * ox * inv, sx * (qx >= qy))
-    gy = torch.where(is_out, sy * oy * inv, sy * (qy > qx))
-    s = -w.obstacle_power * wk * pw1  # A N T: d cost / d sd
-    g_pos[..., 2::2] += torch.zeros_like(x).index_add_(0, ib, s * gx)
-    g_pos[..., 3::2] += torch.zeros_like(y).index_add_(0, ib, s * gy)
-    return cost
-
-
-def softmax_lse(c: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """softmax(c) and logsumexp(c) along `dim` with one exp pass."""
-    top = c.amax(dim, keepdim=True)
-    e = torch.exp(c - top)
-    total = e.sum(dim, keepdim=True)
-    return e / total, (top + torch.log(total)).squeeze(dim)
 
 
 class PairResult(NamedTuple):
@@ -260,7 +222,7 @@ class PairResult(NamedTuple):
     log_m_a: torch.Tensor | None  # P Na
     grad_a: torch.Tensor | None  # Ra T Na 2
     slabs: int  # (pair, time) slabs evaluated
-    near: int  # particle pairs within r (-1: not counted)
+    near: int  # (pair, time, particle pair) evaluations within r
 
 
 def collision_messages(
@@ -282,66 +244,19 @@ def collision_messages(
     log m_{a->b}(x_b^i) = logsumexp_j [c_ab^j + log psi(x_a^j, x_b^i)], and its gradient in x_b^i is
     sum_j softmax_j(.) grad log psi; both directions share one evaluation of log psi per pair.
     """
-    r2 = w.collision_radius**2
-    beta = w.collision_beta
-    t = pa.shape[1]
-    na, nb = pa.shape[2], pb.shape[2]
-    lo_a, hi_a = pa.amin(2), pa.amax(2)  # Ra T 2
-    lo_b, hi_b = pb.amin(2), pb.amax(2)  # Rb T 2
-    gap = torch.maximum(lo_b[ib] - hi_a[ia], lo_a[ia] - hi_b[ib]).clamp_min(0.0)  # P T 2
-    act = (gap[..., 0].square() + gap[..., 1].square()) < r2  # P T
-    slab = act.nonzero()  # S 2: (pair, time)
-    grad_b = pb.new_zeros(pb.shape)
-    grad_a = pa.new_zeros(pa.shape) if c_ba is not None else None
-    s_count = slab.shape[0]
-    if s_count == 0:  # no pair can come within r: psi = 1, messages are constants
-        return PairResult(
-            torch.logsumexp(c_ab, -1, keepdim=True).expand(-1, nb),
-            grad_b,
-            None if c_ba is None else torch.logsumexp(c_ba, -1, keepdim=True).expand(-1, na),
-            grad_a,
-            0,
-            0,
-        )
-    # Compact the pairs that have any active slab; the others get constant messages.
-    pair_on = act.any(1)  # P
-    ap = pair_on.nonzero().squeeze(1)  # Pa
-    remap = torch.full_like(pair_on, -1, dtype=torch.long).index_put_((ap,), torch.arange(ap.shape[0]))
-    sp, sk = remap[slab[:, 0]], slab[:, 1]  # S: compact pair index and time of each slab
-    xa = pa[ia[ap][sp], sk]  # S Na 2
-    xb = pb[ib[ap][sp], sk]  # S Nb 2
-    dx = xa[:, :, None, 0] - xb[:, None, :, 0]  # S Na Nb: p_a - p_b
-    dy = xa[:, :, None, 1] - xb[:, None, :, 1]
-    d2 = (dx * dx).addcmul_(dy, dy)  # S Na Nb
-    # Dense within the culled slabs: (d/r)^beta = exp(beta/2 log(d^2/r^2)), clamped at 1 so that the factor is
-    # exactly 0 beyond r (log 1 = 0). exp and log are several times cheaper than pow on CPU.
-    d2c = d2.clamp_(1e-12 * r2, r2)  # in place: d2 is not needed unclamped
-    log_x = torch.log(d2c * (1.0 / r2))  # S Na Nb: log (d/r)^2 in [log 1e-12, 0]
-    pw = torch.exp(log_x * (0.5 * beta))  # S Na Nb
-    al = alpha[sk][:, None, None]  # S 1 1
-    log_psi = al * (pw - 1.0)  # S Na Nb
-    # grad_{p_b} log psi = alpha beta (d/r)^beta / d^2 (p_b - p_a), zero beyond r. The mask is built from log_x
-    # (0 exactly beyond r) with a scale and a clamp: a comparison to bool and a bool x float product cost several
-    # times more on CPU.
-    inside = (log_x * -1e30).clamp_max_(1.0)  # S Na Nb: 1 within r, 0 beyond
-    scale = (pw / d2c).mul_(inside).mul_(al * beta)  # S Na Nb
-    hit_count = -1
-    lp = pb.new_zeros(ap.shape[0], na, nb).index_add_(0, sp, log_psi)  # Pa Na Nb: log psi summed over time
-
-    w_ab, m_on = softmax_lse(c_ab[ap][:, :, None] + lp, dim=1)  # Pa Na Nb, Pa Nb
-    log_m_b = torch.logsumexp(c_ab, -1, keepdim=True).expand(-1, nb).clone()
-    log_m_b[ap] = m_on
-    # grad_b = sum_j A_ji (p_b^i - p_a^j) = -sum_j A_ji (dx, dy)_ji; batched matmuls with a 2-wide output are
-    # slower than these reductions on CPU.
-    a_mat = w_ab.index_select(0, sp) * scale  # S Na Nb
-    g = -torch.stack([(a_mat * dx).sum(1), (a_mat * dy).sum(1)], -1)  # S Nb 2
-    grad_b = grad_b.view(-1, nb, 2).index_add_(0, ib[ap][sp] * t + sk, g).view(pb.shape)
-    log_m_a = None
-    if c_ba is not None:
-        w_ba, m_on_a = softmax_lse(c_ba[ap][:, None, :] + lp, dim=2)  # Pa Na Nb, Pa Na
-        log_m_a = torch.logsumexp(c_ba, -1, keepdim=True).expand(-1, na).clone()
-        log_m_a[ap] = m_on_a
-        a_mat = w_ba.index_select(0, sp) * scale
-        g = torch.stack([(a_mat * dx).sum(2), (a_mat * dy).sum(2)], -1)  # S Na 2
-        grad_a = grad_a.view(-1, na, 2).index_add_(0, ia[ap][sp] * t + sk, g).view(pa.shape)
-    return PairResult(log_m_b, grad_b, log_m_a, grad_a, s_count, hit_count)
+    dt = pb.dtype
+    want_a = c_ba is not None
+    log_m_b, grad_b, log_m_a, grad_a, slabs, near = collision_kernel(
+        _np(pa.to(dt)),
+        _np(pb),
+        _np(ia.to(torch.int64)),
+        _np(ib.to(torch.int64)),
+        _np(c_ab.to(dt)),
+        _np((c_ba if want_a else c_ab).to(dt)),  # not read when only a -> b is wanted
+        _np(alpha.to(dt)),
+        float(w.collision_radius**2),
+        float(w.collision_beta),
+        want_a,
+    )
+    t = torch.from_numpy
+    return PairResult(t(log_m_b), t(grad_b), t(log_m_a) if want_a else None, t(grad_a) if want_a else None, slabs, near)

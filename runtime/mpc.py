@@ -234,7 +234,7 @@ class Planner:
         """c^j of sender particles in a message to a receiver: `(..., M), (..., M) -> (..., M)`."""
         # Normalized over the sender's particles: a message is defined up to a constant, and without this the
         # constants of a loopy, fully connected graph grow without bound (log m would overflow in ~50 iterations).
-        # Normalized, log m is a log-average of psi in [-sum_k alpha_k, 0], and exactly 0 where no pair is near.
+        # Normalized, log m is a log-average of psi in [-sum_k alpha_k, 0], and 0 (to rounding) where no pair is near.
         if self.config.weighting == "belief":
             return torch.log_softmax(-log_from_receiver, -1)
         return torch.log_softmax(log_total - log_from_receiver, -1)

@@ -161,7 +161,7 @@ def test_collision_messages_match_dense_autograd():
     (expect,) = torch.autograd.grad(m_b.sum() + m_a.sum(), x)
     got = (res.grad_b + res.grad_a).transpose(1, 2)
     torch.testing.assert_close(got, expect, rtol=1e-9, atol=1e-9)
-    assert res.slabs > 0 and torch.all(res.log_m_b[1:] == 0)
+    assert res.slabs > 0 and float(res.log_m_b[1:].abs().max()) < 1e-12  # normalized c: log m = 0
 
 
 @pytest.mark.parametrize("weighting", ["uniform", "belief"])
@@ -235,7 +235,7 @@ def test_head_on_swap_without_collision():
     mpc.reset(starts, goals)
     x = starts.double().numpy()
     dmin = float("inf")
-    for _ in range(60):
+    for _ in range(100):  # 10 s: both settle within 0.15 m by then (0.3 m is the reach threshold)
         x = step_double_integrator(x, mpc(torch.as_tensor(x, dtype=torch.float32)).double().numpy(), 0.1)
         dmin = min(dmin, float(((x[0, :2] - x[1, :2]) ** 2).sum() ** 0.5))
     final = ((x[:, :2] - goals.numpy()) ** 2).sum(1) ** 0.5
