@@ -177,6 +177,13 @@ def _np(x: torch.Tensor):
     return x.detach().contiguous().numpy()
 
 
+def prepare_unary(obs: Obstacles, w: CostWeights, sch: Schedule, dtype: torch.dtype) -> tuple:
+    """The constant arguments of the fused unary kernel (schedule, obstacles, limits), converted once."""
+    arrays = (sch.goal, sch.vel, sch.ctrl, sch.obstacle, obs.center, obs.half, obs.radius)
+    floats = (w.max_speed, w.max_control, w.bound_weight, w.obstacle_margin, w.obstacle_power)
+    return (*(_np(a.to(dtype)) for a in arrays), *(float(f) for f in floats))
+
+
 def unary_value_and_grad(
     pos: torch.Tensor,
     vel: torch.Tensor,
@@ -185,43 +192,28 @@ def unary_value_and_grad(
     obs: Obstacles,
     w: CostWeights,
     sch: Schedule,
+    prepared: tuple | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Cost and its analytic gradients on flattened trajectories of B robots x N particles (fused kernel).
 
     pos `(B, N, 2(T+1))`, vel `(B, N, 2Tv)`, u `(B, N, 2T)`, goal `(B, 2)`. Returns
-    `(cost (B, N), d cost/d pos, d cost/d vel, d cost/d u)` with the shapes of the inputs.
-    Obstacles are evaluated only for robots whose particle bounding box comes within reach of them, and only at
-    points within the margin.
+    `(cost (B, N), d cost/d pos, d cost/d vel, d cost/d u)` with the shapes of the inputs. Obstacles are evaluated
+    only for robots whose particle bounding box comes within reach of them, and only at points within the margin.
+    `prepared`: `prepare_unary(obs, w, sch, pos.dtype)`, for callers that evaluate the same problem many times.
     """
     dt = pos.dtype
-    out = unary_kernel(
-        _np(pos),
-        _np(vel.to(dt)),
-        _np(u.to(dt)),
-        _np(goal.to(dt)),
-        _np(sch.goal.to(dt)),
-        _np(sch.vel.to(dt)),
-        _np(sch.ctrl.to(dt)),
-        _np(sch.obstacle.to(dt)),
-        _np(obs.center.to(dt)),
-        _np(obs.half.to(dt)),
-        _np(obs.radius.to(dt)),
-        float(w.max_speed),
-        float(w.max_control),
-        float(w.bound_weight),
-        float(w.obstacle_margin),
-        float(w.obstacle_power),
-    )
+    consts = prepare_unary(obs, w, sch, dt) if prepared is None else prepared
+    out = unary_kernel(_np(pos), _np(vel.to(dt)), _np(u.to(dt)), _np(goal.to(dt)), *consts)
     cost, g_pos, g_vel, g_u = (torch.from_numpy(x) for x in out)
     return cost, g_pos, g_vel, g_u
 
 
 class PairResult(NamedTuple):
     log_m_b: torch.Tensor  # P Nb: log m_{a->b} at b's particles
-    grad_b: torch.Tensor  # Rb T Nb 2: sum over pairs of grad_{p_b} log m_{a->b}
+    grad_b: torch.Tensor  # Rb Nb T 2: sum over pairs of grad_{p_b} log m_{a->b}, at k = 1..T
     log_m_a: torch.Tensor | None  # P Na
-    grad_a: torch.Tensor | None  # Ra T Na 2
-    slabs: int  # (pair, time) slabs evaluated
+    grad_a: torch.Tensor | None  # Ra Na T 2
+    slabs: int  # (pair, time) slabs whose particle bounding boxes come within r
     near: int  # (pair, time, particle pair) evaluations within r
 
 
@@ -235,11 +227,12 @@ def collision_messages(
     w: CostWeights,
     alpha: torch.Tensor,
 ) -> PairResult:
-    """PBP messages through the collision factor and their gradients, for a list of robot pairs (a, b).
+    """PBP messages through the collision factor and their gradients, for a list of robot pairs (a, b) (fused).
 
-    pa `(Ra, T, Na, 2)`, pb `(Rb, T, Nb, 2)`: particle positions at k = 1..T, time-major. ia, ib `(P,)` index the
-    pairs into them. c_ab `(P, Na)`: log coefficient of each a particle in the message a -> b; c_ba `(P, Nb)` (or
-    None: only a -> b is wanted) the same for b -> a. alpha `(T,)`.
+    pa `(Ra, Na, T+1, 2)`, pb `(Rb, Nb, T+1, 2)`: particle trajectories; k = 0 (the start, shared by all particles
+    of a robot) only adds a constant and is skipped. ia, ib `(P,)` index the pairs into them. c_ab `(P, Na)`: log
+    coefficient of each a particle in the message a -> b; c_ba `(P, Nb)` (or None: only a -> b is wanted) the same
+    for b -> a. alpha `(T,)`.
 
     log m_{a->b}(x_b^i) = logsumexp_j [c_ab^j + log psi(x_a^j, x_b^i)], and its gradient in x_b^i is
     sum_j softmax_j(.) grad log psi; both directions share one evaluation of log psi per pair.

@@ -149,25 +149,25 @@ def unary_kernel(
 
 @njit(**_OPTS)
 def _boxes(p):
-    """Per robot and time step, the bounding box of the particles: `(R, T, N, 2) -> (R, T, 4)` (lo x, lo y, hi x,
-    hi y)."""
-    r_n, t_n, n_n, _ = p.shape
-    box = np.empty((r_n, t_n, 4), p.dtype)
+    """Per robot and time step k = 1..T, the bounding box of the particles: `(R, N, T+1, 2) -> (R, T, 4)`
+    (lo x, lo y, hi x, hi y)."""
+    r_n, n_n, t_p, _ = p.shape
+    box = np.empty((r_n, t_p - 1, 4), p.dtype)
     for r in range(r_n):
-        for k in range(t_n):
-            lx = hx = p[r, k, 0, 0]
-            ly = hy = p[r, k, 0, 1]
+        for k in range(1, t_p):
+            lx = hx = p[r, 0, k, 0]
+            ly = hy = p[r, 0, k, 1]
             for i in range(1, n_n):
-                x = p[r, k, i, 0]
-                y = p[r, k, i, 1]
+                x = p[r, i, k, 0]
+                y = p[r, i, k, 1]
                 lx = min(lx, x)
                 hx = max(hx, x)
                 ly = min(ly, y)
                 hy = max(hy, y)
-            box[r, k, 0] = lx
-            box[r, k, 1] = ly
-            box[r, k, 2] = hx
-            box[r, k, 3] = hy
+            box[r, k - 1, 0] = lx
+            box[r, k - 1, 1] = ly
+            box[r, k - 1, 2] = hx
+            box[r, k - 1, 3] = hy
     return box
 
 
@@ -183,124 +183,248 @@ def _lse(c):
 
 
 @njit(**_OPTS)
+def _messages(c, lp, hit, uj, ui, n_hit, by_col, out, w):
+    """Log messages through the collision factor and the softmax weights of their near terms, for one pair.
+
+    log m_i = log sum_j exp(c_j + lp_ji) over the sender's particles j (columns i of lp/hit are the receiver's
+    particles when `by_col`, else rows are). The terms whose pair never came within r (lp = 0) need no exp: their
+    sum A_i = sum_j e_j (1 - hit_ji), e_j = exp(c_j - max c). The near terms (the n_hit pairs listed in uj, ui) are
+    max-shifted per receiver particle. Writes out[i] = log m_i and w[j, i] = softmax weight of every near term.
+    """
+    n_send = c.shape[0]
+    n_recv = out.shape[0]
+    cm = np.max(c)
+    e = np.empty(n_send, c.dtype)
+    for j in range(n_send):
+        e[j] = math.exp(c[j] - cm)
+    a_sum = np.zeros(n_recv, np.float64)
+    top = np.full(n_recv, -np.inf)
+    b_sum = np.zeros(n_recv, np.float64)
+    if by_col:
+        for j in range(n_send):
+            ej = e[j]
+            for i in range(n_recv):
+                a_sum[i] += ej * (1 - hit[j, i])
+    else:
+        for i in range(n_recv):
+            s = 0.0
+            for j in range(n_send):
+                s += e[j] * (1 - hit[i, j])
+            a_sum[i] = s
+    for h in range(n_hit):
+        j = uj[h] if by_col else ui[h]
+        i = ui[h] if by_col else uj[h]
+        z = (c[j] - cm) + lp[uj[h], ui[h]]
+        w[uj[h], ui[h]] = z
+        top[i] = max(top[i], z)
+    for h in range(n_hit):
+        i = ui[h] if by_col else uj[h]
+        v = math.exp(w[uj[h], ui[h]] - top[i])
+        w[uj[h], ui[h]] = v
+        b_sum[i] += v
+    scale = np.empty(n_recv, np.float64)
+    for i in range(n_recv):
+        if b_sum[i] == 0.0:
+            lm = math.log(a_sum[i])
+        else:
+            lb = top[i] + math.log(b_sum[i])
+            if a_sum[i] > 0.0:
+                la = math.log(a_sum[i])
+                lm = max(la, lb) + math.log1p(math.exp(-abs(la - lb)))
+            else:
+                lm = lb
+            scale[i] = math.exp(top[i] - lm)  # <= 1: weight = exp(z - lm) = v * scale
+        out[i] = cm + lm
+    for h in range(n_hit):
+        i = ui[h] if by_col else uj[h]
+        w[uj[h], ui[h]] *= scale[i]
+
+
+@njit(**_OPTS)
 def collision_kernel(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a):
     """PBP messages through the collision factor and their gradients; see `runtime.costs.collision_messages`.
 
-    pa `(Ra, T, Na, 2)`, pb `(Rb, T, Nb, 2)`, ia/ib `(P,)`, c_ab `(P, Na)`, c_ba `(P, Nb)` (read only when
-    `want_a`), alpha `(T,)`. Returns log_m_b `(P, Nb)`, grad_b `(Rb, T, Nb, 2)`, log_m_a `(P, Na)` and grad_a
-    `(Ra, T, Na, 2)` (zeros when not `want_a`), the number of (pair, time) slabs whose bounding boxes come within r,
-    and the number of particle pairs within r.
+    pa `(Ra, Na, T+1, 2)`, pb `(Rb, Nb, T+1, 2)`: particle trajectories (k = 0 is the shared start and is not
+    evaluated), ia/ib `(P,)`, c_ab `(P, Na)`, c_ba `(P, Nb)` (read only when `want_a`), alpha `(T,)` for k = 1..T.
+    Returns log_m_b `(P, Nb)`, grad_b `(Rb, Nb, T, 2)`, log_m_a `(P, Na)` and grad_a `(Ra, Na, T, 2)` (zeros when
+    not `want_a`), the number of (pair, time) slabs whose bounding boxes come within r, and the number of particle
+    pairs within r.
+
+    Work beyond the distance test is proportional to the particle pairs within r: only their factor values, exps
+    and gradient terms are computed (a list of them is kept); far pairs enter the messages through plain sums.
     """
-    t_n = pa.shape[1]
-    na = pa.shape[2]
-    nb = pb.shape[2]
+    na = pa.shape[1]
+    nb = pb.shape[1]
+    t_n = pa.shape[2] - 1
     p_n = ia.shape[0]
     box_a = _boxes(pa)
     box_b = _boxes(pb)
     log_m_b = np.empty((p_n, nb), pb.dtype)
-    grad_b = np.zeros_like(pb)
+    grad_b = np.zeros((pb.shape[0], nb, t_n, 2), pb.dtype)
     log_m_a = np.zeros((p_n, na), pa.dtype)
-    grad_a = np.zeros_like(pa)
-    lp = np.empty((na, nb), np.float64)  # log psi summed over the active time steps
-    sc = np.empty((t_n, na, nb), np.float64)  # alpha beta (d/r)^beta / d^2 within r, 0 beyond
-    ks = np.empty(t_n, np.int64)
-    col = np.empty(na, np.float64)
-    row = np.empty(nb, np.float64)
-    inv_r2 = 1.0 / r2
-    half_beta = 0.5 * beta
+    grad_a = np.zeros((pa.shape[0] if want_a else 0, na, t_n, 2), pa.dtype)
+    # Scratch and constants in the input dtype, so that pow and exp run in single precision for float32 input
+    # (several times faster than double; the other arithmetic may promote, it is cheap).
+    lp = np.zeros((na, nb), pb.dtype)  # log psi summed over time, for the pairs that came within r
+    hit = np.zeros((na, nb), np.uint8)  # 1 where the pair came within r at some step
+    w_ab = np.empty((na, nb), pb.dtype)  # softmax weights of the near terms, a -> b and b -> a
+    w_ba = np.empty((na, nb), pb.dtype)
+    uj = np.empty(na * nb, np.int64)  # the distinct near (j, i)
+    ui = np.empty(na * nb, np.int64)
+    cap = t_n * na * nb
+    rk = np.empty(cap, np.int64)  # one record per (k, j, i) within r: k, j, i, d log psi / d p scale, p_a - p_b
+    rj = np.empty(cap, np.int64)
+    ri = np.empty(cap, np.int64)
+    rs = np.empty(cap, pb.dtype)
+    rdx = np.empty(cap, pb.dtype)
+    rdy = np.empty(cap, pb.dtype)
+    cand = np.empty(nb + 1, np.int64)
+    inside = np.empty(nb + 1, np.int64)
+    d2s = np.empty(nb, pb.dtype)
+    consts = np.empty(4, pb.dtype)
+    consts[0] = 1.0 / r2
+    consts[1] = 0.5 * beta
+    consts[2] = 1e-12 * r2
+    consts[3] = beta
+    inv_r2, half_beta, d2_floor, beta_t = consts[0], consts[1], consts[2], consts[3]
+    r = math.sqrt(r2)
     slabs = 0
     near = 0
     for q in range(p_n):
         a = ia[q]
         b = ib[q]
-        n_act = 0
+        n_rec = 0
+        n_hit = 0
         for k in range(t_n):
             gx = max(box_b[b, k, 0] - box_a[a, k, 2], box_a[a, k, 0] - box_b[b, k, 2], 0.0)
             gy = max(box_b[b, k, 1] - box_a[a, k, 3], box_a[a, k, 1] - box_b[b, k, 3], 0.0)
-            if gx * gx + gy * gy < r2:
-                ks[n_act] = k
-                n_act += 1
-        slabs += n_act
-        if n_act == 0:  # no pair can come within r: psi = 1, the messages are constants
-            v = _lse(c_ab[q])
-            for i in range(nb):
-                log_m_b[q, i] = v
-            if want_a:
-                v = _lse(c_ba[q])
-                for j in range(na):
-                    log_m_a[q, j] = v
-            continue
-        lp[:, :] = 0.0
-        for kk in range(n_act):
-            k = ks[kk]
+            if gx * gx + gy * gy >= r2:
+                continue
+            slabs += 1
             al = alpha[k]
+            # b's particles within r of a's box, then a's particles within r of b's box against those
+            n_c = 0
+            for i in range(nb):
+                x = pb[b, i, k + 1, 0]
+                y = pb[b, i, k + 1, 1]
+                cand[n_c] = i
+                n_c += (
+                    (box_a[a, k, 0] - r < x)
+                    & (x < box_a[a, k, 2] + r)
+                    & (box_a[a, k, 1] - r < y)
+                    & (y < box_a[a, k, 3] + r)
+                )
             for j in range(na):
-                xa = pa[a, k, j, 0]
-                ya = pa[a, k, j, 1]
-                for i in range(nb):
-                    dx = xa - pb[b, k, i, 0]
-                    dy = ya - pb[b, k, i, 1]
+                xa = pa[a, j, k + 1, 0]
+                ya = pa[a, j, k + 1, 1]
+                if not (box_b[b, k, 0] - r < xa < box_b[b, k, 2] + r and box_b[b, k, 1] - r < ya < box_b[b, k, 3] + r):
+                    continue
+                # branch-free compaction of the pairs within r (a data-dependent branch mispredicts often)
+                n_in = 0
+                for c_i in range(n_c):
+                    i = cand[c_i]
+                    dx = xa - pb[b, i, k + 1, 0]
+                    dy = ya - pb[b, i, k + 1, 1]
                     d2 = dx * dx + dy * dy
-                    if d2 < r2:
-                        d2 = max(d2, 1e-12 * r2)
-                        pw = (d2 * inv_r2) ** half_beta  # (d/r)^beta
-                        lp[j, i] += al * (pw - 1.0)
-                        sc[kk, j, i] = al * beta * pw / d2
-                        near += 1
-                    else:
-                        sc[kk, j, i] = 0.0
-        # a -> b: log m(x_b^i) = logsumexp_j (c_ab^j + lp_ji); gradient = -sum_j softmax_j sc (p_a^j - p_b^i)
-        for i in range(nb):
-            m = -np.inf
-            for j in range(na):
-                z = c_ab[q, j] + lp[j, i]
-                col[j] = z
-                m = max(m, z)
-            s = 0.0
-            for j in range(na):
-                e = math.exp(col[j] - m)
-                col[j] = e
-                s += e
-            log_m_b[q, i] = m + math.log(s)
-            inv = 1.0 / s
-            for kk in range(n_act):
-                k = ks[kk]
-                xb = pb[b, k, i, 0]
-                yb = pb[b, k, i, 1]
-                gx = 0.0
-                gy = 0.0
-                for j in range(na):
-                    f = col[j] * sc[kk, j, i]
-                    gx += f * (pa[a, k, j, 0] - xb)
-                    gy += f * (pa[a, k, j, 1] - yb)
-                grad_b[b, k, i, 0] -= gx * inv
-                grad_b[b, k, i, 1] -= gy * inv
-        if not want_a:
-            continue
-        # b -> a, from the same log psi
-        for j in range(na):
-            m = -np.inf
-            for i in range(nb):
-                z = c_ba[q, i] + lp[j, i]
-                row[i] = z
-                m = max(m, z)
-            s = 0.0
-            for i in range(nb):
-                e = math.exp(row[i] - m)
-                row[i] = e
-                s += e
-            log_m_a[q, j] = m + math.log(s)
-            inv = 1.0 / s
-            for kk in range(n_act):
-                k = ks[kk]
-                xa = pa[a, k, j, 0]
-                ya = pa[a, k, j, 1]
-                gx = 0.0
-                gy = 0.0
-                for i in range(nb):
-                    f = row[i] * sc[kk, j, i]
-                    gx += f * (xa - pb[b, k, i, 0])
-                    gy += f * (ya - pb[b, k, i, 1])
-                grad_a[a, k, j, 0] += gx * inv
-                grad_a[a, k, j, 1] += gy * inv
+                    d2s[c_i] = d2
+                    inside[n_in] = c_i
+                    n_in += d2 < r2
+                for h in range(n_in):
+                    c_i = inside[h]
+                    i = cand[c_i]
+                    d2 = max(d2s[c_i], d2_floor)
+                    pw = (d2 * inv_r2) ** half_beta  # (d/r)^beta
+                    lp[j, i] += al * (pw - 1.0)
+                    if hit[j, i] == 0:
+                        hit[j, i] = 1
+                        uj[n_hit] = j
+                        ui[n_hit] = i
+                        n_hit += 1
+                    rk[n_rec] = k
+                    rj[n_rec] = j
+                    ri[n_rec] = i
+                    rs[n_rec] = al * beta_t * pw / d2  # grad_{p_b} log psi = rs (p_b - p_a)
+                    rdx[n_rec] = xa - pb[b, i, k + 1, 0]
+                    rdy[n_rec] = ya - pb[b, i, k + 1, 1]
+                    n_rec += 1
+        near += n_rec
+        _messages(c_ab[q], lp, hit, uj, ui, n_hit, True, log_m_b[q], w_ab)
+        for h in range(n_rec):  # grad_b = -sum_j w_ji rs (p_a - p_b)
+            f = w_ab[rj[h], ri[h]] * rs[h]
+            grad_b[b, ri[h], rk[h], 0] -= f * rdx[h]
+            grad_b[b, ri[h], rk[h], 1] -= f * rdy[h]
+        if want_a:
+            _messages(c_ba[q], lp, hit, uj, ui, n_hit, False, log_m_a[q], w_ba)
+            for h in range(n_rec):
+                f = w_ba[rj[h], ri[h]] * rs[h]
+                grad_a[a, rj[h], rk[h], 0] += f * rdx[h]
+                grad_a[a, rj[h], rk[h], 1] += f * rdy[h]
+        for h in range(n_hit):  # reset the scratch of this pair
+            lp[uj[h], ui[h]] = 0.0
+            hit[uj[h], ui[h]] = 0
     return log_m_b, grad_b, log_m_a, grad_a, slabs, near
+
+
+@njit(**_OPTS)
+def rbf_from_gram(gram, x, score, h_fixed):
+    """The RBF kernel of each particle set from its Gram matrix, and the two factors of the Stein direction.
+
+    gram `(B, N, N)` = x x^T, x and score `(B, N, D)`; `h_fixed <= 0` selects the median heuristic
+    h = median(d^2) / log N (as `runtime.kernels.median_bandwidth`, floor 1e-6). Returns K `(B, N, N)`,
+    Y = score - 2/h x `(B, N, D)` and c = 2/h sum_j K_ij `(B, N)`, so that the direction is (K Y + c x) / N.
+    """
+    b_n, n_n, d_n = x.shape
+    kmat = np.empty_like(gram)
+    y = np.empty_like(x)
+    c = np.empty((b_n, n_n), x.dtype)
+    flat = np.empty(n_n * n_n, x.dtype)  # in the input dtype: exp runs in single precision for float32
+    neg_inv_h = np.empty(1, x.dtype)
+    log_n = math.log(max(n_n, 2))
+    for b in range(b_n):
+        for i in range(n_n):
+            for j in range(n_n):
+                flat[i * n_n + j] = max(gram[b, i, i] + gram[b, j, j] - 2.0 * gram[b, i, j], 0.0)
+        if h_fixed > 0:
+            h = h_fixed
+        else:
+            h = max(np.partition(flat, (n_n * n_n) // 2)[(n_n * n_n) // 2] / log_n, 1e-6)
+        inv_h = 1.0 / h
+        neg_inv_h[0] = -inv_h
+        nih = neg_inv_h[0]
+        for i in range(n_n):
+            s = 0.0
+            for j in range(n_n):
+                e = math.exp(flat[i * n_n + j] * nih)
+                kmat[b, i, j] = e
+                s += e
+            c[b, i] = 2.0 * inv_h * s
+            for d in range(d_n):
+                y[b, i, d] = score[b, i, d] - 2.0 * inv_h * x[b, i, d]
+    return kmat, y, c
+
+
+@njit(**_OPTS)
+def stein_adam(ky, c, x, m, v, step, lr, beta1, beta2, eps):
+    """Finish the Stein direction, gamma = (K Y + c x) / N, and take one Adam ascent step along it.
+
+    ky, x, m, v `(B, N, D)`, c `(B, N)`; `step` is the Adam step count after this step (>= 1). Returns the new
+    x, m and v (fresh arrays: the caller's state is not modified).
+    """
+    b_n, n_n, d_n = x.shape
+    x_new = np.empty_like(x)
+    m_new = np.empty_like(m)
+    v_new = np.empty_like(v)
+    c1 = 1.0 - beta1**step
+    c2 = 1.0 - beta2**step
+    inv_n = 1.0 / n_n
+    for b in range(b_n):
+        for i in range(n_n):
+            ci = c[b, i]
+            for d in range(d_n):
+                g = (ky[b, i, d] + ci * x[b, i, d]) * inv_n
+                mi = beta1 * m[b, i, d] + (1.0 - beta1) * g
+                vi = beta2 * v[b, i, d] + (1.0 - beta2) * g * g
+                m_new[b, i, d] = mi
+                v_new[b, i, d] = vi
+                x_new[b, i, d] = x[b, i, d] + (lr / c1) * mi / (math.sqrt(vi / c2) + eps)
+    return x_new, m_new, v_new

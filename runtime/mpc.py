@@ -35,11 +35,18 @@ from typing import NamedTuple
 
 import torch
 
-from runtime.costs import CostWeights, Obstacles, collision_messages, schedule, unary_value_and_grad
+from runtime.costs import (
+    CostWeights,
+    Obstacles,
+    collision_messages,
+    prepare_unary,
+    schedule,
+    unary_value_and_grad,
+)
 from runtime.dynamics import make_dynamics
 from runtime.errors import GraphError
-from runtime.kernels import svgd_direction
-from runtime.optim import AdamState, ascent_step
+from runtime.fused import rbf_from_gram, stein_adam
+from runtime.optim import AdamState
 
 WEIGHTINGS = ("uniform", "belief")
 
@@ -132,6 +139,7 @@ class Planner:
         self.vu_t = self.maps.vu.T.contiguous()  # 2Tv 2T
         self.pu1_t = self.maps.pu[:, 2:].T.contiguous()  # 2T 2T: positions k = 1..T
         self.bandwidth = None if config.bandwidth == "median" else float(config.bandwidth)
+        self._unary_consts = prepare_unary(self.obstacles, config.costs, self.sch, dtype)
 
     # ------------------------------------------------------------------ state handling
 
@@ -156,7 +164,7 @@ class Planner:
         pos = (flat @ m.pu).view(b, n, -1).add_((start @ m.p0).unsqueeze(1))  # B N 2(T+1)
         vel = (flat @ m.vu).view(b, n, -1).add_((start @ m.v0).unsqueeze(1))  # B N 2Tv
         cost, g_pos, g_vel, g_u = unary_value_and_grad(
-            pos, vel, controls, goal, self.obstacles, self.config.costs, self.sch
+            pos, vel, controls, goal, self.obstacles, self.config.costs, self.sch, self._unary_consts
         )
         # grad_U cost = PU^T... in row form: g_pos @ PU^T + g_vel @ VU^T + g_u
         g = torch.addmm(g_u.reshape(b * n, -1), g_pos.reshape(b * n, -1), self.pu_t)
@@ -205,20 +213,41 @@ class Planner:
         return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt)
 
     def _move(self, state: PlanState, pos_grad: torch.Tensor, log_in: torch.Tensor) -> PlanState:
-        """Stein direction + Adam on the controls, then evaluation at the moved particles."""
+        """Stein direction + Adam on the controls, then evaluation at the moved particles.
+
+        pos_grad `(B, N, T, 2)`: the gradient of the incoming log messages in the positions k = 1..T."""
         b, n, d = state.controls.shape
-        # positions k = 1..T, time-major (B T N 2) -> (B N 2T) -> through the dynamics map
-        g = pos_grad.transpose(1, 2).reshape(b * n, d)
-        score = torch.addmm(state.score_phi.reshape(b * n, d), g, self.pu1_t).view(b, n, d)  # B N 2T
-        direction, _ = svgd_direction(state.controls, score, self.bandwidth)  # B N 2T
-        (u,), opt = ascent_step([state.controls], [direction], state.opt, "adam", self.config.lr)
+        x = state.controls.contiguous()
+        # score = grad_U [log phi + sum_t log m_{t->s}]: the message part goes through the dynamics map
+        score = torch.addmm(state.score_phi.reshape(b * n, d), pos_grad.reshape(b * n, d), self.pu1_t)  # BN 2T
+        # Stein direction (paper Eq. stein-op) on the controls: K (score - 2/h x) + 2/h x sum_j k, over N
+        gram = torch.bmm(x, x.transpose(1, 2))  # B N N
+        h = -1.0 if self.bandwidth is None else self.bandwidth
+        kmat, y, c = rbf_from_gram(gram.numpy(), x.numpy(), score.view(b, n, d).numpy(), h)
+        ky = torch.bmm(torch.from_numpy(kmat), torch.from_numpy(y))  # B N 2T
+        opt = state.opt
+        m, v, t = (torch.zeros_like(x), torch.zeros_like(x), 0) if opt is None else (opt.m[0], opt.v[0], opt.t)
+        u, m, v = stein_adam(
+            ky.numpy(),
+            c,
+            x.numpy(),
+            m.contiguous().numpy(),
+            v.contiguous().numpy(),
+            t + 1,
+            self.config.lr,
+            0.9,
+            0.999,
+            1e-8,
+        )
+        u = torch.from_numpy(u)
         pos, vel, log_phi, score_phi = self.evaluate(u, state.start, state.goal)
+        opt = AdamState([torch.from_numpy(m)], [torch.from_numpy(v)], t + 1)
         return PlanState(u, state.start, state.goal, pos, vel, log_phi, score_phi, log_in, opt)
 
-    def time_major(self, pos: torch.Tensor) -> torch.Tensor:
-        """`(B, N, 2(T+1))` flat positions -> `(B, T, N, 2)` at k = 1..T."""
+    def trajectories(self, pos: torch.Tensor) -> torch.Tensor:
+        """`(B, N, 2(T+1))` flat positions -> `(B, N, T+1, 2)` (a view)."""
         b, n, _ = pos.shape
-        return pos.view(b, n, -1, 2)[:, :, 1:, :].transpose(1, 2).contiguous()
+        return pos.view(b, n, -1, 2)
 
     # ------------------------------------------------------------------ the centralized step
 
@@ -247,12 +276,12 @@ class Planner:
         mask = self.neighbour_mask(state) if mask is None else mask
         pairs = torch.triu(mask, diagonal=1).nonzero()  # P 2, a < b
         if pairs.shape[0] == 0:
-            return self._move(state, state.pos.new_zeros(b, self.config.horizon, n, 2), state.log_in), {"slabs": 0}
+            return self._move(state, state.pos.new_zeros(b, n, self.config.horizon, 2), state.log_in), {"slabs": 0}
         ia, ib = pairs[:, 0], pairs[:, 1]
         total = state.log_phi + state.log_in.sum(1)  # B N
         c_ab = self.coefficients(total[ia], state.log_in[ia, ib])  # P N: a's particles, message a -> b
         c_ba = self.coefficients(total[ib], state.log_in[ib, ia])  # P N
-        pt = self.time_major(state.pos)  # B T N 2
+        pt = self.trajectories(state.pos)  # B N T+1 2
         res = collision_messages(pt, pt, ia, ib, c_ab, c_ba, self.config.costs, self.sch.alpha)
         log_in = torch.zeros_like(state.log_in).index_put_((ib, ia), res.log_m_b).index_put_((ia, ib), res.log_m_a)
         new = self._move(state, res.grad_b + res.grad_a, log_in)
@@ -272,11 +301,11 @@ class Planner:
         t = self.config.horizon
         n = state.controls.shape[1]
         if k == 0:
-            return self._move(state, state.pos.new_zeros(1, t, n, 2), state.pos.new_zeros(1, 0, n)), {"slabs": 0}
+            return self._move(state, state.pos.new_zeros(1, n, t, 2), state.pos.new_zeros(1, 0, n)), {"slabs": 0}
         self.check_neighbours(neighbours)
         c = self.coefficients(neighbours.log_total, neighbours.log_from_receiver)  # K M
-        pa = neighbours.positions[:, :, 1:, :].transpose(1, 2).to(self.dtype).contiguous()  # K T M 2
-        pb = self.time_major(state.pos)  # 1 T N 2
+        pa = neighbours.positions.to(self.dtype)  # K M T+1 2
+        pb = self.trajectories(state.pos)  # 1 N T+1 2
         ia = torch.arange(k)
         ib = torch.zeros(k, dtype=torch.long)
         res = collision_messages(pa, pb, ia, ib, c.to(self.dtype), None, self.config.costs, self.sch.alpha)

@@ -149,7 +149,8 @@ def test_collision_messages_match_dense_autograd():
     c_ab = torch.log_softmax(torch.randn(3, n, generator=g, dtype=F64), -1)
     c_ba = torch.log_softmax(torch.randn(3, n, generator=g, dtype=F64), -1)
     alpha = torch.linspace(*w.collision_alpha, t, dtype=F64)
-    res = collision_messages(pos.transpose(1, 2), pos.transpose(1, 2), ia, ib, c_ab, c_ba, w, alpha)
+    full = torch.cat([torch.zeros(r, n, 1, 2, dtype=F64), pos], 2)  # R N T+1 2: k = 0 is not evaluated
+    res = collision_messages(full, full, ia, ib, c_ab, c_ba, w, alpha)
     x = pos.clone().requires_grad_(True)
     # messages get gradients at the receiver only: detach the sender's particles
     lp_b = collision_log_psi(x[ia].detach()[:, :, None], x[ib][:, None, :], w)  # P Na Nb
@@ -159,7 +160,7 @@ def test_collision_messages_match_dense_autograd():
     torch.testing.assert_close(res.log_m_b, m_b.detach())
     torch.testing.assert_close(res.log_m_a, m_a.detach())
     (expect,) = torch.autograd.grad(m_b.sum() + m_a.sum(), x)
-    got = (res.grad_b + res.grad_a).transpose(1, 2)
+    got = res.grad_b + res.grad_a
     torch.testing.assert_close(got, expect, rtol=1e-9, atol=1e-9)
     assert res.slabs > 0 and float(res.log_m_b[1:].abs().max()) < 1e-12  # normalized c: log m = 0
 
