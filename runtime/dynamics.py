@@ -22,6 +22,30 @@ import torch
 from runtime.errors import GraphError
 
 
+class StepModel(NamedTuple):
+    """One step as a linear time-invariant system, x' = A x + B u, for the fused rollout (`runtime.fused`).
+
+    Positions are the state's first two components; the velocities the costs see are the state's components 2:4
+    after each step (`vel_is_state`, double integrator: v_1..v_T) or the controls themselves (single integrator).
+    """
+
+    a: torch.Tensor  # S S
+    b: torch.Tensor  # S 2
+    vel_is_state: bool
+
+
+def pad_step_model(model: StepModel) -> StepModel:
+    """The step model on 4 states (zeros beyond the model's own), for the fused kernels' fixed-size code."""
+    s = model.a.shape[0]
+    if s > 4:
+        raise GraphError(f"the fused rollout supports at most 4 states, got {s}")
+    a = torch.zeros(4, 4, dtype=model.a.dtype)
+    b = torch.zeros(4, 2, dtype=model.b.dtype)
+    a[:s, :s] = model.a
+    b[:s] = model.b
+    return StepModel(a, b, model.vel_is_state)
+
+
 class LinearMaps(NamedTuple):
     p0: torch.Tensor  # S 2(T+1)
     pu: torch.Tensor  # 2T 2(T+1)
@@ -86,6 +110,13 @@ class DoubleIntegrator:
             v0[2 + c, c::2] = 1.0
         return LinearMaps(p0.to(dtype), pu.to(dtype), v0.to(dtype), vu.to(dtype), 1)
 
+    def step_model(self, dtype: torch.dtype = torch.float32) -> StepModel:
+        dt = self.dt
+        a = torch.eye(4, dtype=torch.float64)
+        a[0, 2] = a[1, 3] = dt
+        b = torch.tensor([[0.5 * dt**2, 0], [0, 0.5 * dt**2], [dt, 0], [0, dt]], dtype=torch.float64)
+        return StepModel(a.to(dtype), b.to(dtype), True)
+
 
 @dataclass(frozen=True)
 class SingleIntegrator:
@@ -124,6 +155,9 @@ class SingleIntegrator:
             p0[c, c::2] = 1.0
         v0 = torch.zeros(2, 2 * t, dtype=torch.float64)
         return LinearMaps(p0.to(dtype), pu.to(dtype), v0.to(dtype), vu.to(dtype), 0)
+
+    def step_model(self, dtype: torch.dtype = torch.float32) -> StepModel:
+        return StepModel(torch.eye(2, dtype=dtype), self.dt * torch.eye(2, dtype=dtype), False)
 
 
 Dynamics = DoubleIntegrator | SingleIntegrator

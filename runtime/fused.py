@@ -1,16 +1,23 @@
-"""Fused CPU kernels for the planning factors (numba), the hot loops of SVBP-MPC.
+"""Fused CPU kernels (numba) for SVBP-MPC: the whole planning iteration in three compiled calls.
 
-Each planning iteration evaluates the unary trajectory cost and the collision messages of every robot pair at small
-sizes (50 particles, 10-20 steps). In eager torch each of those is 40-80 tensor operations of a few microseconds
-each; the dispatch overhead, not arithmetic, sets the time. These kernels compute the same values and analytic
-gradients in one pass over the data, with culling done per element: obstacles only for points within reach of
-them, the collision factor's power only for particle pairs within the radius r (it is exactly 0 beyond).
+One SVBP-MPC iteration works on small arrays (a few robots x 50 particles x 10-20 steps). Written as eager torch it
+is ~150 tensor operations of 5-15 us each on a Raspberry-Pi-class CPU, and the dispatch overhead, not arithmetic,
+sets the time. These kernels compute the same values and analytic gradients in a few passes over the data:
 
-They take and return numpy arrays (zero-copy views of the torch tensors the planner holds; `runtime.costs` wraps
-them). The readable torch forms in `runtime.costs` are the reference: tests check these kernels against their
-autograd gradients. Compiled on first use and cached on disk (`cache=True`), one specialization per dtype.
+- `rollout_unary`: rollout through the linear dynamics maps, the unary trajectory cost, and its gradient in the
+  controls through the transposed maps (`unary_kernel` is the cost part alone);
+- `swarm_messages` / `robot_messages`: the message coefficients, the PBP messages through the collision factor and
+  their gradients in the receivers' positions, for all robot pairs (centralized) or into one robot (decentralized);
+  work beyond a distance test is proportional to the particle pairs within r (the factor is exactly 1 beyond it);
+  `collision_kernel` is the same for a given list of pairs and coefficients;
+- `stein_move`: the score, the Stein direction with the RBF kernel (median heuristic) and one Adam step.
 
-Shapes: B robots, N particles, T horizon; flat trajectories are time-major (x_0, y_0, x_1, y_1, ...).
+They take and return numpy arrays (zero-copy views of the torch tensors the planner holds; `runtime.costs` and
+`runtime.mpc` wrap them). The readable torch forms in `runtime.costs`, `runtime.kernels` and `runtime.optim` are
+the reference: tests check these kernels against them and against autograd. Compiled on first use and cached on
+disk (`cache=True`), one specialization per dtype; float32 input keeps exp/pow in single precision.
+
+Shapes: B robots, N particles, T horizon, K neighbours; flat trajectories are time-major (x_0, y_0, x_1, ...).
 """
 
 from __future__ import annotations
@@ -148,6 +155,107 @@ def unary_kernel(
 
 
 @njit(**_OPTS)
+def _adjoint(a, b, vel_is_state, g_pos, g_vel, g_u):
+    """Reverse pass through x_{k+1} = A x_k + B u_k (4 states, `pad_step_model`): adds d L / d u_k into g_u
+    `(2T,)` given the gradients in the positions g_pos `(2(T+1),)` (k = 0..T) and the velocities g_vel `(2T,)`
+    (empty: none). Scalar code: these 4 x 4 products are too small for loops."""
+    t_n = g_u.shape[0] // 2
+    has_vel = g_vel.shape[0] > 0
+    s_vel = vel_is_state and has_vel
+    u_vel = has_vel and not vel_is_state
+    a00, a01, a02, a03 = a[0, 0], a[0, 1], a[0, 2], a[0, 3]
+    a10, a11, a12, a13 = a[1, 0], a[1, 1], a[1, 2], a[1, 3]
+    a20, a21, a22, a23 = a[2, 0], a[2, 1], a[2, 2], a[2, 3]
+    a30, a31, a32, a33 = a[3, 0], a[3, 1], a[3, 2], a[3, 3]
+    b00, b01, b10, b11, b20, b21, b30, b31 = b[0, 0], b[0, 1], b[1, 0], b[1, 1], b[2, 0], b[2, 1], b[3, 0], b[3, 1]
+    l0 = g_pos[2 * t_n]
+    l1 = g_pos[2 * t_n + 1]
+    l2 = g_vel[2 * t_n - 2] if s_vel else 0.0
+    l3 = g_vel[2 * t_n - 1] if s_vel else 0.0
+    for k in range(t_n - 1, -1, -1):
+        gu0 = b00 * l0 + b10 * l1 + b20 * l2 + b30 * l3
+        gu1 = b01 * l0 + b11 * l1 + b21 * l2 + b31 * l3
+        if u_vel:
+            gu0 += g_vel[2 * k]
+            gu1 += g_vel[2 * k + 1]
+        g_u[2 * k] += gu0
+        g_u[2 * k + 1] += gu1
+        n0 = a00 * l0 + a10 * l1 + a20 * l2 + a30 * l3 + g_pos[2 * k]
+        n1 = a01 * l0 + a11 * l1 + a21 * l2 + a31 * l3 + g_pos[2 * k + 1]
+        n2 = a02 * l0 + a12 * l1 + a22 * l2 + a32 * l3
+        n3 = a03 * l0 + a13 * l1 + a23 * l2 + a33 * l3
+        if s_vel and k >= 1:
+            n2 += g_vel[2 * k - 2]
+            n3 += g_vel[2 * k - 1]
+        l0, l1, l2, l3 = n0, n1, n2, n3
+
+
+@njit(**_OPTS)
+def rollout_unary(
+    u,
+    start,
+    goal,
+    a,
+    b,
+    vel_is_state,
+    w_goal,
+    w_vel,
+    w_ctrl,
+    w_obs,
+    o_center,
+    o_half,
+    o_radius,
+    max_speed,
+    max_control,
+    bound_weight,
+    margin,
+    power,
+):
+    """Rollout through x_{k+1} = A x_k + B u_k and the unary at every particle.
+
+    u `(B, N, 2T)`, start `(B, 4)`, goal `(B, 2)`, A `(4, 4)`, B `(4, 2)` (`pad_step_model`), then the constants
+    of `unary_kernel`. Returns pos `(B, N, 2(T+1))`, vel `(B, N, 2T)` (the state's velocity after each step, or the
+    controls), log phi = -cost `(B, N)` and its gradient in the controls `(B, N, 2T)` (by the reverse recurrence:
+    O(T) per particle, where the dense maps of `runtime.dynamics.maps` cost O(T^2)).
+    """
+    b_n, n_n, d_u = u.shape
+    t_n = d_u // 2
+    pos = np.empty((b_n, n_n, 2 * (t_n + 1)), u.dtype)
+    vel = np.empty((b_n, n_n, d_u), u.dtype)
+    # the 24 coefficients as scalars (kept in registers: the stores to pos could alias the arrays otherwise)
+    a00, a01, a02, a03 = a[0, 0], a[0, 1], a[0, 2], a[0, 3]
+    a10, a11, a12, a13 = a[1, 0], a[1, 1], a[1, 2], a[1, 3]
+    a20, a21, a22, a23 = a[2, 0], a[2, 1], a[2, 2], a[2, 3]
+    a30, a31, a32, a33 = a[3, 0], a[3, 1], a[3, 2], a[3, 3]
+    b00, b01, b10, b11, b20, b21, b30, b31 = b[0, 0], b[0, 1], b[1, 0], b[1, 1], b[2, 0], b[2, 1], b[3, 0], b[3, 1]
+    for r in range(b_n):
+        for n in range(n_n):
+            x0, x1, x2, x3 = start[r, 0], start[r, 1], start[r, 2], start[r, 3]
+            pos[r, n, 0] = x0
+            pos[r, n, 1] = x1
+            for k in range(t_n):
+                u0 = u[r, n, 2 * k]
+                u1 = u[r, n, 2 * k + 1]
+                n0 = a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b00 * u0 + b01 * u1
+                n1 = a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b10 * u0 + b11 * u1
+                n2 = a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b20 * u0 + b21 * u1
+                n3 = a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b30 * u0 + b31 * u1
+                x0, x1, x2, x3 = n0, n1, n2, n3
+                pos[r, n, 2 * k + 2] = x0
+                pos[r, n, 2 * k + 3] = x1
+                vel[r, n, 2 * k] = x2 if vel_is_state else u0
+                vel[r, n, 2 * k + 1] = x3 if vel_is_state else u1
+    cost, g_pos, g_vel, g_u = unary_kernel(
+        pos, vel, u, goal, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
+        max_speed, max_control, bound_weight, margin, power,
+    )
+    for r in range(b_n):
+        for n in range(n_n):  # grad_U cost; the score is its negative
+            _adjoint(a, b, vel_is_state, g_pos[r, n], g_vel[r, n], g_u[r, n])
+    return pos, vel, -cost, -g_u
+
+
+@njit(**_OPTS)
 def _boxes(p):
     """Per robot and time step k = 1..T, the bounding box of the particles: `(R, N, T+1, 2) -> (R, T, 4)`
     (lo x, lo y, hi x, hi y)."""
@@ -249,6 +357,93 @@ def collision_kernel(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a):
     Returns log_m_b `(P, Nb)`, grad_b `(Rb, Nb, T, 2)`, log_m_a `(P, Na)` and grad_a `(Ra, Na, T, 2)` (zeros when
     not `want_a`), the number of (pair, time) slabs whose bounding boxes come within r, and the number of particle
     pairs within r.
+    """
+    t_n = pa.shape[2] - 1
+    p_n = ia.shape[0]
+    log_m_b = np.empty((p_n, pb.shape[1]), pb.dtype)
+    grad_b = np.zeros((pb.shape[0], pb.shape[1], t_n, 2), pb.dtype)
+    log_m_a = np.zeros((p_n, pa.shape[1]), pa.dtype)
+    grad_a = np.zeros((pa.shape[0] if want_a else 0, pa.shape[1], t_n, 2), pa.dtype)
+    slabs, near = _collide(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a, log_m_b, grad_b, log_m_a, grad_a)
+    return log_m_b, grad_b, log_m_a, grad_a, slabs, near
+
+
+@njit(**_OPTS)
+def _log_softmax(x, out):
+    m = np.max(x)
+    s = 0.0
+    for j in range(x.shape[0]):
+        s += math.exp(x[j] - m)
+    ls = m + math.log(s)
+    for j in range(x.shape[0]):
+        out[j] = x[j] - ls
+
+
+@njit(**_OPTS)
+def swarm_messages(pos, log_phi, log_in, ia, ib, belief, alpha, r2, beta):
+    """All messages of a centralized SVBP iteration, each unordered robot pair (a, b) evaluated once.
+
+    pos `(B, N, T+1, 2)`, log_phi `(B, N)`, log_in `(B, B, N)` (slot t = the message from robot t, from the last
+    iteration), ia < ib `(P,)`. Coefficients (`runtime.mpc.Planner.coefficients`): belief: log_softmax(-log m_{b->a})
+    at a's particles; otherwise log_softmax(log phi_a + sum_t log m_{t->a} - log m_{b->a}). Returns the new log_in
+    `(B, B, N)`, the gradient of each robot's incoming log messages in its positions `(B, N, T, 2)`, slabs, near.
+    """
+    b_n, n_n = log_phi.shape
+    p_n = ia.shape[0]
+    total = np.zeros((b_n, n_n), log_phi.dtype)
+    for b in range(b_n):
+        for i in range(n_n):
+            s = log_phi[b, i]
+            for t in range(b_n):
+                s += log_in[b, t, i]
+            total[b, i] = s
+    c_ab = np.empty((p_n, n_n), log_phi.dtype)
+    c_ba = np.empty((p_n, n_n), log_phi.dtype)
+    tmp = np.empty(n_n, log_phi.dtype)
+    for q in range(p_n):
+        for snd, rcv, out in ((ia[q], ib[q], c_ab), (ib[q], ia[q], c_ba)):
+            for i in range(n_n):
+                tmp[i] = -log_in[snd, rcv, i] if belief else total[snd, i] - log_in[snd, rcv, i]
+            _log_softmax(tmp, out[q])
+    log_m_b = np.empty((p_n, n_n), pos.dtype)
+    log_m_a = np.empty((p_n, n_n), pos.dtype)
+    grad = np.zeros((b_n, n_n, pos.shape[2] - 1, 2), pos.dtype)
+    slabs, near = _collide(pos, pos, ia, ib, c_ab, c_ba, alpha, r2, beta, True, log_m_b, grad, log_m_a, grad)
+    new_in = np.zeros_like(log_in)
+    for q in range(p_n):
+        new_in[ib[q], ia[q], :] = log_m_b[q]
+        new_in[ia[q], ib[q], :] = log_m_a[q]
+    return new_in, grad, slabs, near
+
+
+@njit(**_OPTS)
+def robot_messages(pos, nb_pos, nb_total, nb_from, belief, alpha, r2, beta):
+    """The messages into ONE robot from its K neighbours' summaries (decentralized SVBP).
+
+    pos `(1, N, T+1, 2)`: this robot's particles; nb_pos `(K, M, T+1, 2)`, nb_total `(K, M)` (log phi_t + sum of
+    t's incoming log messages), nb_from `(K, M)` (log m_{s->t} as t computed it, divided out). Returns log_in
+    `(1, K, N)`, the gradient in this robot's positions `(1, N, T, 2)`, slabs, near.
+    """
+    k_n, m_n = nb_total.shape
+    c = np.empty((k_n, m_n), pos.dtype)
+    tmp = np.empty(m_n, pos.dtype)
+    for k in range(k_n):
+        for j in range(m_n):
+            tmp[j] = -nb_from[k, j] if belief else nb_total[k, j] - nb_from[k, j]
+        _log_softmax(tmp, c[k])
+    ia = np.arange(k_n)
+    ib = np.zeros(k_n, np.int64)
+    log_in = np.empty((1, k_n, pos.shape[1]), pos.dtype)
+    grad = np.zeros((1, pos.shape[1], pos.shape[2] - 1, 2), pos.dtype)
+    unused = np.zeros((0, nb_pos.shape[1], pos.shape[2] - 1, 2), pos.dtype)
+    slabs, near = _collide(nb_pos, pos, ia, ib, c, c, alpha, r2, beta, False, log_in[0], grad, c, unused)
+    return log_in, grad, slabs, near
+
+
+@njit(**_OPTS)
+def _collide(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a, log_m_b, grad_b, log_m_a, grad_a):
+    """The pair loop of the collision messages: writes log_m_b, log_m_a (rows per pair) and adds into grad_b,
+    grad_a (which may be the same array when pa is pb); returns (slabs, near).
 
     Work beyond the distance test is proportional to the particle pairs within r: only their factor values, exps
     and gradient terms are computed (a list of them is kept); far pairs enter the messages through plain sums.
@@ -259,10 +454,6 @@ def collision_kernel(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a):
     p_n = ia.shape[0]
     box_a = _boxes(pa)
     box_b = _boxes(pb)
-    log_m_b = np.empty((p_n, nb), pb.dtype)
-    grad_b = np.zeros((pb.shape[0], nb, t_n, 2), pb.dtype)
-    log_m_a = np.zeros((p_n, na), pa.dtype)
-    grad_a = np.zeros((pa.shape[0] if want_a else 0, na, t_n, 2), pa.dtype)
     # Scratch and constants in the input dtype, so that pow and exp run in single precision for float32 input
     # (several times faster than double; the other arithmetic may promote, it is cheap).
     lp = np.zeros((na, nb), pb.dtype)  # log psi summed over time, for the pairs that came within r
@@ -362,66 +553,95 @@ def collision_kernel(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a):
         for h in range(n_hit):  # reset the scratch of this pair
             lp[uj[h], ui[h]] = 0.0
             hit[uj[h], ui[h]] = 0
-    return log_m_b, grad_b, log_m_a, grad_a, slabs, near
+    return slabs, near
 
 
-@njit(**_OPTS)
-def rbf_from_gram(gram, x, score, h_fixed):
-    """The RBF kernel of each particle set from its Gram matrix, and the two factors of the Stein direction.
-
-    gram `(B, N, N)` = x x^T, x and score `(B, N, D)`; `h_fixed <= 0` selects the median heuristic
-    h = median(d^2) / log N (as `runtime.kernels.median_bandwidth`, floor 1e-6). Returns K `(B, N, N)`,
-    Y = score - 2/h x `(B, N, D)` and c = 2/h sum_j K_ij `(B, N)`, so that the direction is (K Y + c x) / N.
-    """
-    b_n, n_n, d_n = x.shape
-    kmat = np.empty_like(gram)
-    y = np.empty_like(x)
-    c = np.empty((b_n, n_n), x.dtype)
-    flat = np.empty(n_n * n_n, x.dtype)  # in the input dtype: exp runs in single precision for float32
-    neg_inv_h = np.empty(1, x.dtype)
-    log_n = math.log(max(n_n, 2))
-    for b in range(b_n):
-        for i in range(n_n):
-            for j in range(n_n):
-                flat[i * n_n + j] = max(gram[b, i, i] + gram[b, j, j] - 2.0 * gram[b, i, j], 0.0)
-        if h_fixed > 0:
-            h = h_fixed
-        else:
-            h = max(np.partition(flat, (n_n * n_n) // 2)[(n_n * n_n) // 2] / log_n, 1e-6)
-        inv_h = 1.0 / h
-        neg_inv_h[0] = -inv_h
-        nih = neg_inv_h[0]
-        for i in range(n_n):
+@njit(**{**_OPTS, "fastmath": True})
+def _sq_dists(x, sq):
+    """sq[i, j] = ||x_i - x_j||^2 for one particle set `(N, D)` (fastmath: the sum over D vectorizes)."""
+    n_n, d_n = x.shape
+    for i in range(n_n):
+        sq[i, i] = 0.0
+        for j in range(i + 1, n_n):
             s = 0.0
-            for j in range(n_n):
-                e = math.exp(flat[i * n_n + j] * nih)
-                kmat[b, i, j] = e
-                s += e
-            c[b, i] = 2.0 * inv_h * s
             for d in range(d_n):
-                y[b, i, d] = score[b, i, d] - 2.0 * inv_h * x[b, i, d]
-    return kmat, y, c
+                diff = x[i, d] - x[j, d]
+                s += diff * diff
+            sq[i, j] = s
+            sq[j, i] = s
 
 
 @njit(**_OPTS)
-def stein_adam(ky, c, x, m, v, step, lr, beta1, beta2, eps):
-    """Finish the Stein direction, gamma = (K Y + c x) / N, and take one Adam ascent step along it.
+def stein_move(x, score_phi, pos_grad, a_mat, b_mat, m, v, step, h_fixed, lr, beta1, beta2, eps):
+    """Score, Stein direction (paper Eq. stein-op) and one Adam ascent step, for B particle sets at once.
 
-    ky, x, m, v `(B, N, D)`, c `(B, N)`; `step` is the Adam step count after this step (>= 1). Returns the new
-    x, m and v (fresh arrays: the caller's state is not modified).
+    x, score_phi, m, v `(B, N, D)` (D = 2T controls); pos_grad `(B, N, T, 2)`: the gradient of the incoming log
+    messages in the positions k = 1..T, taken to the controls by the reverse pass through x' = A x + B u. `h_fixed <= 0`: median heuristic h = median(d^2) / log N (floor 1e-6), as
+    `runtime.kernels.median_bandwidth`. `step`: the Adam step count after this step (>= 1).
+
+    gamma_i = 1/N sum_j [k(x_j, x_i) score_j + 2/h (x_i - x_j) k(x_j, x_i)] = 1/N [K (score - 2/h x) + 2/h x K1]_i.
+    Returns new x, m, v (fresh arrays: the caller's state is not modified).
     """
     b_n, n_n, d_n = x.shape
     x_new = np.empty_like(x)
     m_new = np.empty_like(m)
     v_new = np.empty_like(v)
+    score = np.empty((n_n, d_n), x.dtype)
+    y = np.empty((n_n, d_n), x.dtype)
+    sq = np.empty((n_n, n_n), x.dtype)
+    kmat = np.empty((n_n, n_n), x.dtype)
+    upper = np.empty(n_n * (n_n - 1) // 2, x.dtype)
+    ky = np.empty(d_n, np.float64)
+    nih = np.empty(1, x.dtype)
+    log_n = math.log(max(n_n, 2))
     c1 = 1.0 - beta1**step
     c2 = 1.0 - beta2**step
     inv_n = 1.0 / n_n
+    flat_g = pos_grad.reshape(b_n, n_n, d_n)
+    g_full = np.zeros(d_n + 2, np.float64)  # positions k = 0..T (k = 0 is fixed)
+    no_vel = np.zeros(0, np.float64)
     for b in range(b_n):
+        # score = grad log phi + (grad of the messages in the positions) through the dynamics
         for i in range(n_n):
-            ci = c[b, i]
             for d in range(d_n):
-                g = (ky[b, i, d] + ci * x[b, i, d]) * inv_n
+                score[i, d] = score_phi[b, i, d]
+                g_full[d + 2] = flat_g[b, i, d]
+            _adjoint(a_mat, b_mat, False, g_full, no_vel, score[i])
+        _sq_dists(x[b], sq)
+        if h_fixed > 0:
+            h = h_fixed
+        else:
+            # median of the N^2 entries = of the off-diagonal pairs with the N zeros of the diagonal counted
+            q = 0
+            for i in range(n_n):
+                for j in range(i + 1, n_n):
+                    upper[q] = sq[i, j]
+                    q += 1
+            k_med = (n_n * n_n) // 2
+            med = 0.0 if k_med < n_n else np.partition(upper, (k_med - n_n) // 2)[(k_med - n_n) // 2]
+            h = max(med / log_n, 1e-6)
+        nih[0] = -1.0 / h
+        neg_inv_h = nih[0]  # in the input dtype: exp runs in single precision for float32
+        two_h = 2.0 / h
+        for i in range(n_n):
+            kmat[i, i] = 1.0
+            for j in range(i + 1, n_n):
+                e = math.exp(sq[i, j] * neg_inv_h)
+                kmat[i, j] = e
+                kmat[j, i] = e
+            for d in range(d_n):
+                y[i, d] = score[i, d] - two_h * x[b, i, d]
+        for i in range(n_n):
+            ky[:] = 0.0
+            krow = 0.0
+            for j in range(n_n):
+                kij = kmat[i, j]
+                krow += kij
+                for d in range(d_n):
+                    ky[d] += kij * y[j, d]
+            ci = two_h * krow
+            for d in range(d_n):
+                g = (ky[d] + ci * x[b, i, d]) * inv_n
                 mi = beta1 * m[b, i, d] + (1.0 - beta1) * g
                 vi = beta2 * v[b, i, d] + (1.0 - beta2) * g * g
                 m_new[b, i, d] = mi

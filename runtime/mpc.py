@@ -35,17 +35,10 @@ from typing import NamedTuple
 
 import torch
 
-from runtime.costs import (
-    CostWeights,
-    Obstacles,
-    collision_messages,
-    prepare_unary,
-    schedule,
-    unary_value_and_grad,
-)
-from runtime.dynamics import make_dynamics
+from runtime.costs import CostWeights, Obstacles, prepare_unary, schedule
+from runtime.dynamics import make_dynamics, pad_step_model
 from runtime.errors import GraphError
-from runtime.fused import rbf_from_gram, stein_adam
+from runtime.fused import robot_messages, rollout_unary, stein_move, swarm_messages
 from runtime.optim import AdamState
 
 WEIGHTINGS = ("uniform", "belief")
@@ -135,11 +128,15 @@ class Planner:
         vel_steps = self.maps.vu.shape[1] // 2
         self.sch = schedule(config.costs, t, vel_steps, dtype)
         self.obstacles = (obstacles or Obstacles.make()).to(dtype)
-        self.pu_t = self.maps.pu.T.contiguous()  # 2(T+1) 2T
-        self.vu_t = self.maps.vu.T.contiguous()  # 2Tv 2T
-        self.pu1_t = self.maps.pu[:, 2:].T.contiguous()  # 2T 2T: positions k = 1..T
         self.bandwidth = None if config.bandwidth == "median" else float(config.bandwidth)
+        # numpy views of the constants, for the fused kernels (runtime/fused.py)
+        np_ = lambda x: x.contiguous().numpy()  # noqa: E731
+        model = pad_step_model(self.dyn.step_model(dtype))
+        self._step_np = (np_(model.a), np_(model.b))
+        self._vel_is_state = model.vel_is_state
         self._unary_consts = prepare_unary(self.obstacles, config.costs, self.sch, dtype)
+        self._alpha_np = np_(self.sch.alpha)
+        self._belief = config.weighting == "belief"
 
     # ------------------------------------------------------------------ state handling
 
@@ -155,21 +152,24 @@ class Planner:
             raise GraphError("start states and goals must be finite")
         return start, goal
 
+    def _pad_start(self, start: torch.Tensor):
+        s = start.shape[1]
+        x = start.detach().to(self.dtype)
+        return (x if s == 4 else torch.nn.functional.pad(x, (0, 4 - s))).contiguous().numpy()
+
     def evaluate(self, controls: torch.Tensor, start: torch.Tensor, goal: torch.Tensor):
-        """Rollout and unary at the particles: `(pos, vel, log_phi, score_phi)`."""
-        m = self.maps
-        b, n, _ = controls.shape
-        flat = controls.reshape(b * n, -1)  # BN 2T
-        # x0 P0 broadcast over the particles (cheaper than repeat_interleave + addmm for these sizes)
-        pos = (flat @ m.pu).view(b, n, -1).add_((start @ m.p0).unsqueeze(1))  # B N 2(T+1)
-        vel = (flat @ m.vu).view(b, n, -1).add_((start @ m.v0).unsqueeze(1))  # B N 2Tv
-        cost, g_pos, g_vel, g_u = unary_value_and_grad(
-            pos, vel, controls, goal, self.obstacles, self.config.costs, self.sch, self._unary_consts
+        """Rollout and unary at the particles: `(pos (B, N, 2(T+1)), vel (B, N, 2Tv), log_phi (B, N),
+        score_phi = grad_U log phi (B, N, 2T))` (one fused kernel)."""
+        out = rollout_unary(
+            controls.detach().to(self.dtype).contiguous().numpy(),
+            self._pad_start(start),
+            goal.detach().contiguous().numpy(),
+            *self._step_np,
+            self._vel_is_state,
+            *self._unary_consts,
         )
-        # grad_U cost = PU^T... in row form: g_pos @ PU^T + g_vel @ VU^T + g_u
-        g = torch.addmm(g_u.reshape(b * n, -1), g_pos.reshape(b * n, -1), self.pu_t)
-        g = torch.addmm(g, g_vel.reshape(b * n, -1), self.vu_t)
-        return pos, vel, -cost, -g.view(b, n, -1)
+        pos, vel, log_phi, score = (torch.from_numpy(x) for x in out)
+        return pos, vel, log_phi, score
 
     def init(
         self,
@@ -215,25 +215,21 @@ class Planner:
     def _move(self, state: PlanState, pos_grad: torch.Tensor, log_in: torch.Tensor) -> PlanState:
         """Stein direction + Adam on the controls, then evaluation at the moved particles.
 
-        pos_grad `(B, N, T, 2)`: the gradient of the incoming log messages in the positions k = 1..T."""
-        b, n, d = state.controls.shape
+        pos_grad `(B, N, T, 2)`: the gradient of the incoming log messages in the positions k = 1..T. The score
+        is grad_U [log phi + sum_t log m_{t->s}] (the message part through the dynamics map); the Stein direction
+        (paper Eq. stein-op) uses an RBF kernel on the control sequences, i.e. on what is optimized."""
         x = state.controls.contiguous()
-        # score = grad_U [log phi + sum_t log m_{t->s}]: the message part goes through the dynamics map
-        score = torch.addmm(state.score_phi.reshape(b * n, d), pos_grad.reshape(b * n, d), self.pu1_t)  # BN 2T
-        # Stein direction (paper Eq. stein-op) on the controls: K (score - 2/h x) + 2/h x sum_j k, over N
-        gram = torch.bmm(x, x.transpose(1, 2))  # B N N
-        h = -1.0 if self.bandwidth is None else self.bandwidth
-        kmat, y, c = rbf_from_gram(gram.numpy(), x.numpy(), score.view(b, n, d).numpy(), h)
-        ky = torch.bmm(torch.from_numpy(kmat), torch.from_numpy(y))  # B N 2T
         opt = state.opt
         m, v, t = (torch.zeros_like(x), torch.zeros_like(x), 0) if opt is None else (opt.m[0], opt.v[0], opt.t)
-        u, m, v = stein_adam(
-            ky.numpy(),
-            c,
+        u, m, v = stein_move(
             x.numpy(),
+            state.score_phi.contiguous().numpy(),
+            pos_grad.contiguous().numpy(),
+            *self._step_np,
             m.contiguous().numpy(),
             v.contiguous().numpy(),
             t + 1,
+            -1.0 if self.bandwidth is None else self.bandwidth,
             self.config.lr,
             0.9,
             0.999,
@@ -277,15 +273,20 @@ class Planner:
         pairs = torch.triu(mask, diagonal=1).nonzero()  # P 2, a < b
         if pairs.shape[0] == 0:
             return self._move(state, state.pos.new_zeros(b, n, self.config.horizon, 2), state.log_in), {"slabs": 0}
-        ia, ib = pairs[:, 0], pairs[:, 1]
-        total = state.log_phi + state.log_in.sum(1)  # B N
-        c_ab = self.coefficients(total[ia], state.log_in[ia, ib])  # P N: a's particles, message a -> b
-        c_ba = self.coefficients(total[ib], state.log_in[ib, ia])  # P N
-        pt = self.trajectories(state.pos)  # B N T+1 2
-        res = collision_messages(pt, pt, ia, ib, c_ab, c_ba, self.config.costs, self.sch.alpha)
-        log_in = torch.zeros_like(state.log_in).index_put_((ib, ia), res.log_m_b).index_put_((ia, ib), res.log_m_a)
-        new = self._move(state, res.grad_b + res.grad_a, log_in)
-        return new, {"slabs": res.slabs, "near": res.near}
+        w = self.config.costs
+        log_in, grad, slabs, near = swarm_messages(  # coefficients, both message directions of every pair
+            self.trajectories(state.pos).numpy(),
+            state.log_phi.contiguous().numpy(),
+            state.log_in.contiguous().numpy(),
+            pairs[:, 0].contiguous().numpy(),
+            pairs[:, 1].contiguous().numpy(),
+            self._belief,
+            self._alpha_np,
+            float(w.collision_radius**2),
+            float(w.collision_beta),
+        )
+        new = self._move(state, torch.from_numpy(grad), torch.from_numpy(log_in))
+        return new, {"slabs": slabs, "near": near}
 
     # ------------------------------------------------------------------ the per-robot (decentralized) step
 
@@ -303,14 +304,20 @@ class Planner:
         if k == 0:
             return self._move(state, state.pos.new_zeros(1, n, t, 2), state.pos.new_zeros(1, 0, n)), {"slabs": 0}
         self.check_neighbours(neighbours)
-        c = self.coefficients(neighbours.log_total, neighbours.log_from_receiver)  # K M
-        pa = neighbours.positions.to(self.dtype)  # K M T+1 2
-        pb = self.trajectories(state.pos)  # 1 N T+1 2
-        ia = torch.arange(k)
-        ib = torch.zeros(k, dtype=torch.long)
-        res = collision_messages(pa, pb, ia, ib, c.to(self.dtype), None, self.config.costs, self.sch.alpha)
-        new = self._move(state, res.grad_b, res.log_m_b.unsqueeze(0))
-        return new, {"slabs": res.slabs, "near": res.near}
+        w = self.config.costs
+        np_ = lambda x: x.detach().to(self.dtype).contiguous().numpy()  # noqa: E731
+        log_in, grad, slabs, near = robot_messages(  # coefficients (with the divide-out) and the messages
+            self.trajectories(state.pos).numpy(),
+            np_(neighbours.positions),
+            np_(neighbours.log_total),
+            np_(neighbours.log_from_receiver),
+            self._belief,
+            self._alpha_np,
+            float(w.collision_radius**2),
+            float(w.collision_beta),
+        )
+        new = self._move(state, torch.from_numpy(grad), torch.from_numpy(log_in))
+        return new, {"slabs": slabs, "near": near}
 
     def check_neighbours(self, nb: NeighbourData) -> None:
         t = self.config.horizon
