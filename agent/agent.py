@@ -42,7 +42,7 @@ from bridge.server import BridgeServer, ServiceError
 from hw.kinematics import ZERO_TWIST
 from hw.robot import MBotInterface
 from runtime.costs import CostWeights, Obstacles
-from runtime.mpc import MPCConfig, NeighbourData, Planner, PlanState
+from runtime.mpc import MPCConfig, NeighbourData, Planner, PlanState, warm_up
 
 log = logging.getLogger("agent")
 
@@ -455,6 +455,9 @@ class Agent:
     async def start(self) -> None:
         """Start the bridge server and the background tasks (the robot interface must be started)."""
         torch.set_num_threads(1)
+        took = warm_up(self.planner.dtype)  # before any deadline: compiles on the first run, then loads the cache
+        if took > 1.0:
+            log.info("planning kernels ready in %.1f s (compiled once, cached on disk)", took)
         await self.server.start()
         for ln in self.links:
             self._tasks.append(asyncio.create_task(self._link_task(ln), name=f"agent-link-{ln.id}"))

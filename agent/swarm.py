@@ -319,6 +319,18 @@ class Monitor:
         return math.hypot(tr[-1][1] - goal[0], tr[-1][2] - goal[1])
 
 
+def warm_kernels(progress: bool) -> None:
+    """Compile the fused planning kernels (first run after an install: ~30 s here, minutes on a Pi) or load them
+    from numba's on-disk cache (under a second)."""
+    from runtime.mpc import warm_up
+
+    if progress:
+        print("preparing the planning kernels (compiled on the first run only) ...", flush=True)
+    took = warm_up()
+    if progress and took > 2.0:
+        print(f"planning kernels compiled in {took:.0f} s and cached for later runs", flush=True)
+
+
 async def run_swarm(
     scene: SwarmScene,
     run_dir: Path,
@@ -347,6 +359,7 @@ async def run_swarm(
     for s, g in zip(scene.starts, scene.goals, strict=True):
         starts.append((s[0], s[1], math.atan2(g[1] - s[1], g[0] - s[0])))
     goals = {i: tuple(scene.goals[i]) for i in range(n)}
+    warm_kernels(progress)  # once here, so that the agents load the compiled kernels instead of each compiling them
     procs = [spawn_agent(c, st, run_dir) for c, st in zip(cfgs, starts, strict=True)]
     monitor = Monitor({i: f"ws://127.0.0.1:{ports[i]}" for i in range(n)}, token)
     t0 = time.time()

@@ -21,7 +21,7 @@ from agent import summary as sm
 from agent.agent import mpc_config
 from agent.config import AgentConfig, PlannerSettings
 from bridge import protocol as bp
-from runtime.mpc import Planner
+from runtime.mpc import Planner, warm_up
 
 
 def main() -> None:
@@ -32,6 +32,7 @@ def main() -> None:
     ap.add_argument("--neighbours", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(1)
+    warm_up()  # compile or load the fused kernels before timing
     cfg = AgentConfig(robot_id=0, planner=PlannerSettings(particles=args.particles, iterations=args.iterations))
     mc = mpc_config(cfg)
     planner = Planner(mc)

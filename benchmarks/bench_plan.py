@@ -92,6 +92,9 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=30)
     args = ap.parse_args()
     torch.set_num_threads(1)
+    from runtime.mpc import warm_up
+
+    print(f"kernels ready in {warm_up():.1f} s (numba: compiled on the first run, then loaded from its cache)")
     print(f"torch {torch.__version__}, 1 thread, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     for r in args.robots:
         res = bench_swarm(r, args.steps, args.particles, args.iterations)

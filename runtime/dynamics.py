@@ -97,8 +97,10 @@ class DoubleIntegrator:
         k = torch.arange(t + 1, dtype=torch.float64)[:, None]  # T+1 1
         j = torch.arange(t, dtype=torch.float64)[None, :]  # 1 T
         # p_k = p_0 + k dt v_0 + sum_{j<k} dt^2 (k - j - 1/2) u_j ;  v_k = v_0 + sum_{j<k} dt u_j
-        bp = torch.where(j < k, dt**2 * (k - j - 0.5), torch.zeros(()))  # T+1 T
-        bv = torch.where(j < k, torch.full((), dt), torch.zeros(()))[1:]  # T T (v_1..v_T)
+        bp = torch.where(j < k, dt**2 * (k - j - 0.5), torch.zeros((), dtype=torch.float64))  # T+1 T
+        bv = torch.where(j < k, torch.full((), dt, dtype=torch.float64), torch.zeros((), dtype=torch.float64))[
+            1:
+        ]  # T T (v_1..v_T)
         eye = torch.eye(2, dtype=torch.float64)
         pu = torch.kron(bp, eye).T  # 2T 2(T+1)
         vu = torch.kron(bv, eye).T  # 2T 2T
@@ -146,7 +148,7 @@ class SingleIntegrator:
         t, dt = horizon, self.dt
         k = torch.arange(t + 1, dtype=torch.float64)[:, None]
         j = torch.arange(t, dtype=torch.float64)[None, :]
-        bp = torch.where(j < k, torch.full((), dt), torch.zeros(()))  # T+1 T
+        bp = torch.where(j < k, torch.full((), dt, dtype=torch.float64), torch.zeros((), dtype=torch.float64))  # T+1 T
         eye = torch.eye(2, dtype=torch.float64)
         pu = torch.kron(bp, eye).T  # 2T 2(T+1)
         vu = torch.eye(2 * t, dtype=torch.float64)  # velocities are the controls

@@ -51,8 +51,6 @@ def unary_kernel(
 ):
     """Cost (B, N) and its gradients in pos, vel, u (shapes of the inputs); see `runtime.costs.unary_cost`."""
     b_n, n_n, d_p = pos.shape
-    d_v = vel.shape[2]
-    d_u = u.shape[2]
     t_p = d_p // 2
     n_obs = o_center.shape[0]
     cost = np.zeros((b_n, n_n), pos.dtype)
@@ -246,8 +244,22 @@ def rollout_unary(
                 vel[r, n, 2 * k] = x2 if vel_is_state else u0
                 vel[r, n, 2 * k + 1] = x3 if vel_is_state else u1
     cost, g_pos, g_vel, g_u = unary_kernel(
-        pos, vel, u, goal, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
-        max_speed, max_control, bound_weight, margin, power,
+        pos,
+        vel,
+        u,
+        goal,
+        w_goal,
+        w_vel,
+        w_ctrl,
+        w_obs,
+        o_center,
+        o_half,
+        o_radius,
+        max_speed,
+        max_control,
+        bound_weight,
+        margin,
+        power,
     )
     for r in range(b_n):
         for n in range(n_n):  # grad_U cost; the score is its negative
@@ -557,6 +569,22 @@ def _collide(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a, log_m_b, grad_
 
 
 @njit(**{**_OPTS, "fastmath": True})
+def _kernel_times(kmat, y, ky, krow):
+    """ky = K y and krow = K 1 for one particle set (fastmath: the inner loops vectorize)."""
+    n_n, d_n = y.shape
+    for i in range(n_n):
+        s = 0.0
+        for d in range(d_n):
+            ky[i, d] = 0.0
+        for j in range(n_n):
+            kij = kmat[i, j]
+            s += kij
+            for d in range(d_n):
+                ky[i, d] += kij * y[j, d]
+        krow[i] = s
+
+
+@njit(**{**_OPTS, "fastmath": True})
 def _sq_dists(x, sq):
     """sq[i, j] = ||x_i - x_j||^2 for one particle set `(N, D)` (fastmath: the sum over D vectorizes)."""
     n_n, d_n = x.shape
@@ -576,8 +604,9 @@ def stein_move(x, score_phi, pos_grad, a_mat, b_mat, m, v, step, h_fixed, lr, be
     """Score, Stein direction (paper Eq. stein-op) and one Adam ascent step, for B particle sets at once.
 
     x, score_phi, m, v `(B, N, D)` (D = 2T controls); pos_grad `(B, N, T, 2)`: the gradient of the incoming log
-    messages in the positions k = 1..T, taken to the controls by the reverse pass through x' = A x + B u. `h_fixed <= 0`: median heuristic h = median(d^2) / log N (floor 1e-6), as
-    `runtime.kernels.median_bandwidth`. `step`: the Adam step count after this step (>= 1).
+    messages in the positions k = 1..T, taken to the controls by the reverse pass through x' = A x + B u.
+    `h_fixed <= 0`: median heuristic h = median(d^2) / log N (floor 1e-6), as `runtime.kernels.median_bandwidth`.
+    `step`: the Adam step count after this step (>= 1).
 
     gamma_i = 1/N sum_j [k(x_j, x_i) score_j + 2/h (x_i - x_j) k(x_j, x_i)] = 1/N [K (score - 2/h x) + 2/h x K1]_i.
     Returns new x, m, v (fresh arrays: the caller's state is not modified).
@@ -591,7 +620,8 @@ def stein_move(x, score_phi, pos_grad, a_mat, b_mat, m, v, step, h_fixed, lr, be
     sq = np.empty((n_n, n_n), x.dtype)
     kmat = np.empty((n_n, n_n), x.dtype)
     upper = np.empty(n_n * (n_n - 1) // 2, x.dtype)
-    ky = np.empty(d_n, np.float64)
+    ky = np.empty((n_n, d_n), x.dtype)
+    krow = np.empty(n_n, x.dtype)
     nih = np.empty(1, x.dtype)
     log_n = math.log(max(n_n, 2))
     c1 = 1.0 - beta1**step
@@ -631,17 +661,11 @@ def stein_move(x, score_phi, pos_grad, a_mat, b_mat, m, v, step, h_fixed, lr, be
                 kmat[j, i] = e
             for d in range(d_n):
                 y[i, d] = score[i, d] - two_h * x[b, i, d]
+        _kernel_times(kmat, y, ky, krow)
         for i in range(n_n):
-            ky[:] = 0.0
-            krow = 0.0
-            for j in range(n_n):
-                kij = kmat[i, j]
-                krow += kij
-                for d in range(d_n):
-                    ky[d] += kij * y[j, d]
-            ci = two_h * krow
+            ci = two_h * krow[i]
             for d in range(d_n):
-                g = (ky[d] + ci * x[b, i, d]) * inv_n
+                g = (ky[i, d] + ci * x[b, i, d]) * inv_n
                 mi = beta1 * m[b, i, d] + (1.0 - beta1) * g
                 vi = beta2 * v[b, i, d] + (1.0 - beta2) * g * g
                 m_new[b, i, d] = mi

@@ -30,6 +30,7 @@ dimension, K neighbour slots. Pure torch, no I/O, no globals.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -373,6 +374,7 @@ class SVBPMPC:
     """Centralized SVBP-MPC for simulation: `reset(starts, goals)`, then `control = mpc(states)` each step."""
 
     def __init__(self, config: MPCConfig, obstacles: Obstacles | None = None, seed: int = 0):
+        warm_up()  # compile or load the kernels now, so that the first control step's time is the planning's
         self.planner = Planner(config, obstacles)
         self.config = config
         self.gen = torch.Generator().manual_seed(seed)
@@ -399,3 +401,35 @@ class SVBPMPC:
         self.state = state
         self.last_info = {"slabs": slabs}
         return p.best_control(state)
+
+
+_WARM: set[torch.dtype] = set()
+
+
+def warm_up(dtype: torch.dtype = torch.float32) -> float:
+    """Compile (first run after an install or an edit, ~30 s) or load from numba's on-disk cache (well under a
+    second) every fused planning kernel for `dtype`, by one tiny centralized and one decentralized step. Returns
+    the seconds it took; a no-op after the first call per process and dtype. Call it before timing or before a
+    control loop with deadlines starts."""
+    if dtype in _WARM:
+        return 0.0
+    t0 = time.perf_counter()
+    from runtime.costs import collision_messages, unary_value_and_grad
+
+    planner = Planner(
+        MPCConfig(particles=4, horizon=3, dynamics="single", dt=0.25), Obstacles.make([((0.5, 0.5), (0.2, 0.2))]), dtype
+    )
+    state = planner.init(torch.tensor([[0.0, 0.0], [0.3, 0.0]]), torch.ones(2, 2), torch.Generator().manual_seed(0))
+    state, _ = planner.swarm_step(state)
+    one = PlanState(*(x[:1] for x in state[:7]), state.log_in[:1, 1:], None)
+    planner.robot_step(one, planner.neighbour_data(state, 0, [1]))
+    pt = planner.trajectories(state.pos)
+    idx = torch.zeros(1, dtype=torch.long)
+    collision_messages(
+        pt, pt, idx, idx + 1, state.log_phi[:1], state.log_phi[:1], planner.config.costs, planner.sch.alpha
+    )
+    unary_value_and_grad(
+        state.pos, state.vel, state.controls, state.goal, planner.obstacles, planner.config.costs, planner.sch
+    )
+    _WARM.add(dtype)
+    return time.perf_counter() - t0

@@ -259,3 +259,73 @@ def test_bad_inputs_raise_clear_errors():
         planner.robot_step(state, bad)
     with pytest.raises(GraphError, match="finite"):
         planner.shift(state, torch.full((1, 4), float("nan")))
+
+
+@pytest.mark.parametrize("dynamics", ["double", "single"])
+def test_fused_rollout_and_score_match_maps_and_autograd(dynamics):
+    """The fused rollout (step recurrence) gives the linear maps' positions and velocities, the readable unary
+    cost, and its gradient in the controls equal to autograd's (obstacles and speed bounds active)."""
+    cfg = MPCConfig(particles=6, horizon=7, dynamics=dynamics, dt=0.3)
+    obs = Obstacles.make([((1.0, 0.5), (0.8, 0.6))], [((0.2, 1.1), 0.5)], dtype=F64)
+    planner = Planner(cfg, obs, dtype=F64)
+    g = torch.Generator().manual_seed(4)
+    s = planner.dyn.state_dim
+    start = torch.rand(2, s, generator=g, dtype=F64)
+    goal = torch.rand(2, 2, generator=g, dtype=F64) * 2
+    u = (torch.randn(2, 6, 14, generator=g, dtype=F64) * 3).requires_grad_(True)  # large: bounds are active
+    pos, vel, log_phi, score = planner.evaluate(u.detach(), start, goal)
+    m = planner.dyn.maps(7, F64)
+    pos_ref = start[:, None, :] @ m.p0 + u @ m.pu  # B N 2(T+1)
+    vel_ref = start[:, None, :] @ m.v0 + u @ m.vu
+    torch.testing.assert_close(pos, pos_ref.detach())
+    torch.testing.assert_close(vel, vel_ref.detach())
+    cost = unary_cost(
+        pos_ref.view(2, 6, 8, 2), vel_ref.view(2, 6, 7, 2), u.view(2, 6, 7, 2), goal[:, None], obs, cfg.costs
+    )
+    (grad,) = torch.autograd.grad(cost.sum(), u)
+    torch.testing.assert_close(log_phi, -cost.detach())
+    torch.testing.assert_close(score, -grad, rtol=1e-9, atol=1e-7)
+
+
+@pytest.mark.parametrize("bandwidth", ["median", 0.7])
+def test_fused_stein_move_matches_reference_svgd_and_adam(bandwidth):
+    """One fused move equals the readable path: score through the transposed dynamics map, the Stein direction
+    of runtime.kernels and the Adam step of runtime.optim."""
+    from runtime.kernels import svgd_direction
+    from runtime.optim import ascent_step
+
+    cfg = MPCConfig(particles=9, horizon=5, bandwidth=bandwidth, lr=0.05)
+    planner = Planner(cfg, dtype=F64)
+    g = torch.Generator().manual_seed(5)
+    state = planner.init(torch.zeros(2, 4, dtype=F64), torch.ones(2, 2, dtype=F64), g)
+    state, _ = planner.swarm_step(state)  # Adam moments are non-zero from here
+    pos_grad = torch.randn(2, 9, 5, 2, generator=g, dtype=F64)
+    new = planner._move(state, pos_grad, state.log_in)
+    m = planner.dyn.maps(5, F64)
+    score = state.score_phi + pos_grad.reshape(2, 9, 10) @ m.pu[:, 2:].T
+    direction, _ = svgd_direction(state.controls, score, None if bandwidth == "median" else bandwidth)
+    (u,), opt = ascent_step([state.controls], [direction], state.opt, "adam", cfg.lr)
+    torch.testing.assert_close(new.controls, u, rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(new.opt.v[0], opt.v[0], rtol=1e-9, atol=1e-12)
+    assert new.opt.t == opt.t == 2
+
+
+@pytest.mark.parametrize("weighting", ["uniform", "belief"])
+def test_swarm_step_messages_match_reference_coefficients(weighting):
+    """The fused centralized messages equal collision_messages with the coefficients of Planner.coefficients."""
+    cfg = MPCConfig(particles=10, horizon=6, weighting=weighting)
+    planner = Planner(cfg, dtype=F64)
+    starts = torch.tensor([[0.0, 0.0, 0, 0], [0.8, 0.2, 0, 0], [0.3, 0.9, 0, 0]], dtype=F64)
+    state = planner.init(starts, torch.tensor([[1.0, 1.0], [0.0, 0.0], [0.5, -1.0]], dtype=F64), torch.Generator())
+    for _ in range(3):
+        state, _ = planner.swarm_step(state)
+    new, info = planner.swarm_step(state)
+    ia, ib = torch.tensor([0, 0, 1]), torch.tensor([1, 2, 2])
+    total = planner.log_weights(state)
+    c_ab = planner.coefficients(total[ia], state.log_in[ia, ib])
+    c_ba = planner.coefficients(total[ib], state.log_in[ib, ia])
+    pt = planner.trajectories(state.pos)
+    res = collision_messages(pt, pt, ia, ib, c_ab, c_ba, cfg.costs, planner.sch.alpha)
+    assert info["near"] > 0 and info["near"] == res.near
+    torch.testing.assert_close(new.log_in[ib, ia], res.log_m_b)
+    torch.testing.assert_close(new.log_in[ia, ib], res.log_m_a)
