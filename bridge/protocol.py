@@ -14,6 +14,7 @@ from __future__ import annotations
 import itertools
 import math
 import sys
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -65,6 +66,9 @@ class UsageError(BridgeError):
 
 def encode_array(arr: np.ndarray) -> dict[str, Any]:
     """The wire map of an array: little-endian dtype string, shape list, raw C-order bytes."""
+    dtype = _WIRE_DTYPES.get(arr.dtype)
+    if dtype is not None:  # the common case: a little-endian numeric dtype (tobytes() is always C order)
+        return {"dtype": dtype, "shape": list(arr.shape), "data": arr.tobytes()}
     if arr.dtype.hasobject or arr.dtype.fields is not None:
         raise UsageError(f"cannot send an array of dtype {arr.dtype}, expected a plain numeric dtype")
     if arr.dtype.byteorder == ">":
@@ -76,7 +80,9 @@ def encode_array(arr: np.ndarray) -> dict[str, Any]:
     return {"dtype": dtype, "shape": list(arr.shape), "data": arr.tobytes()}
 
 
-_DTYPES: dict[str, np.dtype] = {}
+# Wire dtype string -> numpy dtype, and numpy dtype -> wire string (native '=' dtypes hash like '<' ones here).
+_DTYPES: dict[str, np.dtype] = {s: np.dtype(s) for s in ARRAY_DTYPES}
+_WIRE_DTYPES: dict[np.dtype, str] = {dt: s for s, dt in _DTYPES.items()}
 
 
 def _where(path: Any) -> str:
@@ -93,25 +99,31 @@ def _where(path: Any) -> str:
 def decode_array(obj: Mapping[str, Any], where: Any = "array") -> np.ndarray:
     """A numpy array from its wire map, checking dtype, shape and byte count; raises ProtocolError."""
     dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
-    if not isinstance(dtype, str) or dtype not in ARRAY_DTYPES:
+    dt = _DTYPES.get(dtype) if type(dtype) is str else None
+    if dt is None:
         raise ProtocolError(
             f"{_where(where)}: dtype {dtype!r} is not supported, expected one of {sorted(ARRAY_DTYPES)}"
         )
-    if not isinstance(shape, list) or not all(type(n) is int and n >= 0 for n in shape):
+    if not isinstance(shape, list):
         raise ProtocolError(f"{_where(where)}: shape must be a list of non-negative ints, got {shape!r}")
+    count = 1
+    for n in shape:
+        if type(n) is not int or n < 0:
+            raise ProtocolError(f"{_where(where)}: shape must be a list of non-negative ints, got {shape!r}")
+        count *= n
     if not isinstance(data, bytes):
         raise ProtocolError(f"{_where(where)}: data must be bytes, got {type(data).__name__}")
-    dt = _DTYPES.get(dtype)
-    if dt is None:
-        dt = _DTYPES[dtype] = np.dtype(dtype)
-    count = math.prod(shape)
     if count * dt.itemsize != len(data):
         raise ProtocolError(
             f"{_where(where)}: {len(data)} bytes do not match dtype {dtype} and shape {shape} "
             f"(expected {count * dt.itemsize} bytes)"
         )
-    # A copy, so the array is writable (torch.from_numpy warns on read-only arrays).
-    return np.frombuffer(data, dtype=dt).reshape(shape).copy()
+    try:
+        # Over a bytearray copy, so the array is writable (torch.from_numpy warns on read-only arrays);
+        # cheaper than frombuffer(...).reshape(...).copy().
+        return np.ndarray(shape, dt, bytearray(data))
+    except (ValueError, OverflowError) as exc:  # e.g. a zero-size array with a dimension past numpy's limits
+        raise ProtocolError(f"{_where(where)}: shape {shape} is not a valid array shape ({exc})") from None
 
 
 def _default(obj: Any) -> Any:
@@ -128,35 +140,49 @@ def _default(obj: Any) -> Any:
     raise UsageError(f"cannot send a value of type {type(obj).__name__}")
 
 
-def _restore(obj: Any, path: Any, depth: int = 0) -> Any:
-    """Turn array maps back into numpy arrays, everywhere in a decoded value.
+def _restore(obj: Any, path: Any, depth: int) -> Any:
+    """Turn array maps back into numpy arrays, everywhere in a decoded value, in place.
 
     `path` is built as nested tuples and only formatted into text for an error message: decoding a belief
     summary visits every value, and formatting a path string for each one cost more than the decoding.
+    Containers are updated in place (msgpack made them fresh for us), so only maps and lists are visited,
+    never rebuilt.
     """
     if depth > MAX_DEPTH:
         raise ProtocolError(f"{_where(path)}: nested deeper than {MAX_DEPTH} levels")
-    t = type(obj)
-    if t is dict:
+    if type(obj) is dict:
         if len(obj) == 3 and obj.keys() == _ARRAY_KEYS:
             return decode_array(obj, path)
-        return {k: _restore(v, (path, k), depth + 1) if type(v) in _CONTAINERS else v for k, v in obj.items()}
-    if t is list:
-        return [_restore(v, (path, i), depth + 1) if type(v) in _CONTAINERS else v for i, v in enumerate(obj)]
+        items = obj.items()
+    else:
+        items = enumerate(obj)
+    depth += 1
+    for k, v in items:
+        t = type(v)
+        if t is dict or t is list:
+            obj[k] = _restore(v, (path, k), depth)
     return obj
-
-
-_CONTAINERS = (dict, list)
 
 
 # --------------------------------------------------------------------------------------------------
 # Frames
 
 
+class _Packers(threading.local):
+    """One msgpack Packer per thread, reused: building one per frame cost a tenth of encoding a belief.
+    (A Packer empties its buffer when packing fails, so a refused value never leaks into the next frame.)"""
+
+    def __init__(self) -> None:
+        self.packer = msgpack.Packer(default=_default, use_bin_type=True)
+
+
+_packers = _Packers()
+
+
 def encode(frame: Mapping[str, Any]) -> bytes:
     """Bytes of one frame (a map with `op`); numpy arrays and torch tensors become array maps."""
     try:
-        return msgpack.packb(frame, default=_default, use_bin_type=True)
+        return _packers.packer.pack(frame)
     except (TypeError, ValueError, OverflowError) as exc:
         raise UsageError(f"cannot encode frame: {exc}") from exc
 
@@ -177,7 +203,11 @@ def decode(data: bytes | str) -> dict[str, Any]:
         request_id = None
     try:
         # Only the values: a top-level map is a frame even if it happens to look like an array.
-        return {k: _restore(v, ("frame", k), 1) if type(v) in _CONTAINERS else v for k, v in obj.items()}
+        for k, v in obj.items():
+            t = type(v)
+            if t is dict or t is list:
+                obj[k] = _restore(v, ("frame", k), 1)
+        return obj
     except ProtocolError as exc:
         exc.request_id = request_id
         raise
@@ -244,13 +274,18 @@ def _type_name(value: Any) -> str:
     return "nil" if value is None else type(value).__name__
 
 
+_MISSING = object()
+
+
 def _get(frame: Mapping[str, Any], key: str, kind: type | tuple[type, ...], rid: Any, required: bool = True):
+    value = frame.get(key, _MISSING)
+    if type(value) is kind:  # the common case, checked first: decoded values have exactly their type
+        return value
     op = frame.get("op")
-    if key not in frame:
+    if value is _MISSING:
         if required:
             raise ProtocolError(f"{op}: missing field '{key}'", rid)
         return None
-    value = frame[key]
     kinds = kind if isinstance(kind, tuple) else (kind,)
     if isinstance(value, bool) and bool not in kinds:
         raise ProtocolError(f"{op}: field '{key}' must be {_kind_names(kinds)}, got bool", rid)
@@ -272,9 +307,11 @@ def _name(frame: Mapping[str, Any], key: str, rid: Any) -> str:
 
 
 def _frame_id(frame: Mapping[str, Any]) -> int | str | None:
-    if "id" not in frame:
+    rid = frame.get("id", _MISSING)
+    if type(rid) is int or type(rid) is str:
+        return rid
+    if rid is _MISSING:
         return None
-    rid = frame["id"]
     if isinstance(rid, bool) or not isinstance(rid, int | str):
         raise ProtocolError(f"field 'id' must be an int or a string, got {_type_name(rid)}")
     return rid
@@ -282,6 +319,8 @@ def _frame_id(frame: Mapping[str, Any]) -> int | str | None:
 
 def _op(frame: Mapping[str, Any], accepted: tuple[str, ...], rid: Any, side: str) -> str:
     op = frame.get("op")
+    if type(op) is str and op in accepted:
+        return op
     if op is None:
         raise ProtocolError("missing field 'op'", rid)
     if not isinstance(op, str):

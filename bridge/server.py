@@ -67,6 +67,7 @@ class _Service:
     commanding: bool
     args: p.Schema | None
     description: str
+    is_async: bool = False  # inspect.iscoroutinefunction(handler), asked once instead of on every call
 
 
 @dataclass
@@ -91,6 +92,7 @@ class _Connection:
     tasks: set[asyncio.Task] = field(default_factory=set)
     closing: bool = False
     sending: bool = False  # a send is in progress (writer or an inline reply): one writer at a time
+    writer_parked: bool = False  # the writer waits for an inline reply's send to finish
 
     def enqueue(self, frame: bytes | tuple[int, str]) -> None:
         self.control.append(frame)
@@ -197,7 +199,9 @@ class BridgeServer:
             raise p.UsageError(f"service {name!r} is already registered")
         if not callable(handler):
             raise p.UsageError(f"handler of service {name!r} is not callable")
-        self._services[name] = _Service(name, handler, commanding, args, description)
+        self._services[name] = _Service(
+            name, handler, commanding, args, description, inspect.iscoroutinefunction(handler)
+        )
 
     def publish(self, topic: str, msg: Any) -> int:
         """Queue `msg` for each subscriber of `topic` (dropping its oldest); returns the subscriber count."""
@@ -324,7 +328,11 @@ class BridgeServer:
             while True:
                 conn.wake.clear()
                 if conn.sending:  # an inline reply is on the wire; it wakes us when done
-                    await conn.wake.wait()
+                    conn.writer_parked = True
+                    try:
+                        await conn.wake.wait()
+                    finally:
+                        conn.writer_parked = False
                     continue
                 if conn.control:
                     item = conn.control.popleft()
@@ -367,7 +375,10 @@ class BridgeServer:
             await conn.ws.send(data)
         finally:
             conn.sending = False
-            conn.wake.set()
+            # Only a writer parked behind this send needs waking: anything queued meanwhile woke it already, and
+            # waking an idle writer after every inline reply cost a task step per service call.
+            if conn.writer_parked:
+                conn.wake.set()
 
     async def _reply(self, conn: _Connection, data: bytes) -> None:
         """Send a service response at once when nothing else is queued or on the wire (saves the writer task's
@@ -487,7 +498,7 @@ class BridgeServer:
         except p.ProtocolError as exc:
             self._error(conn, str(exc), req.id)
             return
-        if not inspect.iscoroutinefunction(service.handler):
+        if not service.is_async:
             # A sync handler blocks the loop either way: running it inline saves a task per call.
             await self._run_service(conn, service, args, req.id, inline=True)
             return
