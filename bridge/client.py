@@ -16,6 +16,7 @@ import asyncio
 import contextlib
 import inspect
 import logging
+import math
 import random
 from collections import deque
 from collections.abc import Awaitable, Callable
@@ -27,6 +28,8 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 from bridge import protocol as p
 
 log = logging.getLogger("bridge.client")
+
+_TIMED_OUT = object()  # what the request timer resolves an overdue request's future with
 
 
 class ConnectionLost(p.BridgeError):
@@ -118,7 +121,7 @@ class Subscription:
         self.client._subs.pop(self.topic, None)
         if self.client.connected:
             with contextlib.suppress(p.BridgeError):
-                await self.client._request(p.Unsubscribe(self.topic))
+                await self.client._request(p.to_frame(p.Unsubscribe(self.topic)))
 
 
 class BridgeClient:
@@ -164,6 +167,9 @@ class BridgeClient:
         }
         self._ws: ClientConnection | None = None
         self._table = p.RequestTable()
+        self._timer: asyncio.TimerHandle | None = None  # the one timer behind every request's timeout
+        self._timer_at = math.inf
+        self._sending: dict[int, asyncio.Task] = {}  # requests whose frame is still being sent, by id
         self._subs: dict[str, Subscription] = {}
         self._runner: asyncio.Task | None = None
         self._tasks: set[asyncio.Task] = set()
@@ -201,6 +207,9 @@ class BridgeClient:
         for task in list(self._tasks):
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer, self._timer_at = None, math.inf
 
     async def __aenter__(self) -> BridgeClient:
         await self.connect()
@@ -224,7 +233,8 @@ class BridgeClient:
 
     async def call(self, service: str, args: dict[str, Any] | None = None, timeout: float | None = None) -> Any:
         """Call a service, return its `values`; ServiceFailed on `result: false`, RequestRefused on errors."""
-        reply = await self._request(p.CallService(service, dict(args or {})), timeout)
+        frame = {"op": "call_service", "service": service, "args": dict(args or {})}
+        reply = await self._request(frame, timeout)
         if not isinstance(reply, p.ServiceResponse):
             raise RequestRefused(f"expected a service_response from {service!r}, got {reply!r}")
         if not reply.result:
@@ -248,14 +258,14 @@ class BridgeClient:
         if topic in self._subs:
             raise p.UsageError(f"already subscribed to {topic!r}; close that subscription first")
         sub = Subscription(self, topic, throttle_rate, queue_length, callback)
-        await self._request(p.Subscribe(topic, throttle_rate, queue_length), timeout)
+        await self._request(p.to_frame(p.Subscribe(topic, throttle_rate, queue_length)), timeout)
         self._subs[topic] = sub
         return sub
 
     async def publish(self, topic: str, msg: Any, *, wait: bool = True, timeout: float | None = None) -> None:
         """Publish to a writable topic; with wait=True, await the server's acknowledgement (or its error)."""
         if wait:
-            await self._request(p.Publish(topic, msg), timeout)
+            await self._request(p.to_frame(p.Publish(topic, msg)), timeout)
         else:
             await self._send(p.encode(p.to_frame(p.Publish(topic, msg))))
 
@@ -271,10 +281,11 @@ class BridgeClient:
         """Authenticate and re-subscribe on a fresh connection, then mark it usable."""
         self._ws = ws
         if self.token is not None:
-            await self._request(p.Auth(self.token), ready=False)
+            await self._request(p.to_frame(p.Auth(self.token)), ready=False)
         for sub in list(self._subs.values()):
             try:
-                await self._request(p.Subscribe(sub.topic, sub.throttle_rate, sub.queue_length), ready=False)
+                frame = p.to_frame(p.Subscribe(sub.topic, sub.throttle_rate, sub.queue_length))
+                await self._request(frame, ready=False)
             except RequestRefused as exc:
                 log.warning("re-subscribing to %r failed: %s", sub.topic, exc)
         self._connected.set()
@@ -360,26 +371,64 @@ class BridgeClient:
             if self.on_status is not None:
                 self.on_status(reply)
 
-    async def _request(self, op: p.Request, timeout: float | None = None, ready: bool = True) -> p.Reply:
-        """Send `op` with a fresh id, await the reply echoing it; status errors raise RequestRefused."""
+    async def _request(self, frame: dict[str, Any], timeout: float | None = None, ready: bool = True) -> p.Reply:
+        """Send a request frame with a fresh id, await the reply echoing it; status errors raise RequestRefused.
+
+        Timeouts come from one timer for all requests (`_expire`), not from `asyncio.timeout` per call: arming
+        and cancelling a timer for every request was the client's largest cost after encoding. The timer
+        resolves an overdue request's future with `_TIMED_OUT`, or cancels its task when the request is still
+        stuck in `send` (the peer stopped reading and the buffers are full)."""
         if (ready and not self._connected.is_set()) or self._ws is None:
             raise ConnectionLost(f"not connected to {self.url}")
-        future = asyncio.get_running_loop().create_future()
-        rid = self._table.open(type(op).__name__, future)
-        frame = p.to_frame(op)
-        frame["id"] = rid
+        loop = asyncio.get_running_loop()
+        future = loop.create_future()
         timeout = self.request_timeout if timeout is None else timeout
+        deadline = math.inf if timeout is None else loop.time() + timeout
+        rid = self._table.open(frame["op"], future, deadline)
+        frame["id"] = rid
+        if deadline < self._timer_at:
+            self._arm(loop, deadline)
         try:
-            async with asyncio.timeout(timeout):
-                await self._send(p.encode(frame))
-                reply = await future
-        except TimeoutError:
-            raise RequestTimeout(f"no reply to {frame['op']} within {timeout} s") from None
+            data = p.encode(frame)
+            task = asyncio.current_task()
+            self._sending[rid] = task
+            try:
+                await self._send(data)
+            except asyncio.CancelledError:
+                # `_expire` took this send out of `_sending` when it cancelled it; any other cancel is the caller's.
+                if rid not in self._sending and task.uncancel() == 0:
+                    raise RequestTimeout(f"no reply to {frame['op']} within {timeout} s") from None
+                raise
+            finally:
+                self._sending.pop(rid, None)
+            reply = await future
         finally:
             self._table.cancel(rid)
+        if reply is _TIMED_OUT:
+            raise RequestTimeout(f"no reply to {frame['op']} within {timeout} s")
         if isinstance(reply, p.Status) and reply.level == "error":
             raise RequestRefused(reply.msg)
         return reply
+
+    def _arm(self, loop: asyncio.AbstractEventLoop, deadline: float) -> None:
+        """(Re)arm the one request timer for `deadline`."""
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer_at = deadline
+        self._timer = loop.call_at(deadline, self._expire, loop, deadline)
+
+    def _expire(self, loop: asyncio.AbstractEventLoop, deadline: float) -> None:
+        """Fail every overdue request, then re-arm for the next deadline (if any request is still pending)."""
+        self._timer, self._timer_at = None, math.inf
+        for rid, _, waiter in self._table.expire(max(loop.time(), deadline)):
+            if not waiter.done():
+                waiter.set_result(_TIMED_OUT)
+            task = self._sending.pop(rid, None)
+            if task is not None:
+                task.cancel()
+        deadline = self._table.next_deadline()
+        if deadline is not None:
+            self._arm(loop, deadline)
 
     async def _send(self, data: bytes) -> None:
         ws = self._ws

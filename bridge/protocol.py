@@ -495,17 +495,19 @@ def _check_value(value: Any, kind: Any, where: str) -> Any:
 class RequestTable:
     """Outstanding requests by id: the client allocates an id, stores what waits for the reply, and matches.
 
-    Holds arbitrary waiter objects (the asyncio client stores futures); knows nothing of how they are woken.
+    Holds arbitrary waiter objects (the asyncio client stores futures) with a deadline each, in whatever
+    clock the caller uses; knows nothing of how waiters are woken or how time passes. Deadlines let one
+    timer serve every request (`expire` at `next_deadline`) instead of arming and cancelling one per call.
     """
 
     def __init__(self) -> None:
         self._ids = itertools.count(1)
-        self._pending: dict[int | str, tuple[str, Any]] = {}
+        self._pending: dict[int | str, tuple[str, Any, float]] = {}
 
-    def open(self, kind: str, waiter: Any) -> int:
-        """Register a request of `kind` (an op name) and return its fresh id."""
+    def open(self, kind: str, waiter: Any, deadline: float = math.inf) -> int:
+        """Register a request of `kind` (an op name) answered by `deadline`, and return its fresh id."""
         rid = next(self._ids)
-        self._pending[rid] = (kind, waiter)
+        self._pending[rid] = (kind, waiter, deadline)
         return rid
 
     def match(self, reply: Reply) -> Any | None:
@@ -519,9 +521,21 @@ class RequestTable:
         """Forget a request (timed out or abandoned); a late reply then matches nothing."""
         self._pending.pop(rid, None)
 
+    def expire(self, now: float) -> list[tuple[int | str, str, Any]]:
+        """`(id, kind, waiter)` of every request whose deadline is not after `now`, forgetting them."""
+        due = [(rid, kind, waiter) for rid, (kind, waiter, deadline) in self._pending.items() if deadline <= now]
+        for rid, _, _ in due:
+            del self._pending[rid]
+        return due
+
+    def next_deadline(self) -> float | None:
+        """The earliest deadline still pending, or None when no request has one."""
+        deadline = min((entry[2] for entry in self._pending.values()), default=math.inf)
+        return None if deadline == math.inf else deadline
+
     def drain(self) -> list[Any]:
         """Every waiter still outstanding, forgetting them all (the connection was lost)."""
-        waiters = [w for _, w in self._pending.values()]
+        waiters = [entry[1] for entry in self._pending.values()]
         self._pending.clear()
         return waiters
 

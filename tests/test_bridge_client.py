@@ -194,3 +194,32 @@ async def test_many_clients_subscribe_and_call():
             assert results == ["done"] * 20
         finally:
             await asyncio.gather(*(c.close() for c in clients))
+
+
+async def test_timeout_applies_while_a_send_is_blocked():
+    """A request stuck in send (peer stops reading, buffers full) still fails with RequestTimeout in time."""
+    from websockets.asyncio.server import serve
+
+    stop = asyncio.Event()
+
+    async def never_reads(ws):
+        await stop.wait()
+        ws.transport.abort()  # a clean close would wait for its frame behind the unread megabytes
+
+    # max_queue=1: the peer stops reading the socket after one frame; max_size=None: big frames do not close it.
+    async with serve(never_reads, "127.0.0.1", 0, max_size=None, max_queue=1, compression=None) as peer:
+        url = f"ws://127.0.0.1:{peer.sockets[0].getsockname()[1]}"
+        async with BridgeClient(url, reconnect=False) as client:
+            loop = asyncio.get_running_loop()
+            blob = bytes(4 << 20)
+            blocked = False
+            for _ in range(32):  # 128 MiB at most; loopback socket buffers fill long before
+                start = loop.time()
+                with pytest.raises(RequestTimeout, match="no reply to call_service within"):
+                    await client.call("x", {"blob": blob}, timeout=2 * UNIT)
+                assert loop.time() - start < 10 * UNIT
+                if client._ws.transport.get_write_buffer_size() > 1 << 20:  # the last send was stuck in drain
+                    blocked = True
+                    break
+            assert blocked
+            stop.set()

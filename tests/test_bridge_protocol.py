@@ -229,6 +229,23 @@ def test_request_table_matches_replies_by_id():
     assert table.drain() == ["C"] and len(table) == 0 and c > b
 
 
+def test_request_table_expires_requests_by_deadline():
+    """Requests past their deadline expire once, in any clock; the next deadline is the earliest pending one."""
+    table = p.RequestTable()
+    assert table.next_deadline() is None
+    a = table.open("call_service", "A", deadline=10.0)
+    b = table.open("call_service", "B", deadline=5.0)
+    c = table.open("subscribe", "C")  # no deadline
+    assert table.next_deadline() == 5.0
+    assert table.expire(4.9) == []
+    assert table.expire(5.0) == [(b, "call_service", "B")]
+    assert table.expire(5.0) == [] and table.next_deadline() == 10.0
+    assert table.match(p.ServiceResponse("s", True, None, b)) is None  # a late reply matches nothing
+    table.cancel(a)
+    assert table.next_deadline() is None and table.expire(1e9) == [] and len(table) == 1
+    assert table.match(p.Status("info", "ok", c)) == "C"
+
+
 def test_encode_refuses_unsendable_values():
     """Encoding an object dtype or an arbitrary object is an API misuse (UsageError), not a crash."""
     with pytest.raises(p.UsageError, match="cannot send an array of dtype object"):
