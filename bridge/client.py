@@ -341,8 +341,8 @@ class BridgeClient:
 
     async def _read(self, ws: ClientConnection) -> None:
         try:
-            async for data in ws:
-                self._dispatch(data)
+            while True:  # not `async for`: its async generator cost a few us per frame
+                self._dispatch(await ws.recv())
         except ConnectionClosed:
             pass
 

@@ -301,15 +301,16 @@ class BridgeServer:
         log.info("[%s] connected from %s", cid, peer)
         writer = asyncio.create_task(self._writer(conn), name=f"bridge-writer-{cid}")
         try:
-            async for data in ws:
-                await self._receive(conn, data)
+            # recv() in a loop rather than `async for`: the async generator around it cost a few us per frame.
+            # The loop ends with ConnectionClosed, or with a break once this connection is being closed.
+            while True:
+                await self._receive(conn, await ws.recv())
                 if conn.closing:
                     break
                 while len(conn.control) >= CONTROL_LIMIT:
                     conn.space.clear()
                     await conn.space.wait()
-            if conn.closing:
-                await writer  # flushes the last status and closes with the queued code
+            await writer  # flushes the last status and closes with the queued code
         except ConnectionClosed:
             pass
         finally:
