@@ -31,6 +31,10 @@ log = logging.getLogger("bridge.client")
 
 _TIMED_OUT = object()  # what the request timer resolves an overdue request's future with
 
+# Seconds the background reader keeps reading after something that may bring frames nobody asked for (a timed-out
+# request, a publish without wait, an unsubscribe), when the client has no request_timeout to go by.
+STRAY_WINDOW = 5.0
+
 
 class ConnectionLost(p.BridgeError):
     """The connection is down (or went down while a request waited for its reply)."""
@@ -119,6 +123,7 @@ class Subscription:
         self._closed = True
         self._ready.set()
         self.client._subs.pop(self.topic, None)
+        self.client._expect_strays()  # publishes already on the way
         if self.client.connected:
             with contextlib.suppress(p.BridgeError):
                 await self.client._request(p.to_frame(p.Unsubscribe(self.topic)))
@@ -169,7 +174,11 @@ class BridgeClient:
         self._table = p.RequestTable()
         self._timer: asyncio.TimerHandle | None = None  # the one timer behind every request's timeout
         self._timer_at = math.inf
-        self._sending: dict[int, asyncio.Task] = {}  # requests whose frame is still being sent, by id
+        self._blocked: dict[int, asyncio.Task] = {}  # requests whose task is inside send or recv, by id
+        self._reader: asyncio.Task | None = None  # the task inside ws.recv() (a caller or the background reader)
+        self._wake_reader = asyncio.Event()
+        self._link_down = False  # the current connection closed: the background reader must notice
+        self._strays_until = 0.0  # loop time until which unrequested frames may arrive (see _expect_strays)
         self._subs: dict[str, Subscription] = {}
         self._runner: asyncio.Task | None = None
         self._tasks: set[asyncio.Task] = set()
@@ -199,8 +208,10 @@ class BridgeClient:
         for sub in list(self._subs.values()):
             sub._closed = True
             sub._ready.set()
-        if self._ws is not None:
-            await self._ws.close()
+        ws = self._ws
+        if ws is not None:
+            await ws.close()
+            self.close_code = ws.close_code  # the background reader may not have noticed the close yet
         if self._runner is not None:
             self._runner.cancel()
             await asyncio.gather(self._runner, return_exceptions=True)
@@ -260,6 +271,7 @@ class BridgeClient:
         sub = Subscription(self, topic, throttle_rate, queue_length, callback)
         await self._request(p.to_frame(p.Subscribe(topic, throttle_rate, queue_length)), timeout)
         self._subs[topic] = sub
+        self._wake_reader.set()  # publishes arrive unasked from now on
         return sub
 
     async def publish(self, topic: str, msg: Any, *, wait: bool = True, timeout: float | None = None) -> None:
@@ -268,6 +280,7 @@ class BridgeClient:
             await self._request(p.to_frame(p.Publish(topic, msg)), timeout)
         else:
             await self._send(p.encode(p.to_frame(p.Publish(topic, msg))))
+            self._expect_strays()  # a refusal comes back as a status without id
 
     # -- internals ---------------------------------------------------------------------------------
 
@@ -339,12 +352,48 @@ class BridgeClient:
         if self.close_code == p.CLOSE_AUTH_FAILED:
             log.error("auth refused by %s: not reconnecting", self.url)
 
+    def _reading_needed(self) -> bool:
+        """Whether frames may arrive that no waiting caller will read: then the background reader reads."""
+        return (
+            len(self._table) > 0
+            or bool(self._subs)
+            or self._link_down
+            or asyncio.get_running_loop().time() < self._strays_until
+        )
+
     async def _read(self, ws: ClientConnection) -> None:
+        """The background reader: reads and dispatches frames whenever `_reading_needed` and no caller reads.
+
+        With no subscription and no request outstanding nothing can arrive, so it waits (woken when that
+        changes, or when the connection closes) and leaves `recv` to the next caller: a caller reading its
+        own reply is woken straight from the socket, one event-loop step sooner than through this task."""
+        wake = self._wake_reader
+        task = asyncio.current_task()
+        self._link_down = False
+
+        def down(_: asyncio.Future) -> None:
+            self._link_down = True
+            wake.set()
+
+        closed = asyncio.ensure_future(ws.wait_closed())
+        closed.add_done_callback(down)
         try:
-            while True:  # not `async for`: its async generator cost a few us per frame
-                self._dispatch(await ws.recv())
+            while True:
+                if self._reader is not None or not self._reading_needed():
+                    wake.clear()
+                    await wake.wait()
+                    continue
+                self._reader = task
+                try:
+                    data = await ws.recv()
+                finally:
+                    self._reader = None
+                self._dispatch(data)
         except ConnectionClosed:
             pass
+        finally:
+            closed.remove_done_callback(down)
+            closed.cancel()
 
     def _dispatch(self, data: bytes | str) -> None:
         try:
@@ -388,22 +437,35 @@ class BridgeClient:
         frame["id"] = rid
         if deadline < self._timer_at:
             self._arm(loop, deadline)
+        ws = self._ws
         try:
             data = p.encode(frame)
             task = asyncio.current_task()
-            self._sending[rid] = task
+            self._blocked[rid] = task
             try:
-                await self._send(data)
+                await ws.send(data)
+                # Read our own reply when nobody else is reading (see `_read`); otherwise the reader wakes us.
+                while self._reader is None and not future.done():
+                    self._reader = task
+                    try:
+                        data = await ws.recv()
+                    finally:
+                        self._reader = None
+                    self._dispatch(data)
             except asyncio.CancelledError:
-                # `_expire` took this send out of `_sending` when it cancelled it; any other cancel is the caller's.
-                if rid not in self._sending and task.uncancel() == 0:
+                # `_expire` took this request out of `_blocked` when it cancelled it; any other cancel is the caller's.
+                if rid not in self._blocked and task.uncancel() == 0:
                     raise RequestTimeout(f"no reply to {frame['op']} within {timeout} s") from None
                 raise
+            except ConnectionClosed as exc:
+                raise ConnectionLost(f"connection to {self.url} lost: {exc}") from exc
             finally:
-                self._sending.pop(rid, None)
+                self._blocked.pop(rid, None)
             reply = await future
         finally:
             self._table.cancel(rid)
+            if self._reader is None and self._reading_needed():
+                self._wake_reader.set()
         if reply is _TIMED_OUT:
             raise RequestTimeout(f"no reply to {frame['op']} within {timeout} s")
         if isinstance(reply, p.Status) and reply.level == "error":
@@ -420,15 +482,24 @@ class BridgeClient:
     def _expire(self, loop: asyncio.AbstractEventLoop, deadline: float) -> None:
         """Fail every overdue request, then re-arm for the next deadline (if any request is still pending)."""
         self._timer, self._timer_at = None, math.inf
-        for rid, _, waiter in self._table.expire(max(loop.time(), deadline)):
+        now = max(loop.time(), deadline)
+        for rid, _, waiter in self._table.expire(now):
             if not waiter.done():
                 waiter.set_result(_TIMED_OUT)
-            task = self._sending.pop(rid, None)
+            task = self._blocked.pop(rid, None)
             if task is not None:
                 task.cancel()
+            self._expect_strays(now)  # its late reply may still come
         deadline = self._table.next_deadline()
         if deadline is not None:
             self._arm(loop, deadline)
+
+    def _expect_strays(self, now: float | None = None) -> None:
+        """Frames that no caller waits for may arrive for a while: keep the background reader reading."""
+        now = asyncio.get_running_loop().time() if now is None else now
+        window = self.request_timeout if self.request_timeout else STRAY_WINDOW
+        self._strays_until = max(self._strays_until, now + window)
+        self._wake_reader.set()
 
     async def _send(self, data: bytes) -> None:
         ws = self._ws

@@ -223,3 +223,65 @@ async def test_timeout_applies_while_a_send_is_blocked():
                     break
             assert blocked
             stop.set()
+
+
+async def test_concurrent_calls_get_their_own_replies_out_of_order():
+    """Many calls in flight on one client each get their own reply, whichever order the replies come in."""
+    server, _ = make_server()
+    async with server, BridgeClient(server.url) as client:
+        delays = [(7 * i % 5) * UNIT / 2 for i in range(30)]
+        calls = [client.call("sleepy", {"s": d}) for d in delays] + [client.call("time") for _ in range(10)]
+        results = await asyncio.gather(*calls)
+        assert results[:30] == ["done"] * 30
+        assert all(r["utime"] > 0 for r in results[30:])
+        assert len(client._table) == 0
+
+
+async def test_reply_to_a_waiting_call_arrives_after_the_reading_call_timed_out():
+    """A call whose reply comes after an earlier call (the one reading the socket) timed out still gets it."""
+    server, _ = make_server()
+    async with server, BridgeClient(server.url) as client:
+        slow = asyncio.create_task(client.call("sleepy", {"s": 8 * UNIT}, timeout=2 * UNIT))
+        await asyncio.sleep(0)  # slow sends first and reads the socket
+        other = asyncio.create_task(client.call("sleepy", {"s": 4 * UNIT}, timeout=40 * UNIT))
+        with pytest.raises(RequestTimeout):
+            await slow
+        assert not other.done()
+        assert await asyncio.wait_for(other, 40 * UNIT) == "done"
+        assert await client.call("time", timeout=20 * UNIT)  # the late reply to `slow` matched nothing
+
+
+async def test_refused_publish_without_wait_reaches_on_status_on_an_idle_client():
+    """A publish sent without waiting that the server refuses is reported to on_status, with no call pending."""
+    server, _ = make_server()
+    async with server, BridgeClient(server.url) as client:
+        statuses: list[p.Status] = []
+        got = asyncio.Event()
+        client.on_status = lambda status: (statuses.append(status), got.set())
+        await client.publish("nope", {"vx": 1.0}, wait=False)
+        await asyncio.wait_for(got.wait(), 20 * UNIT)
+        assert statuses[0].level == "error" and "unknown topic 'nope'" in statuses[0].msg
+
+
+async def test_call_in_flight_fails_at_once_when_the_server_goes_away():
+    """With no subscription (the caller reads its own reply), a server stop fails the call and marks the drop."""
+    server, _ = make_server()
+    await server.start()
+    client = BridgeClient(server.url, reconnect=False)
+    await client.connect()
+    try:
+        loop = asyncio.get_running_loop()
+        pending = asyncio.create_task(client.call("sleepy", {"s": 100 * UNIT}, timeout=200 * UNIT))
+        await asyncio.sleep(UNIT)
+        start = loop.time()
+        await server.stop()
+        with pytest.raises(ConnectionLost):
+            await pending
+        assert loop.time() - start < 20 * UNIT
+        for _ in range(20):
+            if not client.connected:
+                break
+            await asyncio.sleep(UNIT)
+        assert not client.connected
+    finally:
+        await client.close()
