@@ -354,11 +354,11 @@ class BridgeClient:
 
     def _reading_needed(self) -> bool:
         """Whether frames may arrive that no waiting caller will read: then the background reader reads."""
-        return (
-            len(self._table) > 0
-            or bool(self._subs)
+        return bool(
+            self._subs
             or self._link_down
-            or asyncio.get_running_loop().time() < self._strays_until
+            or len(self._table)
+            or (self._strays_until and asyncio.get_running_loop().time() < self._strays_until)
         )
 
     async def _read(self, ws: ClientConnection) -> None:

@@ -77,6 +77,8 @@ def _array(dtype="<f4", shape=(2, 3), nbytes=None):
         ({"dtype": "<f4", "shape": [-1], "data": b""}, "shape must be a list of non-negative ints"),
         ({"dtype": "<f4", "shape": "2", "data": b""}, "shape must be a list of non-negative ints"),
         ({"dtype": "<f4", "shape": [1], "data": "abcd"}, "data must be bytes, got str"),
+        ({"dtype": "<f4", "shape": [2**63, 0], "data": b""}, "is not a valid array shape"),  # past numpy's limits
+        ({"dtype": "<f4", "shape": [1] * 70, "data": b"\0" * 4}, "is not a valid array shape"),  # too many axes
     ],
 )
 def test_bad_array_maps_are_refused_naming_the_problem(obj, message):
