@@ -16,6 +16,7 @@ import asyncio
 import contextlib
 import inspect
 import logging
+import math
 import random
 from collections import deque
 from collections.abc import Awaitable, Callable
@@ -27,6 +28,12 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 from bridge import protocol as p
 
 log = logging.getLogger("bridge.client")
+
+_TIMED_OUT = object()  # what the request timer resolves an overdue request's future with
+
+# Seconds the background reader keeps reading after something that may bring frames nobody asked for (a timed-out
+# request, a publish without wait, an unsubscribe), when the client has no request_timeout to go by.
+STRAY_WINDOW = 5.0
 
 
 class ConnectionLost(p.BridgeError):
@@ -116,9 +123,10 @@ class Subscription:
         self._closed = True
         self._ready.set()
         self.client._subs.pop(self.topic, None)
+        self.client._expect_strays()  # publishes already on the way
         if self.client.connected:
             with contextlib.suppress(p.BridgeError):
-                await self.client._request(p.Unsubscribe(self.topic))
+                await self.client._request(p.to_frame(p.Unsubscribe(self.topic)))
 
 
 class BridgeClient:
@@ -164,6 +172,13 @@ class BridgeClient:
         }
         self._ws: ClientConnection | None = None
         self._table = p.RequestTable()
+        self._timer: asyncio.TimerHandle | None = None  # the one timer behind every request's timeout
+        self._timer_at = math.inf
+        self._blocked: dict[int, asyncio.Task] = {}  # requests whose task is inside send or recv, by id
+        self._reader: asyncio.Task | None = None  # the task inside ws.recv() (a caller or the background reader)
+        self._wake_reader = asyncio.Event()
+        self._link_down = False  # the current connection closed: the background reader must notice
+        self._strays_until = 0.0  # loop time until which unrequested frames may arrive (see _expect_strays)
         self._subs: dict[str, Subscription] = {}
         self._runner: asyncio.Task | None = None
         self._tasks: set[asyncio.Task] = set()
@@ -193,14 +208,19 @@ class BridgeClient:
         for sub in list(self._subs.values()):
             sub._closed = True
             sub._ready.set()
-        if self._ws is not None:
-            await self._ws.close()
+        ws = self._ws
+        if ws is not None:
+            await ws.close()
+            self.close_code = ws.close_code  # the background reader may not have noticed the close yet
         if self._runner is not None:
             self._runner.cancel()
             await asyncio.gather(self._runner, return_exceptions=True)
         for task in list(self._tasks):
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer, self._timer_at = None, math.inf
 
     async def __aenter__(self) -> BridgeClient:
         await self.connect()
@@ -224,7 +244,8 @@ class BridgeClient:
 
     async def call(self, service: str, args: dict[str, Any] | None = None, timeout: float | None = None) -> Any:
         """Call a service, return its `values`; ServiceFailed on `result: false`, RequestRefused on errors."""
-        reply = await self._request(p.CallService(service, dict(args or {})), timeout)
+        frame = {"op": "call_service", "service": service, "args": dict(args or {})}
+        reply = await self._request(frame, timeout)
         if not isinstance(reply, p.ServiceResponse):
             raise RequestRefused(f"expected a service_response from {service!r}, got {reply!r}")
         if not reply.result:
@@ -248,16 +269,18 @@ class BridgeClient:
         if topic in self._subs:
             raise p.UsageError(f"already subscribed to {topic!r}; close that subscription first")
         sub = Subscription(self, topic, throttle_rate, queue_length, callback)
-        await self._request(p.Subscribe(topic, throttle_rate, queue_length), timeout)
+        await self._request(p.to_frame(p.Subscribe(topic, throttle_rate, queue_length)), timeout)
         self._subs[topic] = sub
+        self._wake_reader.set()  # publishes arrive unasked from now on
         return sub
 
     async def publish(self, topic: str, msg: Any, *, wait: bool = True, timeout: float | None = None) -> None:
         """Publish to a writable topic; with wait=True, await the server's acknowledgement (or its error)."""
         if wait:
-            await self._request(p.Publish(topic, msg), timeout)
+            await self._request(p.to_frame(p.Publish(topic, msg)), timeout)
         else:
             await self._send(p.encode(p.to_frame(p.Publish(topic, msg))))
+            self._expect_strays()  # a refusal comes back as a status without id
 
     # -- internals ---------------------------------------------------------------------------------
 
@@ -271,10 +294,11 @@ class BridgeClient:
         """Authenticate and re-subscribe on a fresh connection, then mark it usable."""
         self._ws = ws
         if self.token is not None:
-            await self._request(p.Auth(self.token), ready=False)
+            await self._request(p.to_frame(p.Auth(self.token)), ready=False)
         for sub in list(self._subs.values()):
             try:
-                await self._request(p.Subscribe(sub.topic, sub.throttle_rate, sub.queue_length), ready=False)
+                frame = p.to_frame(p.Subscribe(sub.topic, sub.throttle_rate, sub.queue_length))
+                await self._request(frame, ready=False)
             except RequestRefused as exc:
                 log.warning("re-subscribing to %r failed: %s", sub.topic, exc)
         self._connected.set()
@@ -328,12 +352,48 @@ class BridgeClient:
         if self.close_code == p.CLOSE_AUTH_FAILED:
             log.error("auth refused by %s: not reconnecting", self.url)
 
+    def _reading_needed(self) -> bool:
+        """Whether frames may arrive that no waiting caller will read: then the background reader reads."""
+        return bool(
+            self._subs
+            or self._link_down
+            or len(self._table)
+            or (self._strays_until and asyncio.get_running_loop().time() < self._strays_until)
+        )
+
     async def _read(self, ws: ClientConnection) -> None:
+        """The background reader: reads and dispatches frames whenever `_reading_needed` and no caller reads.
+
+        With no subscription and no request outstanding nothing can arrive, so it waits (woken when that
+        changes, or when the connection closes) and leaves `recv` to the next caller: a caller reading its
+        own reply is woken straight from the socket, one event-loop step sooner than through this task."""
+        wake = self._wake_reader
+        task = asyncio.current_task()
+        self._link_down = False
+
+        def down(_: asyncio.Future) -> None:
+            self._link_down = True
+            wake.set()
+
+        closed = asyncio.ensure_future(ws.wait_closed())
+        closed.add_done_callback(down)
         try:
-            async for data in ws:
+            while True:
+                if self._reader is not None or not self._reading_needed():
+                    wake.clear()
+                    await wake.wait()
+                    continue
+                self._reader = task
+                try:
+                    data = await ws.recv()
+                finally:
+                    self._reader = None
                 self._dispatch(data)
         except ConnectionClosed:
             pass
+        finally:
+            closed.remove_done_callback(down)
+            closed.cancel()
 
     def _dispatch(self, data: bytes | str) -> None:
         try:
@@ -360,26 +420,86 @@ class BridgeClient:
             if self.on_status is not None:
                 self.on_status(reply)
 
-    async def _request(self, op: p.Request, timeout: float | None = None, ready: bool = True) -> p.Reply:
-        """Send `op` with a fresh id, await the reply echoing it; status errors raise RequestRefused."""
+    async def _request(self, frame: dict[str, Any], timeout: float | None = None, ready: bool = True) -> p.Reply:
+        """Send a request frame with a fresh id, await the reply echoing it; status errors raise RequestRefused.
+
+        Timeouts come from one timer for all requests (`_expire`), not from `asyncio.timeout` per call: arming
+        and cancelling a timer for every request was the client's largest cost after encoding. The timer
+        resolves an overdue request's future with `_TIMED_OUT`, or cancels its task when the request is still
+        stuck in `send` (the peer stopped reading and the buffers are full)."""
         if (ready and not self._connected.is_set()) or self._ws is None:
             raise ConnectionLost(f"not connected to {self.url}")
-        future = asyncio.get_running_loop().create_future()
-        rid = self._table.open(type(op).__name__, future)
-        frame = p.to_frame(op)
-        frame["id"] = rid
+        loop = asyncio.get_running_loop()
+        future = loop.create_future()
         timeout = self.request_timeout if timeout is None else timeout
+        deadline = math.inf if timeout is None else loop.time() + timeout
+        rid = self._table.open(frame["op"], future, deadline)
+        frame["id"] = rid
+        if deadline < self._timer_at:
+            self._arm(loop, deadline)
+        ws = self._ws
         try:
-            async with asyncio.timeout(timeout):
-                await self._send(p.encode(frame))
-                reply = await future
-        except TimeoutError:
-            raise RequestTimeout(f"no reply to {frame['op']} within {timeout} s") from None
+            data = p.encode(frame)
+            task = asyncio.current_task()
+            self._blocked[rid] = task
+            try:
+                await ws.send(data)
+                # Read our own reply when nobody else is reading (see `_read`); otherwise the reader wakes us.
+                while self._reader is None and not future.done():
+                    self._reader = task
+                    try:
+                        data = await ws.recv()
+                    finally:
+                        self._reader = None
+                    self._dispatch(data)
+            except asyncio.CancelledError:
+                # `_expire` took this request out of `_blocked` when it cancelled it; any other cancel is the caller's.
+                if rid not in self._blocked and task.uncancel() == 0:
+                    raise RequestTimeout(f"no reply to {frame['op']} within {timeout} s") from None
+                raise
+            except ConnectionClosed as exc:
+                raise ConnectionLost(f"connection to {self.url} lost: {exc}") from exc
+            finally:
+                self._blocked.pop(rid, None)
+            reply = await future
         finally:
             self._table.cancel(rid)
+            if self._reader is None and self._reading_needed():
+                self._wake_reader.set()
+        if reply is _TIMED_OUT:
+            raise RequestTimeout(f"no reply to {frame['op']} within {timeout} s")
         if isinstance(reply, p.Status) and reply.level == "error":
             raise RequestRefused(reply.msg)
         return reply
+
+    def _arm(self, loop: asyncio.AbstractEventLoop, deadline: float) -> None:
+        """(Re)arm the one request timer for `deadline`."""
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer_at = deadline
+        self._timer = loop.call_at(deadline, self._expire, loop, deadline)
+
+    def _expire(self, loop: asyncio.AbstractEventLoop, deadline: float) -> None:
+        """Fail every overdue request, then re-arm for the next deadline (if any request is still pending)."""
+        self._timer, self._timer_at = None, math.inf
+        now = max(loop.time(), deadline)
+        for rid, _, waiter in self._table.expire(now):
+            if not waiter.done():
+                waiter.set_result(_TIMED_OUT)
+            task = self._blocked.pop(rid, None)
+            if task is not None:
+                task.cancel()
+            self._expect_strays(now)  # its late reply may still come
+        deadline = self._table.next_deadline()
+        if deadline is not None:
+            self._arm(loop, deadline)
+
+    def _expect_strays(self, now: float | None = None) -> None:
+        """Frames that no caller waits for may arrive for a while: keep the background reader reading."""
+        now = asyncio.get_running_loop().time() if now is None else now
+        window = self.request_timeout if self.request_timeout else STRAY_WINDOW
+        self._strays_until = max(self._strays_until, now + window)
+        self._wake_reader.set()
 
     async def _send(self, data: bytes) -> None:
         ws = self._ws

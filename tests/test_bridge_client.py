@@ -194,3 +194,94 @@ async def test_many_clients_subscribe_and_call():
             assert results == ["done"] * 20
         finally:
             await asyncio.gather(*(c.close() for c in clients))
+
+
+async def test_timeout_applies_while_a_send_is_blocked():
+    """A request stuck in send (peer stops reading, buffers full) still fails with RequestTimeout in time."""
+    from websockets.asyncio.server import serve
+
+    stop = asyncio.Event()
+
+    async def never_reads(ws):
+        await stop.wait()
+        ws.transport.abort()  # a clean close would wait for its frame behind the unread megabytes
+
+    # max_queue=1: the peer stops reading the socket after one frame; max_size=None: big frames do not close it.
+    async with serve(never_reads, "127.0.0.1", 0, max_size=None, max_queue=1, compression=None) as peer:
+        url = f"ws://127.0.0.1:{peer.sockets[0].getsockname()[1]}"
+        async with BridgeClient(url, reconnect=False) as client:
+            loop = asyncio.get_running_loop()
+            blob = bytes(4 << 20)
+            blocked = False
+            for _ in range(32):  # 128 MiB at most; loopback socket buffers fill long before
+                start = loop.time()
+                with pytest.raises(RequestTimeout, match="no reply to call_service within"):
+                    await client.call("x", {"blob": blob}, timeout=2 * UNIT)
+                assert loop.time() - start < 10 * UNIT
+                if client._ws.transport.get_write_buffer_size() > 1 << 20:  # the last send was stuck in drain
+                    blocked = True
+                    break
+            assert blocked
+            stop.set()
+
+
+async def test_concurrent_calls_get_their_own_replies_out_of_order():
+    """Many calls in flight on one client each get their own reply, whichever order the replies come in."""
+    server, _ = make_server()
+    async with server, BridgeClient(server.url) as client:
+        delays = [(7 * i % 5) * UNIT / 2 for i in range(30)]
+        calls = [client.call("sleepy", {"s": d}) for d in delays] + [client.call("time") for _ in range(10)]
+        results = await asyncio.gather(*calls)
+        assert results[:30] == ["done"] * 30
+        assert all(r["utime"] > 0 for r in results[30:])
+        assert len(client._table) == 0
+
+
+async def test_reply_to_a_waiting_call_arrives_after_the_reading_call_timed_out():
+    """A call whose reply comes after an earlier call (the one reading the socket) timed out still gets it."""
+    server, _ = make_server()
+    async with server, BridgeClient(server.url) as client:
+        slow = asyncio.create_task(client.call("sleepy", {"s": 8 * UNIT}, timeout=2 * UNIT))
+        await asyncio.sleep(0)  # slow sends first and reads the socket
+        other = asyncio.create_task(client.call("sleepy", {"s": 4 * UNIT}, timeout=40 * UNIT))
+        with pytest.raises(RequestTimeout):
+            await slow
+        assert not other.done()
+        assert await asyncio.wait_for(other, 40 * UNIT) == "done"
+        assert await client.call("time", timeout=20 * UNIT)  # the late reply to `slow` matched nothing
+
+
+async def test_refused_publish_without_wait_reaches_on_status_on_an_idle_client():
+    """A publish sent without waiting that the server refuses is reported to on_status, with no call pending."""
+    server, _ = make_server()
+    async with server, BridgeClient(server.url) as client:
+        statuses: list[p.Status] = []
+        got = asyncio.Event()
+        client.on_status = lambda status: (statuses.append(status), got.set())
+        await client.publish("nope", {"vx": 1.0}, wait=False)
+        await asyncio.wait_for(got.wait(), 20 * UNIT)
+        assert statuses[0].level == "error" and "unknown topic 'nope'" in statuses[0].msg
+
+
+async def test_call_in_flight_fails_at_once_when_the_server_goes_away():
+    """With no subscription (the caller reads its own reply), a server stop fails the call and marks the drop."""
+    server, _ = make_server()
+    await server.start()
+    client = BridgeClient(server.url, reconnect=False)
+    await client.connect()
+    try:
+        loop = asyncio.get_running_loop()
+        pending = asyncio.create_task(client.call("sleepy", {"s": 100 * UNIT}, timeout=200 * UNIT))
+        await asyncio.sleep(UNIT)
+        start = loop.time()
+        await server.stop()
+        with pytest.raises(ConnectionLost):
+            await pending
+        assert loop.time() - start < 20 * UNIT
+        for _ in range(20):
+            if not client.connected:
+                break
+            await asyncio.sleep(UNIT)
+        assert not client.connected
+    finally:
+        await client.close()

@@ -77,6 +77,8 @@ def _array(dtype="<f4", shape=(2, 3), nbytes=None):
         ({"dtype": "<f4", "shape": [-1], "data": b""}, "shape must be a list of non-negative ints"),
         ({"dtype": "<f4", "shape": "2", "data": b""}, "shape must be a list of non-negative ints"),
         ({"dtype": "<f4", "shape": [1], "data": "abcd"}, "data must be bytes, got str"),
+        ({"dtype": "<f4", "shape": [2**63, 0], "data": b""}, "is not a valid array shape"),  # past numpy's limits
+        ({"dtype": "<f4", "shape": [1] * 70, "data": b"\0" * 4}, "is not a valid array shape"),  # too many axes
     ],
 )
 def test_bad_array_maps_are_refused_naming_the_problem(obj, message):
@@ -227,6 +229,23 @@ def test_request_table_matches_replies_by_id():
     assert table.match(p.Status("error", "x", a)) is None
     c = table.open("auth", "C")
     assert table.drain() == ["C"] and len(table) == 0 and c > b
+
+
+def test_request_table_expires_requests_by_deadline():
+    """Requests past their deadline expire once, in any clock; the next deadline is the earliest pending one."""
+    table = p.RequestTable()
+    assert table.next_deadline() is None
+    a = table.open("call_service", "A", deadline=10.0)
+    b = table.open("call_service", "B", deadline=5.0)
+    c = table.open("subscribe", "C")  # no deadline
+    assert table.next_deadline() == 5.0
+    assert table.expire(4.9) == []
+    assert table.expire(5.0) == [(b, "call_service", "B")]
+    assert table.expire(5.0) == [] and table.next_deadline() == 10.0
+    assert table.match(p.ServiceResponse("s", True, None, b)) is None  # a late reply matches nothing
+    table.cancel(a)
+    assert table.next_deadline() is None and table.expire(1e9) == [] and len(table) == 1
+    assert table.match(p.Status("info", "ok", c)) == "C"
 
 
 def test_encode_refuses_unsendable_values():
