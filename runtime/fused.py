@@ -586,17 +586,58 @@ def _kernel_times(kmat, y, ky, krow):
 
 @njit(**{**_OPTS, "fastmath": True})
 def _sq_dists(x, sq):
-    """sq[i, j] = ||x_i - x_j||^2 for one particle set `(N, D)` (fastmath: the sum over D vectorizes)."""
+    """sq[i, j] = ||x_i - x_j||^2 for one particle set `(N, D)`. fastmath and an accumulator in the input dtype
+    let the sum over D vectorize."""
     n_n, d_n = x.shape
+    zero = np.zeros(1, x.dtype)
     for i in range(n_n):
         sq[i, i] = 0.0
         for j in range(i + 1, n_n):
-            s = 0.0
+            s = zero[0]
             for d in range(d_n):
                 diff = x[i, d] - x[j, d]
                 s += diff * diff
             sq[i, j] = s
             sq[j, i] = s
+
+
+@njit(**_OPTS)
+def _select(a, k):
+    """The k-th smallest value of a (reordered in place): quickselect with a median-of-three pivot and
+    branch-free three-way partitions (< pivot, == pivot, > pivot), so random data causes no branch mispredictions
+    and repeated values no quadratic time. numba's np.partition copies and is several times slower here."""
+    lo = 0
+    hi = a.shape[0] - 1
+    while hi - lo >= 16:
+        mid = (lo + hi) // 2
+        x, y, z = a[lo], a[mid], a[hi]
+        pivot = max(min(x, y), min(max(x, y), z))  # median of three: an element of a, so each pass shrinks
+        store = lo
+        for i in range(lo, hi + 1):  # [lo, store) < pivot <= [store, i)
+            v = a[i]
+            a[i] = a[store]
+            a[store] = v
+            store += v < pivot
+        if k < store:
+            hi = store - 1
+            continue
+        eq = store
+        for i in range(store, hi + 1):  # [store, eq) == pivot < [eq, i)
+            v = a[i]
+            a[i] = a[eq]
+            a[eq] = v
+            eq += v <= pivot
+        if k < eq:
+            return pivot
+        lo = eq
+    for i in range(lo + 1, hi + 1):  # insertion sort of the last few
+        v = a[i]
+        j = i - 1
+        while j >= lo and a[j] > v:
+            a[j + 1] = a[j]
+            j -= 1
+        a[j + 1] = v
+    return a[k]
 
 
 @njit(**_OPTS)
@@ -648,7 +689,7 @@ def stein_move(x, score_phi, pos_grad, a_mat, b_mat, m, v, step, h_fixed, lr, be
                     upper[q] = sq[i, j]
                     q += 1
             k_med = (n_n * n_n) // 2
-            med = 0.0 if k_med < n_n else np.partition(upper, (k_med - n_n) // 2)[(k_med - n_n) // 2]
+            med = 0.0 if k_med < n_n else _select(upper, (k_med - n_n) // 2)
             h = max(med / log_n, 1e-6)
         nih[0] = -1.0 / h
         neg_inv_h = nih[0]  # in the input dtype: exp runs in single precision for float32
@@ -672,3 +713,39 @@ def stein_move(x, score_phi, pos_grad, a_mat, b_mat, m, v, step, h_fixed, lr, be
                 v_new[b, i, d] = vi
                 x_new[b, i, d] = x[b, i, d] + (lr / c1) * mi / (math.sqrt(vi / c2) + eps)
     return x_new, m_new, v_new
+
+
+@njit(**_OPTS)
+def swarm_iteration(
+    pos, log_phi, log_in, ia, ib, belief, alpha, r2, beta,
+    x, score_phi, m, v, step, h_fixed, lr, beta1, beta2, eps,
+    a, b, vel_is_state, start, goal, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
+    max_speed, max_control, bound_weight, margin, power,
+):  # fmt: skip
+    """One centralized SVBP-MPC iteration in one call: `swarm_messages`, `stein_move`, `rollout_unary` (see
+    those for the arguments). Returns the new controls, Adam m and v, pos, vel, log phi, score, log_in, slabs and
+    near."""
+    new_in, grad, slabs, near = swarm_messages(pos, log_phi, log_in, ia, ib, belief, alpha, r2, beta)
+    u, m2, v2 = stein_move(x, score_phi, grad, a, b, m, v, step, h_fixed, lr, beta1, beta2, eps)
+    p2, v_2, lphi, score = rollout_unary(
+        u, start, goal, a, b, vel_is_state, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
+        max_speed, max_control, bound_weight, margin, power,
+    )  # fmt: skip
+    return u, m2, v2, p2, v_2, lphi, score, new_in, slabs, near
+
+
+@njit(**_OPTS)
+def robot_iteration(
+    pos, nb_pos, nb_total, nb_from, belief, alpha, r2, beta,
+    x, score_phi, m, v, step, h_fixed, lr, beta1, beta2, eps,
+    a, b, vel_is_state, start, goal, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
+    max_speed, max_control, bound_weight, margin, power,
+):  # fmt: skip
+    """One decentralized iteration of one robot in one call: `robot_messages`, `stein_move`, `rollout_unary`."""
+    new_in, grad, slabs, near = robot_messages(pos, nb_pos, nb_total, nb_from, belief, alpha, r2, beta)
+    u, m2, v2 = stein_move(x, score_phi, grad, a, b, m, v, step, h_fixed, lr, beta1, beta2, eps)
+    p2, v_2, lphi, score = rollout_unary(
+        u, start, goal, a, b, vel_is_state, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
+        max_speed, max_control, bound_weight, margin, power,
+    )  # fmt: skip
+    return u, m2, v2, p2, v_2, lphi, score, new_in, slabs, near

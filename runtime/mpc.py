@@ -39,7 +39,7 @@ import torch
 from runtime.costs import CostWeights, Obstacles, prepare_unary, schedule
 from runtime.dynamics import make_dynamics, pad_step_model
 from runtime.errors import GraphError
-from runtime.fused import robot_messages, rollout_unary, stein_move, swarm_messages
+from runtime.fused import robot_iteration, rollout_unary, stein_move, swarm_iteration
 from runtime.optim import AdamState
 
 WEIGHTINGS = ("uniform", "belief")
@@ -138,6 +138,10 @@ class Planner:
         self._unary_consts = prepare_unary(self.obstacles, config.costs, self.sch, dtype)
         self._alpha_np = np_(self.sch.alpha)
         self._belief = config.weighting == "belief"
+        self._start_cache: tuple = (None, None)
+        self._pairs_cache: tuple = (None, None, None)
+        w = config.costs
+        self._collision_args = (self._belief, self._alpha_np, float(w.collision_radius**2), float(w.collision_beta))
 
     # ------------------------------------------------------------------ state handling
 
@@ -154,9 +158,22 @@ class Planner:
         return start, goal
 
     def _pad_start(self, start: torch.Tensor):
-        s = start.shape[1]
+        """start `(B, S)` as a `(B, 4)` numpy array (the fused rollout's fixed state size); cached per tensor, since
+        the start stays the same over the iterations of a control step."""
+        if self._start_cache[0] is start:
+            return self._start_cache[1]
         x = start.detach().to(self.dtype)
-        return (x if s == 4 else torch.nn.functional.pad(x, (0, 4 - s))).contiguous().numpy()
+        s = x.shape[1]
+        out = (x if s == 4 else torch.nn.functional.pad(x, (0, 4 - s))).contiguous().numpy()
+        self._start_cache = (start, out)
+        return out
+
+    def _pairs(self, mask: torch.Tensor) -> tuple:
+        """The robot pairs a < b of a neighbour mask as numpy index arrays; cached per mask tensor."""
+        if self._pairs_cache[0] is not mask:
+            pairs = torch.triu(mask, diagonal=1).nonzero()  # P 2
+            self._pairs_cache = (mask, pairs[:, 0].contiguous().numpy(), pairs[:, 1].contiguous().numpy())
+        return self._pairs_cache[1:]
 
     def evaluate(self, controls: torch.Tensor, start: torch.Tensor, goal: torch.Tensor):
         """Rollout and unary at the particles: `(pos (B, N, 2(T+1)), vel (B, N, 2Tv), log_phi (B, N),
@@ -213,33 +230,38 @@ class Planner:
         pos, vel, log_phi, score = self.evaluate(u, start, goal)
         return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt)
 
+    def _move_args(self, state: PlanState) -> tuple:
+        """The arguments of `runtime.fused.stein_move` after the message gradient: state, Adam, bandwidth."""
+        x = state.controls.detach().contiguous()
+        opt = state.opt
+        m, v, t = (torch.zeros_like(x), torch.zeros_like(x), 0) if opt is None else (opt.m[0], opt.v[0], opt.t)
+        h = -1.0 if self.bandwidth is None else self.bandwidth
+        c = self.config
+        return (x.numpy(), state.score_phi.contiguous().numpy(), m.contiguous().numpy(), v.contiguous().numpy(),
+                t + 1, h, c.lr, 0.9, 0.999, 1e-8)  # fmt: skip
+
+    def _eval_args(self, state: PlanState) -> tuple:
+        """The arguments of `runtime.fused.rollout_unary` after the controls."""
+        return (*self._step_np, self._vel_is_state, self._pad_start(state.start), state.goal.contiguous().numpy(),
+                *self._unary_consts)  # fmt: skip
+
+    def _state(self, state: PlanState, out: tuple, log_in) -> PlanState:
+        """A new PlanState from the kernels' controls, Adam moments and evaluation."""
+        u, m, v, pos, vel, log_phi, score = (torch.from_numpy(a) for a in out)
+        opt = AdamState([m], [v], (0 if state.opt is None else state.opt.t) + 1)
+        log_in = log_in if isinstance(log_in, torch.Tensor) else torch.from_numpy(log_in)
+        return PlanState(u, state.start, state.goal, pos, vel, log_phi, score, log_in, opt)
+
     def _move(self, state: PlanState, pos_grad: torch.Tensor, log_in: torch.Tensor) -> PlanState:
         """Stein direction + Adam on the controls, then evaluation at the moved particles.
 
         pos_grad `(B, N, T, 2)`: the gradient of the incoming log messages in the positions k = 1..T. The score
         is grad_U [log phi + sum_t log m_{t->s}] (the message part through the dynamics map); the Stein direction
         (paper Eq. stein-op) uses an RBF kernel on the control sequences, i.e. on what is optimized."""
-        x = state.controls.contiguous()
-        opt = state.opt
-        m, v, t = (torch.zeros_like(x), torch.zeros_like(x), 0) if opt is None else (opt.m[0], opt.v[0], opt.t)
-        u, m, v = stein_move(
-            x.numpy(),
-            state.score_phi.contiguous().numpy(),
-            pos_grad.contiguous().numpy(),
-            *self._step_np,
-            m.contiguous().numpy(),
-            v.contiguous().numpy(),
-            t + 1,
-            -1.0 if self.bandwidth is None else self.bandwidth,
-            self.config.lr,
-            0.9,
-            0.999,
-            1e-8,
-        )
-        u = torch.from_numpy(u)
-        pos, vel, log_phi, score_phi = self.evaluate(u, state.start, state.goal)
-        opt = AdamState([torch.from_numpy(m)], [torch.from_numpy(v)], t + 1)
-        return PlanState(u, state.start, state.goal, pos, vel, log_phi, score_phi, log_in, opt)
+        mv = self._move_args(state)
+        u, m, v = stein_move(mv[0], mv[1], pos_grad.contiguous().numpy(), *self._step_np, *mv[2:])
+        ev = self._eval_args(state)
+        return self._state(state, (u, m, v, *rollout_unary(u, *ev[3:5], *ev[:3], *ev[5:])), log_in)
 
     def trajectories(self, pos: torch.Tensor) -> torch.Tensor:
         """`(B, N, 2(T+1))` flat positions -> `(B, N, T+1, 2)` (a view)."""
@@ -271,23 +293,21 @@ class Planner:
         if state.log_in.shape[1] != b:
             raise GraphError(f"swarm state needs {b} neighbour slots, got {state.log_in.shape[1]}")
         mask = self.neighbour_mask(state) if mask is None else mask
-        pairs = torch.triu(mask, diagonal=1).nonzero()  # P 2, a < b
-        if pairs.shape[0] == 0:
+        ia, ib = self._pairs(mask)  # P, P: a < b
+        if ia.shape[0] == 0:
             return self._move(state, state.pos.new_zeros(b, n, self.config.horizon, 2), state.log_in), {"slabs": 0}
-        w = self.config.costs
-        log_in, grad, slabs, near = swarm_messages(  # coefficients, both message directions of every pair
+        # one fused call: coefficients and both message directions of every pair, Stein move, evaluation
+        out = swarm_iteration(
             self.trajectories(state.pos).numpy(),
             state.log_phi.contiguous().numpy(),
             state.log_in.contiguous().numpy(),
-            pairs[:, 0].contiguous().numpy(),
-            pairs[:, 1].contiguous().numpy(),
-            self._belief,
-            self._alpha_np,
-            float(w.collision_radius**2),
-            float(w.collision_beta),
+            ia,
+            ib,
+            *self._collision_args,
+            *self._move_args(state),
+            *self._eval_args(state),
         )
-        new = self._move(state, torch.from_numpy(grad), torch.from_numpy(log_in))
-        return new, {"slabs": slabs, "near": near}
+        return self._state(state, out[:7], out[7]), {"slabs": out[8], "near": out[9]}
 
     # ------------------------------------------------------------------ the per-robot (decentralized) step
 
@@ -305,20 +325,18 @@ class Planner:
         if k == 0:
             return self._move(state, state.pos.new_zeros(1, n, t, 2), state.pos.new_zeros(1, 0, n)), {"slabs": 0}
         self.check_neighbours(neighbours)
-        w = self.config.costs
         np_ = lambda x: x.detach().to(self.dtype).contiguous().numpy()  # noqa: E731
-        log_in, grad, slabs, near = robot_messages(  # coefficients (with the divide-out) and the messages
+        # one fused call: coefficients (with the divide-out) and the messages into this robot, move, evaluation
+        out = robot_iteration(
             self.trajectories(state.pos).numpy(),
             np_(neighbours.positions),
             np_(neighbours.log_total),
             np_(neighbours.log_from_receiver),
-            self._belief,
-            self._alpha_np,
-            float(w.collision_radius**2),
-            float(w.collision_beta),
+            *self._collision_args,
+            *self._move_args(state),
+            *self._eval_args(state),
         )
-        new = self._move(state, torch.from_numpy(grad), torch.from_numpy(log_in))
-        return new, {"slabs": slabs, "near": near}
+        return self._state(state, out[:7], out[7]), {"slabs": out[8], "near": out[9]}
 
     def check_neighbours(self, nb: NeighbourData) -> None:
         t = self.config.horizon

@@ -329,3 +329,18 @@ def test_swarm_step_messages_match_reference_coefficients(weighting):
     assert info["near"] > 0 and info["near"] == res.near
     torch.testing.assert_close(new.log_in[ib, ia], res.log_m_b)
     torch.testing.assert_close(new.log_in[ia, ib], res.log_m_a)
+
+
+def test_fused_select_is_numpy_partition():
+    """The kernel's quickselect (median heuristic) returns np.partition's k-th value, with ties, sorted input and
+    constant input (where a naive partition goes quadratic)."""
+    import numpy as np
+
+    from runtime.fused import _select
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 17, 40, 1225):
+        for k in sorted({0, n // 3, n // 2, n - 1}):
+            for a in (rng.integers(0, 3, n), rng.random(n), np.zeros(n), np.sort(rng.random(n)), np.arange(n)[::-1]):
+                a = a.astype(np.float32)
+                assert _select(a.copy(), k) == np.partition(a, k)[k]
