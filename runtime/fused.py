@@ -749,3 +749,33 @@ def robot_iteration(
         max_speed, max_control, bound_weight, margin, power,
     )  # fmt: skip
     return u, m2, v2, p2, v_2, lphi, score, new_in, slabs, near
+
+
+@njit(**_OPTS)
+def swarm_iterations(
+    iters, pos, log_phi, log_in, ia, ib, belief, alpha, r2, beta,
+    x, score_phi, m, v, step, h_fixed, lr, beta1, beta2, eps,
+    a, b, vel_is_state, start, goal, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
+    max_speed, max_control, bound_weight, margin, power,
+):  # fmt: skip
+    """`iters` >= 1 centralized iterations in one call (what `SVBPMPC` runs per control step), the state threaded
+    through `swarm_iteration`; pos `(B, N, T+1, 2)`. Returns what `swarm_iteration` returns after the last one,
+    with slabs and near summed."""
+    b_n, n_n = log_phi.shape
+    out = swarm_iteration(
+        pos, log_phi, log_in, ia, ib, belief, alpha, r2, beta, x, score_phi, m, v, step, h_fixed, lr, beta1,
+        beta2, eps, a, b, vel_is_state, start, goal, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
+        max_speed, max_control, bound_weight, margin, power,
+    )  # fmt: skip
+    slabs = out[8]
+    near = out[9]
+    for it in range(1, iters):
+        u, m2, v2, p2, _, lphi, score, new_in = out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7]
+        out = swarm_iteration(
+            p2.reshape(b_n, n_n, -1, 2), lphi, new_in, ia, ib, belief, alpha, r2, beta, u, score, m2, v2,
+            step + it, h_fixed, lr, beta1, beta2, eps, a, b, vel_is_state, start, goal, w_goal, w_vel, w_ctrl,
+            w_obs, o_center, o_half, o_radius, max_speed, max_control, bound_weight, margin, power,
+        )  # fmt: skip
+        slabs += out[8]
+        near += out[9]
+    return out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], slabs, near

@@ -39,7 +39,7 @@ import torch
 from runtime.costs import CostWeights, Obstacles, prepare_unary, schedule
 from runtime.dynamics import make_dynamics, pad_step_model
 from runtime.errors import GraphError
-from runtime.fused import robot_iteration, rollout_unary, stein_move, swarm_iteration
+from runtime.fused import robot_iteration, rollout_unary, stein_move, swarm_iterations
 from runtime.optim import AdamState
 
 WEIGHTINGS = ("uniform", "belief")
@@ -245,10 +245,10 @@ class Planner:
         return (*self._step_np, self._vel_is_state, self._pad_start(state.start), state.goal.contiguous().numpy(),
                 *self._unary_consts)  # fmt: skip
 
-    def _state(self, state: PlanState, out: tuple, log_in) -> PlanState:
-        """A new PlanState from the kernels' controls, Adam moments and evaluation."""
+    def _state(self, state: PlanState, out: tuple, log_in, steps: int = 1) -> PlanState:
+        """A new PlanState from the kernels' controls, Adam moments and evaluation (after `steps` Adam steps)."""
         u, m, v, pos, vel, log_phi, score = (torch.from_numpy(a) for a in out)
-        opt = AdamState([m], [v], (0 if state.opt is None else state.opt.t) + 1)
+        opt = AdamState([m], [v], (0 if state.opt is None else state.opt.t) + steps)
         log_in = log_in if isinstance(log_in, torch.Tensor) else torch.from_numpy(log_in)
         return PlanState(u, state.start, state.goal, pos, vel, log_phi, score, log_in, opt)
 
@@ -289,15 +289,28 @@ class Planner:
 
     def swarm_step(self, state: PlanState, mask: torch.Tensor | None = None) -> tuple[PlanState, dict]:
         """One synchronous SVBP iteration of all B robots (neighbour slots K = B, slot t = sender t)."""
+        return self.swarm_steps(state, 1, mask)
+
+    def swarm_steps(
+        self, state: PlanState, iterations: int, mask: torch.Tensor | None = None
+    ) -> tuple[PlanState, dict]:
+        """`iterations` synchronous SVBP iterations of all B robots in one fused call (the same as calling
+        `swarm_step` that often; info sums slabs and near)."""
         b, n, _ = state.controls.shape
         if state.log_in.shape[1] != b:
             raise GraphError(f"swarm state needs {b} neighbour slots, got {state.log_in.shape[1]}")
+        if not (isinstance(iterations, int) and iterations >= 1):
+            raise GraphError(f"iterations must be an integer >= 1, got {iterations!r}")
         mask = self.neighbour_mask(state) if mask is None else mask
         ia, ib = self._pairs(mask)  # P, P: a < b
         if ia.shape[0] == 0:
-            return self._move(state, state.pos.new_zeros(b, n, self.config.horizon, 2), state.log_in), {"slabs": 0}
-        # one fused call: coefficients and both message directions of every pair, Stein move, evaluation
-        out = swarm_iteration(
+            for _ in range(iterations):
+                state = self._move(state, state.pos.new_zeros(b, n, self.config.horizon, 2), state.log_in)
+            return state, {"slabs": 0, "near": 0}
+        # one fused call: per iteration the coefficients and both message directions of every pair, the Stein
+        # move and the evaluation
+        out = swarm_iterations(
+            iterations,
             self.trajectories(state.pos).numpy(),
             state.log_phi.contiguous().numpy(),
             state.log_in.contiguous().numpy(),
@@ -307,7 +320,8 @@ class Planner:
             *self._move_args(state),
             *self._eval_args(state),
         )
-        return self._state(state, out[:7], out[7]), {"slabs": out[8], "near": out[9]}
+        new = self._state(state, out[:7], out[7], steps=iterations)
+        return new, {"slabs": out[8], "near": out[9]}
 
     # ------------------------------------------------------------------ the per-robot (decentralized) step
 
@@ -360,10 +374,11 @@ class Planner:
     def neighbour_data(state: PlanState, receiver: int, senders: list[int]) -> NeighbourData:
         """Neighbour summaries for `receiver` taken from a swarm state (slot t = robot t): what the decentralized
         robot would receive from each sender."""
-        idx = torch.as_tensor(senders, dtype=torch.long)
+        idx = torch.as_tensor(senders, dtype=torch.long).reshape(-1)
         n = state.controls.shape[1]
         total = state.log_phi + state.log_in.sum(1)  # B N
-        return NeighbourData(state.pos[idx].view(len(senders), n, -1, 2), total[idx], state.log_in[idx, receiver])
+        t1 = state.pos.shape[2] // 2  # T+1 (explicit: -1 is ambiguous for no senders)
+        return NeighbourData(state.pos[idx].view(len(senders), n, t1, 2), total[idx], state.log_in[idx, receiver])
 
     # ------------------------------------------------------------------ estimates
 
@@ -411,13 +426,12 @@ class SVBPMPC:
         state = p.shift(self.state, states, steps=0 if self._first else 1)
         iters = self.config.iterations + (self.config.init_iterations if self._first else 0)
         self._first = False
-        mask = p.neighbour_mask(state)
-        slabs = 0
-        for _ in range(iters):
-            state, info = p.swarm_step(state, mask)
-            slabs += info["slabs"]
+        if iters:
+            state, info = p.swarm_steps(state, iters, p.neighbour_mask(state))
+        else:
+            info = {"slabs": 0}
         self.state = state
-        self.last_info = {"slabs": slabs}
+        self.last_info = {"slabs": info["slabs"]}
         return p.best_control(state)
 
 
@@ -441,6 +455,7 @@ def warm_up(dtype: torch.dtype = torch.float32) -> float:
     state, _ = planner.swarm_step(state)
     one = PlanState(*(x[:1] for x in state[:7]), state.log_in[:1, 1:], None)
     planner.robot_step(one, planner.neighbour_data(state, 0, [1]))
+    planner.robot_step(one, planner.neighbour_data(state, 0, []))  # no neighbours: the separate move kernels
     pt = planner.trajectories(state.pos)
     idx = torch.zeros(1, dtype=torch.long)
     collision_messages(

@@ -344,3 +344,17 @@ def test_fused_select_is_numpy_partition():
             for a in (rng.integers(0, 3, n), rng.random(n), np.zeros(n), np.sort(rng.random(n)), np.arange(n)[::-1]):
                 a = a.astype(np.float32)
                 assert _select(a.copy(), k) == np.partition(a, k)[k]
+
+
+def test_swarm_steps_equals_repeated_swarm_step():
+    """Several iterations in one fused call give the same state as that many single iterations."""
+    planner = Planner(MPCConfig(particles=8, horizon=6), dtype=F64)
+    starts = torch.tensor([[0.0, 0.0, 0, 0], [0.7, 0.1, 0, 0], [0.2, 0.8, 0, 0]], dtype=F64)
+    state = planner.init(starts, torch.tensor([[1.0, 1.0], [0.0, 0.0], [0.5, -1.0]], dtype=F64), torch.Generator())
+    one = state
+    for _ in range(4):
+        one, _ = planner.swarm_step(one)
+    many, info = planner.swarm_steps(state, 4)
+    assert info["slabs"] > 0 and many.opt.t == one.opt.t == 4
+    for a, b in zip(many[:8], one[:8], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
