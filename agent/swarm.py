@@ -390,6 +390,12 @@ async def run_swarm(
             dists = [monitor.distance(i, goals[i]) for i in range(n)]
             if chaos is not None:
                 await chaos(procs, monitor, now)
+            else:  # an agent that dies mid-run is an error, not a robot that merely did not arrive
+                for p in procs:
+                    if p.popen.poll() is not None:
+                        raise AgentError(
+                            f"agent {p.id} exited with {p.popen.returncode} at t={now:.1f} s; see {p.log_path}"
+                        )
             if all(d < GOAL_TOLERANCE for d in dists) or now > timeout:
                 break
             if progress and now - last_print >= 1.0:

@@ -20,9 +20,10 @@ REPO = Path(__file__).resolve().parent.parent
 
 def _check(result: dict, n: int) -> None:
     assert len(result["robots"]) == n
+    why = json.dumps({k: result.get(k) for k in ("robots", "agents", "duration")}, default=str)  # the whole story
     for r in result["robots"]:
-        assert r["reached"], r
-        assert not r["collided"], r
+        assert r["reached"], why
+        assert not r["collided"], why
         assert r["min_separation"] > 0.205
         assert 0.8 * 2.2 < r["path_length"] < 2.0 * 2.2
     for a in result["agents"]:
