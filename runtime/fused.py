@@ -612,6 +612,8 @@ def _select(a, k):
         mid = (lo + hi) // 2
         x, y, z = a[lo], a[mid], a[hi]
         pivot = max(min(x, y), min(max(x, y), z))  # median of three: an element of a, so each pass shrinks
+        if pivot != pivot:  # NaN: no pass would shrink the range; the median is undefined anyway
+            return pivot
         store = lo
         for i in range(lo, hi + 1):  # [lo, store) < pivot <= [store, i)
             v = a[i]

@@ -344,6 +344,7 @@ def test_fused_select_is_numpy_partition():
             for a in (rng.integers(0, 3, n), rng.random(n), np.zeros(n), np.sort(rng.random(n)), np.arange(n)[::-1]):
                 a = a.astype(np.float32)
                 assert _select(a.copy(), k) == np.partition(a, k)[k]
+    assert np.isnan(_select(np.full(40, np.nan, np.float32), 20))  # terminates (a NaN pivot shrinks nothing)
 
 
 def test_swarm_steps_equals_repeated_swarm_step():
