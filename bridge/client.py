@@ -361,6 +361,15 @@ class BridgeClient:
             or (self._strays_until and asyncio.get_running_loop().time() < self._strays_until)
         )
 
+    async def _read_one(self, ws: ClientConnection, task: asyncio.Task | None) -> None:
+        """Read and dispatch one frame as the connection's reader (`_reader`: one task inside recv at a time)."""
+        self._reader = task
+        try:
+            data = await ws.recv()
+        finally:
+            self._reader = None
+        self._dispatch(data)
+
     async def _read(self, ws: ClientConnection) -> None:
         """The background reader: reads and dispatches frames whenever `_reading_needed` and no caller reads.
 
@@ -383,12 +392,7 @@ class BridgeClient:
                     wake.clear()
                     await wake.wait()
                     continue
-                self._reader = task
-                try:
-                    data = await ws.recv()
-                finally:
-                    self._reader = None
-                self._dispatch(data)
+                await self._read_one(ws, task)
         except ConnectionClosed:
             pass
         finally:
@@ -446,12 +450,7 @@ class BridgeClient:
                 await ws.send(data)
                 # Read our own reply when nobody else is reading (see `_read`); otherwise the reader wakes us.
                 while self._reader is None and not future.done():
-                    self._reader = task
-                    try:
-                        data = await ws.recv()
-                    finally:
-                        self._reader = None
-                    self._dispatch(data)
+                    await self._read_one(ws, task)
             except asyncio.CancelledError:
                 # `_expire` took this request out of `_blocked` when it cancelled it; any other cancel is the caller's.
                 if rid not in self._blocked and task.uncancel() == 0:

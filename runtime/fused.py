@@ -189,32 +189,14 @@ def _adjoint(a, b, vel_is_state, g_pos, g_vel, g_u):
 
 
 @njit(**_OPTS)
-def rollout_unary(
-    u,
-    start,
-    goal,
-    a,
-    b,
-    vel_is_state,
-    w_goal,
-    w_vel,
-    w_ctrl,
-    w_obs,
-    o_center,
-    o_half,
-    o_radius,
-    max_speed,
-    max_control,
-    bound_weight,
-    margin,
-    power,
-):
+def rollout_unary(u, start, goal, a, b, vel_is_state, unary_consts):
     """Rollout through x_{k+1} = A x_k + B u_k and the unary at every particle.
 
-    u `(B, N, 2T)`, start `(B, 4)`, goal `(B, 2)`, A `(4, 4)`, B `(4, 2)` (`pad_step_model`), then the constants
-    of `unary_kernel`. Returns pos `(B, N, 2(T+1))`, vel `(B, N, 2T)` (the state's velocity after each step, or the
-    controls), log phi = -cost `(B, N)` and its gradient in the controls `(B, N, 2T)` (by the reverse recurrence:
-    O(T) per particle, where the dense maps of `runtime.dynamics.maps` cost O(T^2)).
+    u `(B, N, 2T)`, start `(B, 4)`, goal `(B, 2)`, A `(4, 4)`, B `(4, 2)` (`pad_step_model`), unary_consts: the
+    arguments of `unary_kernel` after goal (`runtime.costs.prepare_unary`). Returns pos `(B, N, 2(T+1))`, vel
+    `(B, N, 2T)` (the state's velocity after each step, or the controls), log phi = -cost `(B, N)` and its gradient
+    in the controls `(B, N, 2T)` (by the reverse recurrence: O(T) per particle, where the dense maps of
+    `runtime.dynamics.maps` cost O(T^2)).
     """
     b_n, n_n, d_u = u.shape
     t_n = d_u // 2
@@ -243,24 +225,7 @@ def rollout_unary(
                 pos[r, n, 2 * k + 3] = x1
                 vel[r, n, 2 * k] = x2 if vel_is_state else u0
                 vel[r, n, 2 * k + 1] = x3 if vel_is_state else u1
-    cost, g_pos, g_vel, g_u = unary_kernel(
-        pos,
-        vel,
-        u,
-        goal,
-        w_goal,
-        w_vel,
-        w_ctrl,
-        w_obs,
-        o_center,
-        o_half,
-        o_radius,
-        max_speed,
-        max_control,
-        bound_weight,
-        margin,
-        power,
-    )
+    cost, g_pos, g_vel, g_u = unary_kernel(pos, vel, u, goal, *unary_consts)
     for r in range(b_n):
         for n in range(n_n):  # grad_U cost; the score is its negative
             _adjoint(a, b, vel_is_state, g_pos[r, n], g_vel[r, n], g_u[r, n])
@@ -718,66 +683,37 @@ def stein_move(x, score_phi, pos_grad, a_mat, b_mat, m, v, step, h_fixed, lr, be
 
 
 @njit(**_OPTS)
-def swarm_iteration(
-    pos, log_phi, log_in, ia, ib, belief, alpha, r2, beta,
-    x, score_phi, m, v, step, h_fixed, lr, beta1, beta2, eps,
-    a, b, vel_is_state, start, goal, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
-    max_speed, max_control, bound_weight, margin, power,
-):  # fmt: skip
-    """One centralized SVBP-MPC iteration in one call: `swarm_messages`, `stein_move`, `rollout_unary` (see
-    those for the arguments). Returns the new controls, Adam m and v, pos, vel, log phi, score, log_in, slabs and
-    near."""
-    new_in, grad, slabs, near = swarm_messages(pos, log_phi, log_in, ia, ib, belief, alpha, r2, beta)
-    u, m2, v2 = stein_move(x, score_phi, grad, a, b, m, v, step, h_fixed, lr, beta1, beta2, eps)
-    p2, v_2, lphi, score = rollout_unary(
-        u, start, goal, a, b, vel_is_state, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
-        max_speed, max_control, bound_weight, margin, power,
-    )  # fmt: skip
-    return u, m2, v2, p2, v_2, lphi, score, new_in, slabs, near
+def move_evaluate(grad, x, score_phi, m, v, step, hyper, ev):
+    """`stein_move` then `rollout_unary` at the moved particles. hyper = (h_fixed, lr, beta1, beta2, eps);
+    ev = (A, B, vel_is_state, start, goal, unary_consts). Returns the new x, m, v, pos, vel, log phi, score."""
+    a, b, vel_is_state, start, goal, unary_consts = ev
+    u, m2, v2 = stein_move(x, score_phi, grad, a, b, m, v, step, *hyper)
+    pos, vel, log_phi, score = rollout_unary(u, start, goal, a, b, vel_is_state, unary_consts)
+    return u, m2, v2, pos, vel, log_phi, score
 
 
 @njit(**_OPTS)
-def robot_iteration(
-    pos, nb_pos, nb_total, nb_from, belief, alpha, r2, beta,
-    x, score_phi, m, v, step, h_fixed, lr, beta1, beta2, eps,
-    a, b, vel_is_state, start, goal, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
-    max_speed, max_control, bound_weight, margin, power,
-):  # fmt: skip
-    """One decentralized iteration of one robot in one call: `robot_messages`, `stein_move`, `rollout_unary`."""
-    new_in, grad, slabs, near = robot_messages(pos, nb_pos, nb_total, nb_from, belief, alpha, r2, beta)
-    u, m2, v2 = stein_move(x, score_phi, grad, a, b, m, v, step, h_fixed, lr, beta1, beta2, eps)
-    p2, v_2, lphi, score = rollout_unary(
-        u, start, goal, a, b, vel_is_state, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
-        max_speed, max_control, bound_weight, margin, power,
-    )  # fmt: skip
-    return u, m2, v2, p2, v_2, lphi, score, new_in, slabs, near
-
-
-@njit(**_OPTS)
-def swarm_iterations(
-    iters, pos, log_phi, log_in, ia, ib, belief, alpha, r2, beta,
-    x, score_phi, m, v, step, h_fixed, lr, beta1, beta2, eps,
-    a, b, vel_is_state, start, goal, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
-    max_speed, max_control, bound_weight, margin, power,
-):  # fmt: skip
-    """`iters` >= 1 centralized iterations in one call (what `SVBPMPC` runs per control step), the state threaded
-    through `swarm_iteration`; pos `(B, N, T+1, 2)`. Returns what `swarm_iteration` returns after the last one,
-    with slabs and near summed."""
+def swarm_iterations(iters, pos, log_phi, log_in, ia, ib, coll, x, score_phi, m, v, step, hyper, ev):
+    """`iters` >= 1 centralized SVBP-MPC iterations in one call: per iteration `swarm_messages` (coll = (belief,
+    alpha, r2, beta)) and `move_evaluate`. pos `(B, N, T+1, 2)`; `step`: the Adam step count of the first
+    iteration. Returns the new x, m, v, pos `(B, N, 2(T+1))`, vel, log phi, score, log_in, and slabs and near
+    summed over the iterations."""
     b_n, n_n = log_phi.shape
-    out = swarm_iteration(
-        pos, log_phi, log_in, ia, ib, belief, alpha, r2, beta, x, score_phi, m, v, step, h_fixed, lr, beta1,
-        beta2, eps, a, b, vel_is_state, start, goal, w_goal, w_vel, w_ctrl, w_obs, o_center, o_half, o_radius,
-        max_speed, max_control, bound_weight, margin, power,
-    )  # fmt: skip
-    slabs = out[8]
-    near = out[9]
-    for it in range(1, iters):
-        u, m2, v2, p2, _, lphi, score, new_in = out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7]
-        out = swarm_iteration(
-            p2.reshape(b_n, n_n, -1, 2), lphi, new_in, ia, ib, belief, alpha, r2, beta, u, score, m2, v2,
-            step + it, h_fixed, lr, beta1, beta2, eps, a, b, vel_is_state, start, goal, w_goal, w_vel, w_ctrl,
-            w_obs, o_center, o_half, o_radius, max_speed, max_control, bound_weight, margin, power,
-        )  # fmt: skip
-        slabs += out[8]
-        near += out[9]
-    return out[0], out[1], out[2], out[3], out[4], out[5], out[6], out[7], slabs, near
+    vel = np.empty((b_n, n_n, x.shape[2]), x.dtype)
+    slabs = 0
+    near = 0
+    for it in range(iters):
+        log_in, grad, s, nr = swarm_messages(pos, log_phi, log_in, ia, ib, *coll)
+        x, m, v, flat, vel, log_phi, score_phi = move_evaluate(grad, x, score_phi, m, v, step + it, hyper, ev)
+        pos = flat.reshape(b_n, n_n, -1, 2)
+        slabs += s
+        near += nr
+    return x, m, v, pos.reshape(b_n, n_n, -1), vel, log_phi, score_phi, log_in, slabs, near
+
+
+@njit(**_OPTS)
+def robot_iteration(pos, nb_pos, nb_total, nb_from, coll, x, score_phi, m, v, step, hyper, ev):
+    """One decentralized iteration of one robot in one call: `robot_messages` then `move_evaluate`. Returns
+    what `swarm_iterations` returns."""
+    log_in, grad, slabs, near = robot_messages(pos, nb_pos, nb_total, nb_from, *coll)
+    return (*move_evaluate(grad, x, score_phi, m, v, step, hyper, ev), log_in, slabs, near)

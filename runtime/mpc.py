@@ -39,7 +39,7 @@ import torch
 from runtime.costs import CostWeights, Obstacles, prepare_unary, schedule
 from runtime.dynamics import make_dynamics, pad_step_model
 from runtime.errors import GraphError
-from runtime.fused import robot_iteration, rollout_unary, stein_move, swarm_iterations
+from runtime.fused import move_evaluate, robot_iteration, rollout_unary, swarm_iterations
 from runtime.optim import AdamState
 
 WEIGHTINGS = ("uniform", "belief")
@@ -141,7 +141,9 @@ class Planner:
         self._start_cache: tuple = (None, None)
         self._pairs_cache: tuple = (None, None, None)
         w = config.costs
-        self._collision_args = (self._belief, self._alpha_np, float(w.collision_radius**2), float(w.collision_beta))
+        self._coll = (self._belief, self._alpha_np, float(w.collision_radius**2), float(w.collision_beta))
+        # Stein move: bandwidth (<= 0: median heuristic), Adam lr, betas, eps
+        self._hyper = (-1.0 if self.bandwidth is None else self.bandwidth, float(config.lr), 0.9, 0.999, 1e-8)
 
     # ------------------------------------------------------------------ state handling
 
@@ -178,14 +180,9 @@ class Planner:
     def evaluate(self, controls: torch.Tensor, start: torch.Tensor, goal: torch.Tensor):
         """Rollout and unary at the particles: `(pos (B, N, 2(T+1)), vel (B, N, 2Tv), log_phi (B, N),
         score_phi = grad_U log phi (B, N, 2T))` (one fused kernel)."""
-        out = rollout_unary(
-            controls.detach().to(self.dtype).contiguous().numpy(),
-            self._pad_start(start),
-            goal.detach().contiguous().numpy(),
-            *self._step_np,
-            self._vel_is_state,
-            *self._unary_consts,
-        )
+        a, b, vel_is_state, start_np, goal_np, consts = self._ev(start, goal)
+        u = controls.detach().to(self.dtype).contiguous().numpy()
+        out = rollout_unary(u, start_np, goal_np, a, b, vel_is_state, consts)
         pos, vel, log_phi, score = (torch.from_numpy(x) for x in out)
         return pos, vel, log_phi, score
 
@@ -230,38 +227,34 @@ class Planner:
         pos, vel, log_phi, score = self.evaluate(u, start, goal)
         return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt)
 
-    def _move_args(self, state: PlanState) -> tuple:
-        """The arguments of `runtime.fused.stein_move` after the message gradient: state, Adam, bandwidth."""
+    def _moving(self, state: PlanState) -> tuple:
+        """What the fused Stein move changes: controls, score, Adam moments and the Adam step count of this move."""
         x = state.controls.detach().contiguous()
         opt = state.opt
         m, v, t = (torch.zeros_like(x), torch.zeros_like(x), 0) if opt is None else (opt.m[0], opt.v[0], opt.t)
-        h = -1.0 if self.bandwidth is None else self.bandwidth
-        c = self.config
-        return (x.numpy(), state.score_phi.contiguous().numpy(), m.contiguous().numpy(), v.contiguous().numpy(),
-                t + 1, h, c.lr, 0.9, 0.999, 1e-8)  # fmt: skip
+        score = state.score_phi.contiguous().numpy()
+        return x.numpy(), score, m.contiguous().numpy(), v.contiguous().numpy(), t + 1
 
-    def _eval_args(self, state: PlanState) -> tuple:
-        """The arguments of `runtime.fused.rollout_unary` after the controls."""
-        return (*self._step_np, self._vel_is_state, self._pad_start(state.start), state.goal.contiguous().numpy(),
-                *self._unary_consts)  # fmt: skip
+    def _ev(self, start: torch.Tensor, goal: torch.Tensor) -> tuple:
+        """The evaluation constants of `runtime.fused.move_evaluate`: (A, B, vel_is_state, start, goal, unary)."""
+        goal_np = goal.detach().to(self.dtype).contiguous().numpy()
+        return (*self._step_np, self._vel_is_state, self._pad_start(start), goal_np, self._unary_consts)
 
-    def _state(self, state: PlanState, out: tuple, log_in, steps: int = 1) -> PlanState:
+    def _state(self, state: PlanState, out: tuple, log_in: torch.Tensor, steps: int = 1) -> PlanState:
         """A new PlanState from the kernels' controls, Adam moments and evaluation (after `steps` Adam steps)."""
         u, m, v, pos, vel, log_phi, score = (torch.from_numpy(a) for a in out)
         opt = AdamState([m], [v], (0 if state.opt is None else state.opt.t) + steps)
-        log_in = log_in if isinstance(log_in, torch.Tensor) else torch.from_numpy(log_in)
         return PlanState(u, state.start, state.goal, pos, vel, log_phi, score, log_in, opt)
 
     def _move(self, state: PlanState, pos_grad: torch.Tensor, log_in: torch.Tensor) -> PlanState:
-        """Stein direction + Adam on the controls, then evaluation at the moved particles.
+        """Stein direction + Adam on the controls, then evaluation at the moved particles (one fused call).
 
         pos_grad `(B, N, T, 2)`: the gradient of the incoming log messages in the positions k = 1..T. The score
         is grad_U [log phi + sum_t log m_{t->s}] (the message part through the dynamics map); the Stein direction
         (paper Eq. stein-op) uses an RBF kernel on the control sequences, i.e. on what is optimized."""
-        mv = self._move_args(state)
-        u, m, v = stein_move(mv[0], mv[1], pos_grad.contiguous().numpy(), *self._step_np, *mv[2:])
-        ev = self._eval_args(state)
-        return self._state(state, (u, m, v, *rollout_unary(u, *ev[3:5], *ev[:3], *ev[5:])), log_in)
+        grad = pos_grad.contiguous().numpy()
+        out = move_evaluate(grad, *self._moving(state), self._hyper, self._ev(state.start, state.goal))
+        return self._state(state, out, log_in)
 
     def trajectories(self, pos: torch.Tensor) -> torch.Tensor:
         """`(B, N, 2(T+1))` flat positions -> `(B, N, T+1, 2)` (a view)."""
@@ -316,11 +309,12 @@ class Planner:
             state.log_in.contiguous().numpy(),
             ia,
             ib,
-            *self._collision_args,
-            *self._move_args(state),
-            *self._eval_args(state),
+            self._coll,
+            *self._moving(state),
+            self._hyper,
+            self._ev(state.start, state.goal),
         )
-        new = self._state(state, out[:7], out[7], steps=iterations)
+        new = self._state(state, out[:7], torch.from_numpy(out[7]), steps=iterations)
         return new, {"slabs": out[8], "near": out[9]}
 
     # ------------------------------------------------------------------ the per-robot (decentralized) step
@@ -346,11 +340,12 @@ class Planner:
             np_(neighbours.positions),
             np_(neighbours.log_total),
             np_(neighbours.log_from_receiver),
-            *self._collision_args,
-            *self._move_args(state),
-            *self._eval_args(state),
+            self._coll,
+            *self._moving(state),
+            self._hyper,
+            self._ev(state.start, state.goal),
         )
-        return self._state(state, out[:7], out[7]), {"slabs": out[8], "near": out[9]}
+        return self._state(state, out[:7], torch.from_numpy(out[7])), {"slabs": out[8], "near": out[9]}
 
     def check_neighbours(self, nb: NeighbourData) -> None:
         t = self.config.horizon
