@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from steinswarm.errors import SteinswarmError
 
-class AgentError(Exception):
+
+class AgentError(SteinswarmError):
     """Base of the agent's errors."""
 
 

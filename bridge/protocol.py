@@ -22,6 +22,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from steinswarm.errors import SteinswarmError
+
 # Ops each side accepts (the state machine is small enough to be a pair of tables).
 CLIENT_OPS = ("auth", "subscribe", "unsubscribe", "publish", "call_service")
 SERVER_OPS = ("publish", "service_response", "status")
@@ -44,7 +46,7 @@ ARRAY_DTYPES = frozenset(
 _ARRAY_KEYS = frozenset(["dtype", "shape", "data"])
 
 
-class BridgeError(Exception):
+class BridgeError(SteinswarmError):
     """Base of every error the bridge raises."""
 
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from steinswarm.errors import SteinswarmError
 
-class HwError(Exception):
+
+class HwError(SteinswarmError):
     """Base of every error raised by the hardware layer."""
 
 

@@ -4,6 +4,8 @@
 the caller passed, and the message says what was expected and what arrived.
 """
 
+from steinswarm.errors import SteinswarmError
 
-class GraphError(ValueError):
+
+class GraphError(SteinswarmError, ValueError):
     """A factor graph, a potential's output, or an inference option is not what the core expects."""

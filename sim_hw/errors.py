@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from steinswarm.errors import SteinswarmError
 
-class SimHwError(Exception):
+
+class SimHwError(SteinswarmError):
     """Base of every error raised by the simulator."""
 
 

@@ -22,8 +22,10 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
+from experiments.errors import ExperimentError
 
-class PerceptionError(Exception):
+
+class PerceptionError(ExperimentError):
     """Base of every error raised by the perception experiment (bad settings, bad instances, bad files)."""
 
 

@@ -1,0 +1,19 @@
+"""The root of every error steinswarm raises on purpose.
+
+Each package keeps its own errors in its own `errors` module, all under `SteinswarmError`, so a caller can catch
+one class and the `steinswarm` command maps any of them to a one-line message on stderr and exit status 2:
+
+    SteinswarmError
+      GraphError (runtime.errors; also a ValueError)            bad factor graph, potential or inference option
+      AgentError (agent.errors)                                  ConfigError, SummaryError
+      BridgeError (bridge)                                       ProtocolError, UsageError, client and server errors
+      HwError (hw.errors)                                        ConfigError, CommandError, PoseTimeout, AdapterClosed
+      SimHwError (sim_hw.errors)                                 SimConfigError
+      ExperimentError (experiments.errors; also a ValueError)    SceneError, ...
+
+This module imports nothing, so `bridge/` and `hw/` can use it without torch.
+"""
+
+
+class SteinswarmError(Exception):
+    """Base of every error raised on purpose by steinswarm's packages."""
