@@ -280,9 +280,10 @@ async def _serve(args: argparse.Namespace) -> int:
     )
     topics = None
     if args.lcm is not None:
-        import lcm
-
         from bridge.lcm_topics import LcmTopics
+        from hw.lcm_support import import_lcm
+
+        lcm = import_lcm()
 
         topics = LcmTopics(server, lcm.LCM(args.lcm), cmd_timeout=args.cmd_timeout)
         topics.attach()

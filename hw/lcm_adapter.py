@@ -25,10 +25,11 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol, TypeVar
 
-import lcm
-
 from hw.channels import MBOT_LCM_URL
 from hw.errors import AdapterClosed, ConfigError
+from hw.lcm_support import import_lcm
+
+lcm = import_lcm()  # a missing system library is named here, in one line
 
 log = logging.getLogger(__name__)
 

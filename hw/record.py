@@ -10,10 +10,8 @@ from __future__ import annotations
 import os
 import time
 
-import lcm
-
 from hw.errors import ConfigError
-from hw.lcm_adapter import LcmAdapter, Subscription
+from hw.lcm_adapter import LcmAdapter, Subscription, lcm
 
 
 class LcmRecorder:

@@ -11,7 +11,47 @@ import argparse
 import importlib
 import sys
 
-from steinswarm import __version__
+from steinswarm import PROTOCOL_VERSION, __version__
+from steinswarm.errors import SteinswarmError
+
+# What the robot side needs, in the order `--version` lists them.
+RUNTIME_PACKAGES = ("torch", "numba", "numpy", "lcm", "websockets", "msgpack")
+
+
+def version_report() -> tuple[str, list[str]]:
+    """The `--version` line (without importing torch or numba: their versions come from the installed metadata)
+    and one line per problem with the robot-side dependencies (a missing package, lcm's missing system library)."""
+    import importlib.metadata
+    import platform
+
+    parts, problems = [], []
+    for name in RUNTIME_PACKAGES:
+        try:
+            parts.append(f"{name} {importlib.metadata.version(name)}")
+        except importlib.metadata.PackageNotFoundError:
+            problems.append(f"{name} is not installed")
+    from hw.lcm_support import lcm_problem
+
+    if (problem := lcm_problem()) is not None and "not installed" not in problem:
+        problems.append(problem)
+    line = (
+        f"steinswarm {__version__} (bridge protocol {PROTOCOL_VERSION}; python {platform.python_version()} on "
+        f"{platform.machine()}; {', '.join(parts)})"
+    )
+    return line, problems
+
+
+class _VersionAction(argparse.Action):
+    def __init__(self, option_strings: list[str], dest: str, help: str | None = None) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:  # type: ignore[no-untyped-def]
+        line, problems = version_report()
+        print(line)
+        for problem in problems:
+            print(f"steinswarm: {problem}", file=sys.stderr)
+        parser.exit(1 if problems else 0)
+
 
 # Modules that contribute subcommands, in the order `--help` lists them.
 COMMAND_MODULES = [
@@ -34,7 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
             "websocket bridge, or reproduce the paper's experiments."
         ),
     )
-    parser.add_argument("--version", action="version", version=f"steinswarm {__version__}")
+    parser.add_argument(
+        "--version",
+        action=_VersionAction,
+        help="print the version, the platform and the versions of the robot-side dependencies, then exit",
+    )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(subparsers)
@@ -50,6 +94,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(handler(args) or 0)
+    except SteinswarmError as exc:
+        print(f"steinswarm: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
