@@ -42,6 +42,7 @@ from bridge.server import BridgeServer, ServiceError
 from hw.kinematics import ZERO_TWIST
 from hw.robot import MBotInterface
 from runtime.costs import CostWeights, Obstacles
+from runtime.kernel_cache import cache_report
 from runtime.mpc import MPCConfig, NeighbourData, Planner, PlanState, warm_up
 
 log = logging.getLogger("agent")
@@ -456,8 +457,9 @@ class Agent:
         """Start the bridge server and the background tasks (the robot interface must be started)."""
         torch.set_num_threads(1)
         took = warm_up(self.planner.dtype)  # before any deadline: compiles on the first run, then loads the cache
-        if took > 1.0:
-            log.info("planning kernels ready in %.1f s (compiled once, cached on disk)", took)
+        if took > 0.0:  # first agent in this process: say whether numba compiled or loaded, and where its cache is
+            report = cache_report()
+            (log.info if report.compiled == 0 else log.warning)("%s", report.describe(took))
         await self.server.start()
         for ln in self.links:
             self._tasks.append(asyncio.create_task(self._link_task(ln), name=f"agent-link-{ln.id}"))

@@ -33,7 +33,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ag.add_argument("--sim-seed", type=int, default=0, help="seed of the simulated MBot")
     ag.add_argument("--record", metavar="PATH", help="record this process's LCM traffic to an LCM log")
     ag.add_argument("--ready-file", metavar="PATH", help="write the bound bridge port here once serving")
-    ag.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    ag.add_argument(
+        "--log-level",
+        default="INFO",
+        help="logging level (default INFO: start-up, kernel cache, goals, arrival, bridge connections)",
+    )
     ag.set_defaults(handler=_agent)
 
     sw = subparsers.add_parser(
@@ -75,6 +79,7 @@ def _agent(args: argparse.Namespace) -> int:
     from agent.runner import run_agent
 
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.getLogger("websockets").setLevel(max(logging.WARNING, logging.getLogger().level))
     try:
         config = load_config(args.config)
     except ConfigError as exc:
