@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from types import ModuleType
 
 
 @dataclass(frozen=True)
@@ -39,15 +40,16 @@ class CacheReport:
         )
 
 
-def cache_report() -> CacheReport:
-    """Count cache hits and misses of every numba dispatcher in `runtime.fused`."""
+def cache_report(module: ModuleType | None = None) -> CacheReport:
+    """Count cache hits and misses of every numba dispatcher in `module` (default `runtime.fused`)."""
     from numba.core.registry import CPUDispatcher
 
-    from runtime import fused
+    if module is None:
+        from runtime import fused as module
 
     kernels = loaded = compiled = 0
     folders: set[str] = set()
-    for obj in vars(fused).values():
+    for obj in vars(module).values():
         if not isinstance(obj, CPUDispatcher) or not obj.signatures:
             continue
         stats = obj.stats

@@ -44,6 +44,34 @@ def memory_kb(pid: int) -> dict[str, int]:
     return fields
 
 
+def emulator_share_kb(pid: int) -> dict[str, int] | None:
+    """Under qemu-user (an emulated run), the resident kB that belong to the emulator rather than to the emulated
+    program: its translated-code buffer (the read-write-execute anonymous mapping), its own heap and its binary.
+    None when the process is not emulated. RSS minus these estimates the program's memory on a real board."""
+    try:
+        exe = os.readlink(f"/proc/{pid}/exe")
+    except OSError:
+        return None
+    if "qemu" not in Path(exe).name:
+        return None
+    share = {"code_buffer": 0, "heap": 0, "binary": 0}
+    kind = None
+    for line in Path(f"/proc/{pid}/smaps").read_text().splitlines():
+        parts = line.split()
+        if "-" in parts[0] and len(parts) >= 5:  # a mapping's header: range perms offset dev inode [path]
+            path = parts[5] if len(parts) > 5 else ""
+            kind = None
+            if path == "[heap]":
+                kind = "heap"
+            elif path and Path(path).name == Path(exe).name:
+                kind = "binary"
+            elif not path and parts[1].startswith("rwx"):
+                kind = "code_buffer"
+        elif parts[0] == "Rss:" and kind is not None:
+            share[kind] += int(parts[1])
+    return share
+
+
 async def drive(url: str, timeout: float) -> dict:
     from bridge.client import BridgeClient
 
@@ -102,6 +130,8 @@ def main() -> int:
             result["bridge_info_rc"] = info.returncode
             result["bridge_info"] = info.stdout.strip().splitlines()[:3]
             result["memory_after_warm_up_kb"] = memory_kb(agent.pid)
+            if (share := emulator_share_kb(agent.pid)) is not None:
+                result["emulator_share_kb"] = share
             remaining = args.timeout - (time.monotonic() - started)
             result.update(asyncio.run(drive(url, remaining)))
             result["memory_after_drive_kb"] = memory_kb(agent.pid)
