@@ -68,31 +68,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _agent(args: argparse.Namespace) -> int:
     import asyncio
     import logging
-    import sys
 
     from agent.config import load_config
-    from agent.errors import ConfigError
     from agent.runner import run_agent
 
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        config = load_config(args.config)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    config = load_config(args.config)
     return asyncio.run(
         run_agent(config, sim_start=args.sim, record=args.record, ready_file=args.ready_file, sim_seed=args.sim_seed)
     )
 
 
 def _swarm(args: argparse.Namespace) -> int:
-    import sys
-
-    from agent.errors import AgentError
     from agent.swarm import main
 
-    try:
-        return main(args)
-    except AgentError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    return main(args)

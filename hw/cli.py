@@ -66,14 +66,13 @@ def _drive(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from hw.errors import HwError
     from hw.lcm_adapter import LcmAdapter
     from hw.record import LcmRecorder
     from hw.robot import MBotInterface, RobotConfig
+    from steinswarm.errors import CommandLineError
 
     if not args.rate > 0 or not args.duration >= 0:
-        print("error: --rate must be > 0 and --duration >= 0", file=sys.stderr)
-        return 2
+        raise CommandLineError(f"--rate must be > 0 and --duration >= 0, got {args.rate} and {args.duration}")
 
     async def main() -> int:
         config = RobotConfig(
@@ -114,9 +113,6 @@ def _drive(args: argparse.Namespace) -> int:
                     result["end"] = None if end is None else [end.x, end.y, end.theta]
                     result["pose_age_s"] = robot.pose_age
                 result["stop_reason"] = robot.stop_reason
-        except HwError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 1
         finally:
             if recorder is not None:
                 recorder.close()
@@ -130,15 +126,13 @@ def _drive(args: argparse.Namespace) -> int:
 
 def _watchdog(args: argparse.Namespace) -> int:
     import asyncio
-    import sys
 
-    from hw.errors import HwError
     from hw.lcm_adapter import LcmAdapter
     from hw.watchdog import run_watchdog
 
     async def main() -> int:
+        adapter = LcmAdapter(args.lcm)
         try:
-            adapter = LcmAdapter(args.lcm)
             stop = asyncio.Event()
             _stop_on_signals(stop)
             if args.duration is not None:
@@ -155,11 +149,9 @@ def _watchdog(args: argparse.Namespace) -> int:
                 stop=stop,
                 on_trip=lambda n: print(f"watchdog: heartbeat lost, zeroed {args.command_channel} ({n})", flush=True),
             )
-        except HwError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 1
+        finally:
+            adapter.close()
         print(f"watchdog: exiting after {core.trips} trip(s)", flush=True)
-        adapter.close()
         return 0
 
     return asyncio.run(main())

@@ -21,13 +21,15 @@ import sys
 import tempfile
 from pathlib import Path
 
+from hw.errors import HwError
+
 HW_DIR = Path(__file__).resolve().parent
 LCMTYPES_DIR = HW_DIR / "lcmtypes"
 BINDINGS_DIR = HW_DIR / "mbot_lcm_msgs"
 PACKAGE_PREFIX = "hw"
 
 
-class LcmGenMissing(RuntimeError):
+class LcmGenMissing(HwError, RuntimeError):
     """An LCM tool (lcm-gen, lcm-logplayer) was not found."""
 
 

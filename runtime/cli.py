@@ -29,10 +29,13 @@ def _demo(args: argparse.Namespace) -> int:
     import torch
 
     from runtime import DistancePairwise, FactorGraph, GaussianMixture, infer
+    from steinswarm.errors import CommandLineError
 
     if args.nodes < 2 or args.particles < 2 or args.clutter < 0 or args.iterations < 1:
-        print("error: need --nodes >= 2, --particles >= 2, --clutter >= 0, --iterations >= 1")
-        return 2
+        raise CommandLineError(
+            f"need --nodes >= 2, --particles >= 2, --clutter >= 0, --iterations >= 1, got --nodes {args.nodes}, "
+            f"--particles {args.particles}, --clutter {args.clutter}, --iterations {args.iterations}"
+        )
     torch.set_num_threads(1)
     gen = torch.Generator().manual_seed(args.seed)
     # Robots on a random walk with 1 m steps inside [0, 8]^2.

@@ -49,40 +49,37 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _sim(args: argparse.Namespace) -> int:
     import asyncio
     import signal
-    import sys
 
     import numpy as np
 
-    from hw.errors import HwError
     from hw.lcm_adapter import LcmAdapter
     from hw.record import LcmRecorder
-    from sim_hw.errors import SimHwError
     from sim_hw.mbot import NoiseConfig, SimConfig, SimMBot
 
     async def main() -> int:
+        noise = NoiseConfig(
+            actuation_scale=args.actuation_scale,
+            actuation_additive=args.actuation_additive,
+            odometry_drift=args.odometry_drift,
+            slam_xy_std=args.slam_xy_std,
+            slam_theta_std=args.slam_theta_std,
+            command_latency_s=args.command_latency,
+            slam_latency_s=args.slam_latency,
+        )
+        config = SimConfig(
+            kinematics=args.kinematics,
+            control_hz=args.rate,
+            slam_hz=args.slam_rate,
+            seed=args.seed,
+            noise=noise,
+        )
+        adapter = LcmAdapter(args.lcm)
         try:
-            noise = NoiseConfig(
-                actuation_scale=args.actuation_scale,
-                actuation_additive=args.actuation_additive,
-                odometry_drift=args.odometry_drift,
-                slam_xy_std=args.slam_xy_std,
-                slam_theta_std=args.slam_theta_std,
-                command_latency_s=args.command_latency,
-                slam_latency_s=args.slam_latency,
-            )
-            config = SimConfig(
-                kinematics=args.kinematics,
-                control_hz=args.rate,
-                slam_hz=args.slam_rate,
-                seed=args.seed,
-                noise=noise,
-            )
-            adapter = LcmAdapter(args.lcm)
             sim = SimMBot(adapter, config, robot_id=args.id, start=tuple(args.start))
             recorder = LcmRecorder(adapter, args.record, overwrite=True) if args.record else None
-        except (HwError, SimHwError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        except BaseException:
+            adapter.close()
+            raise
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -3,6 +3,10 @@
 Each subcommand lives next to the code it drives, in a module that exposes `register(subparsers)`. Registration
 must stay cheap (argparse only): heavy imports (torch, websockets, lcm) happen inside the handler, so
 `steinswarm --help` and `steinswarm bridge ...` start fast and need no torch.
+
+Errors: a handler raises any `steinswarm.errors.SteinswarmError` (bad config, bad argument, unreachable robot);
+`main` prints it as one line, `error: <message>`, on stderr and returns exit status 2. Handlers do not map errors
+themselves. Anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -12,10 +16,11 @@ import importlib
 import sys
 
 from steinswarm import __version__
+from steinswarm.errors import SteinswarmError
 
 # Modules that contribute subcommands, in the order `--help` lists them.
 COMMAND_MODULES = [
-    "runtime.cli",  # demo, bench core
+    "runtime.cli",  # demo
     "bridge.cli",  # bridge list|info|echo|hz|call|pub|serve
     "hw.cli",  # drive, watchdog
     "sim_hw.cli",  # sim
@@ -50,6 +55,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(handler(args) or 0)
+    except SteinswarmError as exc:
+        print(f"error: {one_line(exc)}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+
+
+def one_line(exc: BaseException) -> str:
+    """The message of `exc` on one line (a multi-line message is joined with '; ')."""
+    text = str(exc).strip() or type(exc).__name__
+    return "; ".join(line.strip() for line in text.splitlines() if line.strip())

@@ -6,7 +6,6 @@ Registration only uses argparse; torch, matplotlib and the experiment modules ar
 from __future__ import annotations
 
 import argparse
-import sys
 
 DESCRIPTION = """\
 Multi-robot localization (paper section V): N robots in an 8 m map observe their own position as a Gaussian
@@ -82,11 +81,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _handle(args: argparse.Namespace) -> int:
-    from experiments.perception.problem import PerceptionError
     from experiments.perception.runner import run_command
 
-    try:
-        return run_command(args)
-    except PerceptionError as exc:
-        print(f"perception: {exc}", file=sys.stderr)
-        return 2
+    return run_command(args)

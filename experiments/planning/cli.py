@@ -48,25 +48,22 @@ def run(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    from experiments.errors import ExperimentError
     from experiments.planning.controllers import METHODS, make_controller
     from experiments.planning.plots import animation, summary_figures, trajectory_figure
     from experiments.planning.scenes import load_scene, resolve
     from experiments.planning.sim import robot_metrics, run_summary, simulate
+    from steinswarm.errors import CommandLineError
 
     methods = ["svbp", "gabp", "orca", "orca-0.4"] if args.method == "paper" else args.method.split(",")
     for m in methods:
         if m not in METHODS:
-            print(f"error: unknown method {m!r} (expected one of {', '.join(METHODS)} or 'paper')", file=sys.stderr)
-            return 2
+            raise CommandLineError(f"unknown method {m!r} (expected one of {', '.join(METHODS)} or 'paper')")
     if args.runs < 1 or args.particles < 2 or args.iterations < 1 or args.radius <= 0:
-        print("error: --runs and --iterations must be >= 1, --particles >= 2, --radius > 0", file=sys.stderr)
-        return 2
-    try:
-        scenes = [load_scene(s) for s in resolve(args.scene)]
-    except ExperimentError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        raise CommandLineError(
+            f"--runs and --iterations must be >= 1, --particles >= 2, --radius > 0, got --runs {args.runs}, "
+            f"--iterations {args.iterations}, --particles {args.particles}, --radius {args.radius}"
+        )
+    scenes = [load_scene(s) for s in resolve(args.scene)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results: dict = {"command": " ".join(sys.argv), "runs": []}
