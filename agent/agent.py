@@ -6,12 +6,14 @@ One asyncio process per robot:
 - one `BridgeClient` per configured neighbour, subscribed to its `belief` topic with a callback that only
   validates and stores the newest summary (never blocking the control loop), plus a periodic `time` call that
   estimates the clock offset (sender clock - ours, from the lowest-RTT sample);
-- the planner loop at `dt`: 15 initialization iterations, then per control step a warm-start shift to the
-  measured pose and `iterations` calls of `Planner.robot_step` with whatever neighbour summaries are fresh
-  (time-aligned onto this robot's grid), publishing the summary after each;
-- the tracker loop at `tracker.rate_hz`: feed-forward + feedback tracking of the lowest-cost trajectory through
-  `MBotInterface.drive_world` (whose deadman zeroes the robot if this loop stops commanding or the pose goes
-  stale; the separate `steinswarm watchdog` covers a killed process).
+- the planner loop at `dt`: `planner.init_iterations` initialization iterations when a goal first arrives, then
+  per control step a warm-start shift to the measured pose and `planner.iterations` calls of `Planner.robot_step`
+  with whatever neighbour summaries are fresh (time-aligned onto this robot's grid), publishing the summary after
+  each;
+- the tracker loop at `tracker.rate_hz`: feed-forward + feedback tracking of the trajectory of the highest-weight
+  particle (w = phi * prod_t m_{t->s}, paper Eq. 2) through `MBotInterface.drive_world` (whose deadman zeroes the
+  robot if this loop stops commanding or the pose goes stale; the separate `steinswarm watchdog` covers a killed
+  process).
 
 Torch runs on one thread (a Raspberry Pi 4 has four small cores, and the bridge and LCM need the loop).
 """

@@ -443,16 +443,23 @@ async def run_swarm(
         except ImportError:
             print("matplotlib is not installed (pip install 'steinswarm[experiments]'): no plots", file=sys.stderr)
     if progress:
-        ok = "all reached" if result["all_reached"] else "NOT all reached"
-        col = "collision!" if result["any_collision"] else "no collision"
-        sep = min((r["min_separation"] or math.inf) for r in robots)
-        steps = [a["step_ms_median"] for a in agents if a["step_ms_median"] is not None]
-        print(
-            f"[{scene.name}] seed {seed}: {ok}, {col}, min separation {sep:.2f} m, "
-            f"time to goal {max((r['time_to_goal'] or math.inf) for r in robots):.1f} s, "
-            f"step median {np.median(steps) if steps else float('nan'):.1f} ms -> {run_dir}"
-        )
+        print(f"{run_line(result)} -> {run_dir}")
     return result
+
+
+def run_line(result: dict[str, Any]) -> str:
+    """The one-line report of a run's metrics: min separation (inf with one robot) and the time to goal of the last
+    robot (inf when one did not arrive); a 0.0 stays 0.0."""
+    robots, agents = result["robots"], result["agents"]
+    ok = "all reached" if result["all_reached"] else "NOT all reached"
+    col = "collision!" if result["any_collision"] else "no collision"
+    sep = min((r["min_separation"] for r in robots if r["min_separation"] is not None), default=math.inf)
+    ttg = max((math.inf if r["time_to_goal"] is None else r["time_to_goal"] for r in robots), default=math.inf)
+    steps = [a["step_ms_median"] for a in agents if a["step_ms_median"] is not None]
+    return (
+        f"[{result['scene']}] seed {result['seed']}: {ok}, {col}, min separation {sep:.2f} m, "
+        f"time to goal {ttg:.1f} s, step median {np.median(steps) if steps else float('nan'):.1f} ms"
+    )
 
 
 def plot_run(

@@ -2,13 +2,14 @@
 
 Every iteration, for each robot s with particles U_s `(N, T, 2)` (controls, flattened to `(N, 2T)`):
 1. roll the controls out through the (linear) dynamics: positions `(N, T+1, 2)`;
-2. messages from each neighbour t through the collision factor, at s's particles (Eq. pbp_msg, log space):
+2. messages from each neighbour t through the collision factor, at s's particles (paper Eq. 4, log space):
    log m_{t->s}(x_s^i) = logsumexp_j [c_t^j + log psi(x_t^j, x_s^i)] with, at t's particles,
    - "uniform" (the paper): c_t^j = log_softmax_j(log phi_t + sum_{u != s} log m_{u->t}) (normalized),
-   - "belief" (importance-corrected, design.md): c_t^j = log_softmax_j(-log m_{s->t}(x_t^j));
+   - "belief" (importance-corrected, docs/design.md): c_t^j = log_softmax_j(-log m_{s->t}(x_t^j));
 3. score = grad_U [log phi_s + sum_t log m_{t->s}] (analytic, through the transposed dynamics map);
-4. Stein direction with an RBF kernel on the control sequences (what is optimized; defect 2 of the reference code)
-   and an Adam step;
+4. Stein direction (paper Eq. 6) with an RBF kernel on the control sequences, i.e. on what is optimized (a kernel
+   on positions that are recomputed from the controls would never repel the controls; docs/design.md), and an
+   Adam step;
 5. roll out the moved particles and evaluate log phi and its gradient there, for the next iteration.
 
 Between control steps the particles are warm-started by shifting one step (`shift`), and the robot executes the
@@ -24,7 +25,8 @@ Two entry points compute the same update:
 the robot-s part of `swarm_step` (tested).
 
 State tensors carry a leading robot dimension B (B = 1 for one robot). Shapes: N particles, T horizon, S state
-dimension, K neighbour slots. Pure torch, no I/O, no globals.
+dimension, K neighbour slots. No I/O: torch holds the state and the numba kernels of `runtime.fused` do the
+arithmetic. The one module-level state is `_WARM`, the dtypes whose kernels `warm_up` has already loaded.
 """
 
 from __future__ import annotations
@@ -80,8 +82,13 @@ class MPCConfig:
             raise GraphError(f"weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
         if self.shift_fill not in ("zero", "last"):
             raise GraphError(f"shift_fill must be 'zero' or 'last', got {self.shift_fill!r}")
-        if isinstance(self.bandwidth, str) and self.bandwidth != "median":
-            raise GraphError(f"bandwidth must be 'median' or a number > 0, got {self.bandwidth!r}")
+        bw = self.bandwidth
+        if isinstance(bw, str):
+            if bw != "median":
+                raise GraphError(f"bandwidth must be 'median' or a finite number > 0, got {bw!r}")
+        elif isinstance(bw, bool) or not (isinstance(bw, int | float) and math.isfinite(bw) and bw > 0):
+            # the kernels read a bandwidth <= 0 as "median": a numeric 0 must not silently become the heuristic
+            raise GraphError(f"bandwidth must be 'median' or a finite number > 0, got {bw!r}")
         make_dynamics(self.dynamics, self.dt)
 
 
@@ -106,7 +113,7 @@ class NeighbourData(NamedTuple):
 
 
 class Summary(NamedTuple):
-    """One robot's belief summary (design.md "Decentralized SVBP"), without the time stamp and ids."""
+    """One robot's belief summary (docs/design.md, "What robots exchange"), without the time stamp and ids."""
 
     positions: torch.Tensor  # N T+1 2
     log_unary: torch.Tensor  # N
@@ -125,9 +132,8 @@ class Planner:
         self.dtype = dtype
         self.dyn = make_dynamics(config.dynamics, config.dt)
         t = config.horizon
-        self.maps = self.dyn.maps(t, dtype)
-        vel_steps = self.maps.vu.shape[1] // 2
-        self.sch = schedule(config.costs, t, vel_steps, dtype)
+        # both models have T velocities in the cost: v_1..v_T (double integrator) or the controls (single)
+        self.sch = schedule(config.costs, t, t, dtype)
         self.obstacles = (obstacles or Obstacles.make()).to(dtype)
         self.bandwidth = None if config.bandwidth == "median" else float(config.bandwidth)
         # numpy views of the constants, for the fused kernels (runtime/fused.py)
@@ -171,10 +177,13 @@ class Planner:
         return out
 
     def _pairs(self, mask: torch.Tensor) -> tuple:
-        """The robot pairs a < b of a neighbour mask as numpy index arrays; cached per mask tensor."""
-        if self._pairs_cache[0] is not mask:
+        """The robot pairs a < b of a neighbour mask as numpy index arrays; cached per mask value (each control
+        step builds a new mask tensor, which is almost always equal to the last one)."""
+        cached = self._pairs_cache[0]
+        if cached is None or cached.shape != mask.shape or not torch.equal(cached, mask):
             pairs = torch.triu(mask, diagonal=1).nonzero()  # P 2
-            self._pairs_cache = (mask, pairs[:, 0].contiguous().numpy(), pairs[:, 1].contiguous().numpy())
+            ia, ib = pairs[:, 0].contiguous().numpy(), pairs[:, 1].contiguous().numpy()
+            self._pairs_cache = (mask.clone(), ia, ib)
         return self._pairs_cache[1:]
 
     def evaluate(self, controls: torch.Tensor, start: torch.Tensor, goal: torch.Tensor):
@@ -251,7 +260,7 @@ class Planner:
 
         pos_grad `(B, N, T, 2)`: the gradient of the incoming log messages in the positions k = 1..T. The score
         is grad_U [log phi + sum_t log m_{t->s}] (the message part through the dynamics map); the Stein direction
-        (paper Eq. stein-op) uses an RBF kernel on the control sequences, i.e. on what is optimized."""
+        (paper Eq. 6) uses an RBF kernel on the control sequences, i.e. on what is optimized."""
         grad = pos_grad.contiguous().numpy()
         out = move_evaluate(grad, *self._moving(state), self._hyper, self._ev(state.start, state.goal))
         return self._state(state, out, log_in)
@@ -331,7 +340,8 @@ class Planner:
         t = self.config.horizon
         n = state.controls.shape[1]
         if k == 0:
-            return self._move(state, state.pos.new_zeros(1, n, t, 2), state.pos.new_zeros(1, 0, n)), {"slabs": 0}
+            moved = self._move(state, state.pos.new_zeros(1, n, t, 2), state.pos.new_zeros(1, 0, n))
+            return moved, {"slabs": 0, "near": 0}
         self.check_neighbours(neighbours)
         np_ = lambda x: x.detach().to(self.dtype).contiguous().numpy()  # noqa: E731
         # one fused call: coefficients (with the divide-out) and the messages into this robot, move, evaluation

@@ -112,3 +112,17 @@ def test_neighbour_killed_and_restarted(tmp_path):
         assert r["reached"], r
     status0 = result["agents"][0]
     assert status0["steps"] > 0
+
+
+def test_run_line_prints_zero_as_zero():
+    """The run's report line prints a 0.0 separation or time to goal as 0.0, and inf only for missing values."""
+    from agent.swarm import run_line
+
+    robot = {"min_separation": 0.0, "time_to_goal": 0.0}
+    result = {"scene": "s", "seed": 1, "all_reached": True, "any_collision": True, "robots": [robot, robot]}
+    result["agents"] = [{"step_ms_median": 4.0}, {"step_ms_median": None}]
+    line = run_line(result)
+    assert "min separation 0.00 m" in line and "time to goal 0.0 s" in line and "step median 4.0 ms" in line
+    result["robots"] = [{"min_separation": None, "time_to_goal": None}, {"min_separation": 0.7, "time_to_goal": 2.5}]
+    line = run_line(result)
+    assert "min separation 0.70 m" in line and "time to goal inf s" in line

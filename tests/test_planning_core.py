@@ -359,3 +359,47 @@ def test_swarm_steps_equals_repeated_swarm_step():
     assert info["slabs"] > 0 and many.opt.t == one.opt.t == 4
     for a, b in zip(many[:8], one[:8], strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("bandwidth", [0, 0.0, -1.0, float("nan"), float("inf"), True, "mean"])
+def test_bad_bandwidth_is_refused_not_median(bandwidth):
+    """A numeric bandwidth <= 0 (or not finite, or not a number) is a clear error, not a silent median heuristic."""
+    with pytest.raises(GraphError, match="bandwidth must be 'median' or a finite number > 0"):
+        MPCConfig(bandwidth=bandwidth)
+    assert MPCConfig(bandwidth=0.5).bandwidth == 0.5
+
+
+def test_robot_step_without_neighbours_reports_near():
+    """robot_step with no neighbours returns the same info keys as with neighbours (slabs and near, both 0)."""
+    planner = Planner(MPCConfig(particles=4, horizon=5), dtype=F64)
+    state = planner.init(torch.zeros(1, 4, dtype=F64), torch.ones(1, 2, dtype=F64), torch.Generator().manual_seed(0))
+    empty = NeighbourData(
+        torch.zeros(0, 4, 6, 2, dtype=F64), torch.zeros(0, 4, dtype=F64), torch.zeros(0, 4, dtype=F64)
+    )
+    new, info = planner.robot_step(state, empty)
+    assert info == {"slabs": 0, "near": 0}
+    assert new.log_in.shape == (1, 0, 4) and not torch.equal(new.controls, state.controls)
+
+
+@pytest.mark.parametrize("dynamics", ["double", "single"])
+def test_velocity_schedule_has_the_maps_velocity_count(dynamics):
+    """The planner's velocity cost schedule has one weight pair per velocity of the dynamics maps (T of them)."""
+    cfg = MPCConfig(particles=4, horizon=7, dynamics=dynamics)
+    planner = Planner(cfg, dtype=F64)
+    assert planner.sch.vel.shape == (planner.dyn.maps(7, F64).vu.shape[1],)
+
+
+def test_pairs_cache_hits_for_an_equal_mask():
+    """The robot pairs are reused when a new mask tensor equals the last one (SVBPMPC builds one per step)."""
+    mpc = SVBPMPC(MPCConfig(particles=4, iterations=1, horizon=5), None, seed=0)
+    mpc.reset(torch.tensor([[0.0, 0, 0, 0], [1.0, 0, 0, 0], [0.0, 1, 0, 0]]), torch.ones(3, 2))
+    p = mpc.planner
+    first = p._pairs(p.neighbour_mask(mpc.state))
+    mpc(torch.tensor([[0.0, 0, 0, 0], [1.0, 0, 0, 0], [0.0, 1, 0, 0]]))
+    again = p._pairs(p.neighbour_mask(mpc.state))
+    assert again[0] is first[0] and again[1] is first[1]
+    assert list(first[0]) == [0, 0, 1] and list(first[1]) == [1, 2, 2]
+    mask = torch.zeros(3, 3, dtype=torch.bool)
+    mask[0, 2] = mask[2, 0] = True
+    other = p._pairs(mask)
+    assert list(other[0]) == [0] and list(other[1]) == [2]

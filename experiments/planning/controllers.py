@@ -3,7 +3,7 @@
 - `svbp`: SVBP-MPC (`runtime.mpc`), all robots in one batched step (mathematically the per-robot update).
 - `stein`: single-robot Stein MPC: the same planner with no inter-robot factors (a reference, not a baseline
   of the paper).
-- `gabp`: Gaussian BP over control sequences with costs linearized about the mean (`runtime.gabp_mpc`).
+- `gabp`: Gaussian BP over control sequences with costs linearized about the mean (`experiments.planning.gabp`).
 - `orca`, `orca-0.4`: ORCA through PyPI `pyrvo` (RVO2) with a 0.2 m or 0.4 m radius. ORCA returns a velocity; the
   acceleration sent to the double integrator is (v_orca - v) / dt (the simulator clips it to norm 5).
 """
