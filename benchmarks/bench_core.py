@@ -1,4 +1,4 @@
-"""Time per SVBP iteration of the inference core, one torch thread (issue 2's benchmark).
+"""Time per SVBP iteration of the inference core, one torch thread.
 
 Cases:
 - `8-node`: 8 robots with 2-D positions, 50 particles, Gaussian-mixture unaries (true position + 2 clutter

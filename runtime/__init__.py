@@ -1,4 +1,4 @@
-"""The numerical core of steinswarm: factor graphs, PBP messages, SVBP and baselines. Pure torch, no I/O.
+"""The numerical core of steinswarm: factor graphs, PBP messages, SVBP, baselines and SVBP-MPC. No I/O.
 
     from runtime import FactorGraph, infer
     g = FactorGraph()
@@ -7,7 +7,9 @@
     beliefs = infer(g, method="svbp", num_particles=50, iterations=100, seed=0)
     beliefs.particles[name], beliefs.log_weights[name], beliefs.estimate(name)
 
-This package imports none of agent/bridge/hw/sim_hw and does no I/O (no asyncio, sockets, LCM, files).
+This package imports none of agent/bridge/hw/sim_hw and does no I/O (no asyncio, sockets, LCM, files). The
+generic core is torch; the planning engine (`runtime.mpc`) keeps its state in torch tensors and runs its
+arithmetic in the numba kernels of `runtime.fused` (compiled once, cached on disk by numba).
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ from runtime.graph import CompiledGraph, FactorGraph
 class Beliefs:
     """Particle beliefs of every node.
 
-    particles[name]: `(N, dim)`; log_weights[name]: `(N,)` normalized log weights w = phi * prod m (Eq. bp_sum_bel);
+    particles[name]: `(N, dim)`; log_weights[name]: `(N,)` normalized log weights w = phi * prod m (paper Eq. 2);
     `estimate(name)`: the highest-weight particle `(dim,)`.
     """
 

@@ -1,18 +1,21 @@
-"""Planning costs: the unary trajectory cost (paper Eq. unary_factor) and the inter-robot collision factor
-(paper Eq. inter_robot), each in two forms.
+"""Planning costs: the unary trajectory cost (paper Eq. 11) and the inter-robot collision factor (paper Eq. 12),
+each in two forms.
 
 - Readable reference forms (`unary_cost`, `collision_log_psi`, `signed_distance`): plain differentiable torch on
   `(..., T+1, 2)` trajectories. Tests check the fast forms against their autograd gradients.
-- Fast forms used by the MPC (`unary_value_and_grad`, `collision_messages`): analytic gradients on flattened,
-  batched tensors, with culling. Obstacles are only evaluated for robots whose particle bounding box comes within
+- Fast forms (`unary_value_and_grad`, `collision_messages`): torch wrappers of the fused kernels with analytic
+  gradients on flattened, batched tensors, with culling. The planner itself calls the fused kernels directly, a
+  whole iteration at a time (`runtime.mpc`); these wrappers expose the same arithmetic piece by piece, so tests can
+  check it against the readable forms. Obstacles are only evaluated for robots whose particle bounding box comes within
   reach of them; robot pairs and time steps are only evaluated where the two particle clouds' bounding boxes come
   within the collision radius, and the power in the collision factor is computed only where a particle pair is
   actually within the radius (it is exactly zero beyond it).
 
 Conventions: `signed_distance` is positive outside an obstacle and negative inside. The obstacle cost is
-w_k max(0, margin - sd)^power, i.e. the reference's max(0, sd_in + 0.5)^1.3 with sd_in = -sd positive inside.
+w_k max(0, margin - sd)^power, i.e. the paper experiments' max(0, sd_in + 0.5)^1.3 with sd_in = -sd positive
+inside.
 Obstacles are rounded boxes (center, half size, rounding radius): a rectangle has radius 0, a circle half size 0,
-so one code path serves both. Pure torch, no I/O.
+so one code path serves both. No I/O.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from runtime.fused import collision_kernel, unary_kernel
 
 @dataclass(frozen=True)
 class CostWeights:
-    """The paper's planning cost settings (`reference/paper-experiments.md`, "Planning in simulation")."""
+    """The paper's planning cost settings (section VI, as its experiments ran them; docs/design.md)."""
 
     goal_running: float = 0.1  # ||p_k - goal||^2, k = 1..T-1
     goal_terminal: float = 6.0  # ||p_T - goal||^2
@@ -134,7 +137,7 @@ def signed_distance(points: torch.Tensor, obs: Obstacles) -> torch.Tensor:
 def unary_cost(
     pos: torch.Tensor, vel: torch.Tensor, u: torch.Tensor, goal: torch.Tensor, obs: Obstacles, w: CostWeights
 ) -> torch.Tensor:
-    """The trajectory cost (= -log phi) of Eq. unary_factor, readable form.
+    """The trajectory cost (= -log phi) of paper Eq. 11, readable form.
 
     pos `(..., T+1, 2)` (k = 0 is the start), vel `(..., Tv, 2)` (the velocities the dynamics exposes), u
     `(..., T, 2)`, goal `(..., 2)`. Returns `(...)`.
@@ -155,7 +158,7 @@ def unary_cost(
 
 
 def collision_log_psi(pa: torch.Tensor, pb: torch.Tensor, w: CostWeights) -> torch.Tensor:
-    """log psi of Eq. inter_robot between trajectories, readable form: `(..., T, 2), (..., T, 2) -> (...)`.
+    """log psi of paper Eq. 12 between trajectories, readable form: `(..., T, 2), (..., T, 2) -> (...)`.
 
     Time steps are k = 1..T (the start, k = 0, is shared by all particles of a robot and only adds a constant).
     Exactly zero where the distance exceeds r.

@@ -1,15 +1,17 @@
 """Linear robot dynamics for planning: double integrator (the paper's simulation) and single integrator (the MBots).
 
-Both are linear, so a rollout over a horizon is one matrix product of the flattened control sequence. Each model
-exposes two views of the same map:
+Both are linear, so a rollout over a horizon is a linear map of the flattened control sequence. Each model
+exposes three views of the same map:
 
 - `rollout(x0, u)`: the readable one, `(..., S), (..., T, 2) -> (..., T+1, S)` states, differentiable by autograd;
-- `maps(T)`: matrices such that, with controls flattened to `(..., 2T)` in time-major order (u_0x, u_0y, u_1x, ...),
-  positions `(..., 2(T+1)) = x0 @ P0 + u @ PU` and velocities `(..., 2 Tv) = x0 @ V0 + u @ VU`. The MPC uses this
-  view: one GEMM forward, and the gradient through the dynamics is the transposed GEMM.
+- `maps(T)`: dense matrices such that, with controls flattened to `(..., 2T)` in time-major order (u_0x, u_0y,
+  u_1x, ...), positions `(..., 2(T+1)) = x0 @ P0 + u @ PU` and velocities `(..., 2T) = x0 @ V0 + u @ VU`
+  (O(T^2); the GaBP baseline and the tests use it);
+- `step_model()`: the one-step recurrence x' = A x + B u, which the fused planning kernels run forward and
+  backward in O(T) (`runtime.fused.rollout_unary`).
 
-Velocities are what the velocity cost and bound see: the double integrator's v_0..v_T (T+1 of them), the single
-integrator's commanded u_0..u_{T-1} (T of them). Pure torch, no state.
+Velocities are what the velocity cost and bound see, T of them: the double integrator's v_1..v_T, the single
+integrator's commanded u_0..u_{T-1}. Pure torch, no state.
 """
 
 from __future__ import annotations

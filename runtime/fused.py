@@ -1,16 +1,26 @@
-"""Fused CPU kernels (numba) for SVBP-MPC: the whole planning iteration in three compiled calls.
+"""Fused CPU kernels (numba) for SVBP-MPC: a whole planning iteration in one compiled call.
 
 One SVBP-MPC iteration works on small arrays (a few robots x 50 particles x 10-20 steps). Written as eager torch it
 is ~150 tensor operations of 5-15 us each on a Raspberry-Pi-class CPU, and the dispatch overhead, not arithmetic,
-sets the time. These kernels compute the same values and analytic gradients in a few passes over the data:
+sets the time. These kernels compute the same values and analytic gradients in a few passes over the data.
 
-- `rollout_unary`: rollout through the linear dynamics maps, the unary trajectory cost, and its gradient in the
-  controls through the transposed maps (`unary_kernel` is the cost part alone);
-- `swarm_messages` / `robot_messages`: the message coefficients, the PBP messages through the collision factor and
-  their gradients in the receivers' positions, for all robot pairs (centralized) or into one robot (decentralized);
-  work beyond a distance test is proportional to the particle pairs within r (the factor is exactly 1 beyond it);
-  `collision_kernel` is the same for a given list of pairs and coefficients;
-- `stein_move`: the score, the Stein direction with the RBF kernel (median heuristic) and one Adam step.
+What `runtime.mpc.Planner` calls (the production path):
+- `swarm_iterations`: `iters` centralized iterations of all robots (`swarm_messages` + `move_evaluate` each);
+- `robot_iteration`: one decentralized iteration of one robot (`robot_messages` + `move_evaluate`);
+- `move_evaluate`: `stein_move` then `rollout_unary` (a robot without neighbours);
+- `rollout_unary`: rollout through x' = A x + B u, the unary trajectory cost (paper Eq. 11) and its gradient in the
+  controls by the reverse recurrence (init and shift).
+
+Their parts, each also callable alone:
+- `unary_kernel`: the cost part of `rollout_unary`;
+- `swarm_messages` / `robot_messages`: the message coefficients, the PBP messages (paper Eq. 4) through the
+  collision factor (paper Eq. 12) and their gradients in the receivers' positions, for all robot pairs
+  (centralized) or into one robot (decentralized, with the divide-out); work beyond a distance test is
+  proportional to the particle pairs within r (the factor is exactly 1 beyond it);
+- `collision_kernel`: the same messages for a given list of pairs and coefficients (`runtime.costs` wraps it and
+  `unary_kernel` for the tests and `warm_up`; the planner does not use them);
+- `stein_move`: the score (paper Eq. 7), the Stein direction (paper Eq. 6) with the RBF kernel (median heuristic)
+  and one Adam step.
 
 They take and return numpy arrays (zero-copy views of the torch tensors the planner holds; `runtime.costs` and
 `runtime.mpc` wrap them). The readable torch forms in `runtime.costs`, `runtime.kernels` and `runtime.optim` are
@@ -361,7 +371,7 @@ def swarm_messages(pos, log_phi, log_in, ia, ib, belief, alpha, r2, beta):
     """All messages of a centralized SVBP iteration, each unordered robot pair (a, b) evaluated once.
 
     pos `(B, N, T+1, 2)`, log_phi `(B, N)`, log_in `(B, B, N)` (slot t = the message from robot t, from the last
-    iteration), ia < ib `(P,)`. Coefficients (`runtime.mpc.Planner.coefficients`): belief: log_softmax(-log m_{b->a})
+    iteration), ia < ib `(P,)`. Coefficients (as `runtime.mpc.Planner.coefficients`): belief: log_softmax(-log m_{b->a})
     at a's particles; otherwise log_softmax(log phi_a + sum_t log m_{t->a} - log m_{b->a}). Returns the new log_in
     `(B, B, N)`, the gradient of each robot's incoming log messages in its positions `(B, N, T, 2)`, slabs, near.
     """
@@ -609,7 +619,7 @@ def _select(a, k):
 
 @njit(**_OPTS)
 def stein_move(x, score_phi, pos_grad, a_mat, b_mat, m, v, step, h_fixed, lr, beta1, beta2, eps):
-    """Score, Stein direction (paper Eq. stein-op) and one Adam ascent step, for B particle sets at once.
+    """Score, Stein direction (paper Eq. 6) and one Adam ascent step, for B particle sets at once.
 
     x, score_phi, m, v `(B, N, D)` (D = 2T controls); pos_grad `(B, N, T, 2)`: the gradient of the incoming log
     messages in the positions k = 1..T, taken to the controls by the reverse pass through x' = A x + B u.

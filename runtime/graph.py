@@ -1,4 +1,4 @@
-"""A pairwise Markov random field (paper Eq. jointprob) and its batched, compiled form.
+"""A pairwise Markov random field (paper Eq. 1) and its batched, compiled form.
 
 `FactorGraph` is the user-facing description: named nodes with a dimension, a log unary potential and an optional
 initial distribution, and undirected edges with a log pairwise potential. `compile_graph` turns it into index

@@ -1,4 +1,4 @@
-"""RBF kernel, median-heuristic bandwidth and the Stein variational direction (paper Eq. stein-op).
+"""RBF kernel, median-heuristic bandwidth and the Stein variational direction (paper Eq. 6).
 
 All functions are batched over leading dimensions: particles are `(..., N, D)` with one independent particle set per
 leading index (one per node of a graph, or one per robot). Pure tensor functions, no state.
@@ -38,8 +38,9 @@ def pairwise_sq_dists(x: torch.Tensor) -> torch.Tensor:
 def median_bandwidth(sq: torch.Tensor, floor: float = 1e-6) -> torch.Tensor:
     """The standard median heuristic h = median(d^2) / log N, one per set: `(..., N, N) -> (..., 1, 1)`.
 
-    This is the bandwidth of k(x, y) = exp(-||x - y||^2 / h) (Liu & Wang 2016), not the reference code's
-    gamma = 1 / sqrt(0.5 median d^2). `floor` keeps h positive when all particles of a set coincide.
+    This is the bandwidth of k(x, y) = exp(-||x - y||^2 / h) (Liu & Wang 2016), not the
+    gamma = 1 / sqrt(0.5 median d^2) of the authors' public code (docs/design.md). `floor` keeps h positive when
+    all particles of a set coincide.
     """
     n = sq.shape[-1]
     flat = sq.detach().cpu().numpy().reshape(*sq.shape[:-2], n * n)  # ... N*N
@@ -68,7 +69,7 @@ def rbf_kernel(x: torch.Tensor, h: torch.Tensor | float | None = None) -> tuple[
 def svgd_direction(
     x: torch.Tensor, score: torch.Tensor, h: torch.Tensor | float | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The Stein variational direction gamma(x_i) of every particle (paper Eq. stein-op).
+    """The Stein variational direction gamma(x_i) of every particle (paper Eq. 6).
 
     gamma(x_i) = 1/N sum_j [ k(x_j, x_i) score(x_j) + grad_{x_j} k(x_j, x_i) ]
     with score = grad log p, and for the RBF kernel grad_{x_j} k(x_j, x_i) = 2/h (x_i - x_j) k(x_j, x_i).

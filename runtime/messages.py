@@ -1,4 +1,4 @@
-"""Particle BP messages in log space (paper Eq. pbp_msg), batched over every directed message of a graph.
+"""Particle BP messages in log space (paper Eq. 4), batched over every directed message of a graph.
 
 With the neighbour t's current particles x_t^j as samples, the message into s at its particle x_s^i is
 

@@ -1,7 +1,7 @@
 """Particle Belief Propagation baseline (paper section V "Baseline") with the same interface as SVBP.
 
 Each iteration: Gaussian jitter on every particle, synchronous messages from the neighbours' current particles
-(Eq. pbp_msg), weights w = phi * prod m (Eq. bp_sum_bel), then multinomial resampling of every node (not after the
+(Eq. 4), weights w = phi * prod m (paper Eq. 2), then multinomial resampling of every node (not after the
 last iteration, so the returned set carries its weights). Resampling permutes particle indices, so the stored
 messages into a node are permuted with it.
 """

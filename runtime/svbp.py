@@ -1,8 +1,8 @@
-"""Stein Variational Belief Propagation (paper Algorithm 1, Eq. sbp_grad and Eq. stein-op) as init/step.
+"""Stein Variational Belief Propagation (paper Algorithm 1, Eqs. 7 and 6) as init/step.
 
 Each iteration, with every node's particles fixed:
-1. messages are updated synchronously from the neighbours' current particles (Eq. pbp_msg, `runtime.messages`);
-2. the score grad_{x_s} log p(x_s) = grad log phi_s + sum_t grad log m_{t->s} (Eq. sbp_grad) is obtained by one
+1. messages are updated synchronously from the neighbours' current particles (paper Eq. 4, `runtime.messages`);
+2. the score grad_{x_s} log p(x_s) = grad log phi_s + sum_t grad log m_{t->s} (paper Eq. 7) is obtained by one
    backward pass: each message is built with the sender's particles detached, so gradients reach receivers only;
 3. each node moves its particles along the Stein direction (RBF kernel, median or fixed bandwidth) with a plain
    step or Adam.
@@ -91,7 +91,7 @@ class SVBP:
         return SVBPState([x.detach() for x in xs], log_msgs, lw, None, 0, gen)
 
     def scores(self, state: SVBPState) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
-        """grad log p at every particle (Eq. sbp_grad), the new messages, and the log beliefs `(V, N)`.
+        """grad log p at every particle (paper Eq. 7), the new messages, and the log beliefs `(V, N)`.
 
         grad_{x_s} log m_{t->s}(x_s^i) = sum_j softmax_j(c^j + log psi(x_t^j, x_s^i)) grad_{x_s} log psi, so each
         edge group's potential is evaluated once and differentiated twice: with the a -> b softmax weights as the

@@ -58,7 +58,7 @@ def test_two_robot_swarm_reaches_goals(tmp_path):
 
 
 def test_three_robot_swarm_via_cli(tmp_path):
-    """`steinswarm swarm` (default scene: 3 crossing robots) succeeds and writes the issue's JSON and plots."""
+    """`steinswarm swarm` (default scene: 3 crossing robots) succeeds and writes metrics JSON and plots."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
     out = tmp_path / "out"
     proc = subprocess.run(

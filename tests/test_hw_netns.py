@@ -52,7 +52,7 @@ def test_watchdog_zeroes_robot_after_agent_sigkill() -> None:
 
 def test_watchdog_stops_robot_after_real_agent_sigkill() -> None:
     """`steinswarm agent` driving a `steinswarm sim` robot over udpm is SIGKILLed mid-drive: the watchdog zeroes
-    the latched command within its timeout and the robot stops (issue 6: a robot is never left driving)."""
+    the latched command within its timeout and the robot stops (a robot is never left driving)."""
     out = scenario("agent_watchdog", timeout=150 * UNIT)
     assert out["moving_before_kill"], out
     assert out["agent_rc"] == -9

@@ -213,7 +213,7 @@ def PlanStateSlice(state, s):
 
 
 def test_kernel_repulsion_reaches_the_controls():
-    """With a zero score, one Stein step spreads coinciding-ish control particles apart (defect 2 not repeated)."""
+    """With a zero score, one Stein step spreads near-coinciding control particles apart (kernel on the controls)."""
     cfg = MPCConfig(particles=8, horizon=5, costs=CostWeights(goal_running=0, goal_terminal=0, velocity=0, control=0))
     planner = Planner(cfg, None, dtype=F64)
     start = torch.zeros(1, 4, dtype=F64)

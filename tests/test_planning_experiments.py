@@ -140,7 +140,7 @@ def test_gabp_moves_towards_goal():
 
 
 def test_plan_command_end_to_end(tmp_path):
-    """`steinswarm plan` on a scene file writes the JSON schema of issue 5 and the figures."""
+    """`steinswarm plan` on a scene file writes the results JSON schema and the figures."""
     scene = tmp_path / "tiny.toml"
     scene.write_text(TINY)
     out = tmp_path / "out"

@@ -51,7 +51,7 @@ def _log_belief(cg, state, xs, weighting):
 
 @pytest.mark.parametrize("weighting", ["belief", "uniform"])
 def test_score_matches_finite_differences(weighting):
-    """grad log phi + sum_t grad log m_{t->s} (Eq. sbp_grad) equals central finite differences, every node."""
+    """grad log phi + sum_t grad log m_{t->s} (paper Eq. 7) equals central finite differences, every node."""
     g = _mixed_graph()
     cg, algo, state = _state(g, weighting=weighting)
     grads, _, _ = algo.scores(state)
@@ -110,7 +110,7 @@ def test_kernel_repulsion_matches_autograd():
 
 
 def test_stein_direction_drive_term():
-    """With a fixed bandwidth, the driving term is the kernel-weighted average score (Eq. stein-op)."""
+    """With a fixed bandwidth, the driving term is the kernel-weighted average score (paper Eq. 6)."""
     torch.manual_seed(2)
     x = torch.randn(2, 6, 2, dtype=D64)
     score = torch.randn(2, 6, 2, dtype=D64)
@@ -121,7 +121,7 @@ def test_stein_direction_drive_term():
 
 
 def test_median_bandwidth_is_standard_heuristic():
-    """h = median(d^2) / log N over all pairs (not the reference code's 1/sqrt(0.5 med))."""
+    """h = median(d^2) / log N over all pairs (not 1/sqrt(0.5 med) as in the authors' code)."""
     x = torch.tensor([[0.0], [1.0], [3.0], [7.0]], dtype=D64)
     sq = pairwise_sq_dists(x)
     h = median_bandwidth(sq)

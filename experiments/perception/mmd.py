@@ -1,8 +1,8 @@
 """Unbiased MMD^2 (Gretton et al. 2012) with the RBF kernel k(x, y) = exp(-||x - y||^2 / h).
 
-h is the median of the pairwise squared distances of the ground-truth samples (the issue's convention; no
-/ log N). Particle sets are compared unweighted after dropping particles below 1 % of the highest weight, as the
-paper does. Pure torch, no I/O.
+h is the median of the pairwise squared distances of the ground-truth samples (no / log N, unlike the Stein
+kernel's median heuristic). Particle sets are compared unweighted after dropping particles below 1 % of the
+highest weight, as the paper does. Pure torch, no I/O.
 """
 
 from __future__ import annotations

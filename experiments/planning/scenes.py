@@ -1,4 +1,4 @@
-"""Planning scenes: the TOML format of issue 5, loading with errors that name the file, the key and what was expected.
+"""Planning scenes: the TOML format, loading with errors that name the file, the key and what was expected.
 
     name = "example"
     bounds = [0.0, 10.0, 0.0, 10.0]     # xmin, xmax, ymin, ymax

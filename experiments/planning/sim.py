@@ -163,7 +163,7 @@ def robot_metrics(scene: Scene, rec: Record) -> list[dict]:
 
 
 def run_summary(scene: Scene, rec: Record) -> dict:
-    """The JSON object of one run (issue 5's schema plus a few more keys)."""
+    """The JSON object of one run (the schema of `steinswarm plan`'s results.json, docs/planning.md)."""
     ms = np.asarray(rec.step_ms) if rec.step_ms else np.zeros(1)
     robots = robot_metrics(scene, rec)
     return {
