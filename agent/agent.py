@@ -75,12 +75,6 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
     )
 
 
-def obstacles_of(cfg: AgentConfig) -> Obstacles:
-    rects = [(ob.center, ob.size) for ob in cfg.obstacles if ob.shape == "rectangle"]
-    circles = [(ob.center, ob.radius) for ob in cfg.obstacles if ob.shape == "circle"]
-    return Obstacles.make(rects, circles)
-
-
 @dataclass
 class Link:
     """What this robot knows about one neighbour."""
@@ -116,7 +110,7 @@ class Agent:
         self.clock = clock
         self.rng = rng or random.Random(config.planner.seed * 1000 + config.robot_id)
         self.mpc_config = mpc_config(config)
-        self.planner = Planner(self.mpc_config, obstacles_of(config))
+        self.planner = Planner(self.mpc_config, Obstacles.from_specs(config.obstacles))
         self.gen = torch.Generator().manual_seed(config.planner.seed * 1000 + config.robot_id)
         self.tracker = Tracker(
             gain=config.tracker.gain, max_speed=config.max_speed, goal_tolerance=config.tracker.goal_tolerance

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 
+from steinswarm.errors import CommandLineError
+
 
 def _start(text: str) -> tuple[float, float, float]:
     parts = [float(v) for v in text.split(",")]
@@ -47,13 +49,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "metrics.json and each robot's LCM log to --out."
         ),
     )
-    sw.add_argument("--scene", default="crossing", help="scene: 'crossing' (default), 'circle', or a scene TOML file")
+    sw.add_argument(
+        "--scene",
+        default="crossing",
+        help="scene: 'crossing' (default), 'circle', a scene TOML file or a shipped scene's name",
+    )
     sw.add_argument("--robots", type=int, default=None, help="number of robots (default: the scene's, 3)")
     sw.add_argument("--obstacle", action="store_true", help="put a 0.4 m box in the middle of the room")
     sw.add_argument("--runs", type=int, default=1, help="repeat the run R times with seeds S, S+1, ...")
     sw.add_argument("--seed", type=int, default=0, help="planner seed of the first run (default 0)")
-    sw.add_argument("--latency", type=float, default=0.0, help="s of extra delay on every belief message")
-    sw.add_argument("--drop", type=float, default=0.0, help="probability of dropping each belief message")
+    sw.add_argument("--latency", type=float, default=None, help="s of extra delay on every belief message (default 0)")
+    sw.add_argument("--drop", type=float, default=None, help="probability in [0, 1] of dropping each belief message")
     sw.add_argument("--out", default="swarm_out", metavar="DIR", help="output folder (default swarm_out)")
     sw.add_argument("--json", metavar="FILE", help="also write the metrics JSON here")
     sw.add_argument("--timeout", type=float, default=40.0, help="s per run before giving up (default 40)")
@@ -80,6 +86,59 @@ def _agent(args: argparse.Namespace) -> int:
 
 
 def _swarm(args: argparse.Namespace) -> int:
-    from agent.swarm import main
+    from pathlib import Path
 
-    return main(args)
+    from agent.launcher import run_swarms
+    from agent.scene import load_swarm_scene
+
+    planner, comm = swarm_settings(args)
+    if args.runs < 1:
+        raise CommandLineError(f"--runs must be >= 1, got {args.runs}")
+    if not args.timeout > 0:
+        raise CommandLineError(f"--timeout must be > 0, got {args.timeout}")
+    if args.robots is not None and args.robots < 1:
+        raise CommandLineError(f"--robots must be >= 1, got {args.robots}")
+    scene = load_swarm_scene(args.scene, args.robots, args.obstacle)
+    return run_swarms(
+        scene,
+        Path(args.out),
+        args.runs,
+        seed=args.seed,
+        json_path=None if args.json is None else Path(args.json),
+        planner=planner,
+        comm=comm,
+        timeout=args.timeout,
+        progress=not args.quiet,
+        plots=not args.no_plots,
+    )
+
+
+# The swarm's options that set agent config fields: flag -> (section, field). They go through the config's own
+# checks, so `steinswarm swarm` accepts exactly what an agent config accepts.
+SWARM_FLAGS = {
+    "--iterations": ("planner", "iterations"),
+    "--particles": ("planner", "particles"),
+    "--latency": ("comm", "inject_latency"),
+    "--drop": ("comm", "inject_drop"),
+    "--stale-policy": ("comm", "stale_policy"),
+}
+
+
+def swarm_settings(args: argparse.Namespace):
+    """The planner and comm settings of `steinswarm swarm`'s flags, checked by the config dataclasses; a bad value
+    raises CommandLineError naming the flag and the config key."""
+    from dataclasses import replace
+
+    from agent.config import CommSettings, PlannerSettings
+    from agent.errors import ConfigError
+
+    settings = {"planner": PlannerSettings(), "comm": CommSettings()}
+    for flag, (section, name) in SWARM_FLAGS.items():
+        value = getattr(args, flag.lstrip("-").replace("-", "_"))
+        if value is None:
+            continue
+        try:
+            settings[section] = replace(settings[section], **{name: value})
+        except ConfigError as exc:
+            raise CommandLineError(f"{flag}: {section}.{exc}") from exc
+    return settings["planner"], settings["comm"]

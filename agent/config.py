@@ -22,6 +22,11 @@
     [robot]       kinematics = "omni", pose_source = "slam"
     [[obstacles]] shape = "rectangle", center = [0, 0], size = [0.4, 0.4]   (or shape = "circle", radius = r)
 
+One source: each dataclass field carries its check (`field(metadata=checked(check))`), run by `__post_init__`, so a
+config built in Python (the loopback launcher, tests) passes the same checks as one read from TOML; the TOML
+loader and `config_to_toml` walk the same fields. Error messages name the TOML key (`planner.particles`,
+`bridge.port`) and what was expected.
+
 Pure: parsing and validation only, no I/O besides reading the file.
 """
 
@@ -30,87 +35,20 @@ from __future__ import annotations
 import math
 import os
 import tomllib
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import Callable
+from dataclasses import Field, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from agent.errors import ConfigError
 
 DEFAULT_LCM_URL = "udpm://239.255.76.67:7667?ttl=0"
 STALE_POLICIES = ("absent", "predict")
+OBSTACLE_SHAPES = ("rectangle", "circle")
 
+Check = Callable[[Any, str], Any]  # (value, key) -> the checked value, or raises ConfigError naming the key
 
-@dataclass(frozen=True)
-class Neighbour:
-    id: int
-    url: str
-
-
-@dataclass(frozen=True)
-class PlannerSettings:
-    particles: int = 50
-    horizon: int = 10
-    dt: float = 0.25
-    init_iterations: int = 15
-    iterations: int = 3  # SVBP iterations per control step
-    lr: float = 0.05
-    init_std: float = 0.3
-    seed: int = 0
-    collision_radius: float = 0.5  # r of the collision factor (paper: 0.5 m on the real robots)
-    goal_running: float = 0.5
-    goal_terminal: float = 6.0
-    control: float = 0.4  # weight of ||u||^2 (velocity = control in velocity space)
-    obstacle_margin: float = 0.25
-
-
-@dataclass(frozen=True)
-class CommSettings:
-    radius: float = 3.0  # m: robots farther than this are not neighbours
-    max_neighbours: int = 0  # keep at most k nearest (0: all within the radius)
-    max_summary_age: float = 1.0  # s: older summaries are stale
-    stale_policy: str = "absent"  # "absent" or "predict" (constant-velocity prediction of the last plan)
-    clock_sync_period: float = 5.0  # s between `time` calls to each neighbour
-    # Fault injection on received beliefs (loopback experiments only): extra delay (s) and drop probability.
-    inject_latency: float = 0.0
-    inject_drop: float = 0.0
-
-
-@dataclass(frozen=True)
-class TrackerSettings:
-    rate_hz: float = 20.0
-    gain: float = 2.0  # 1/s, position feedback
-    goal_tolerance: float = 0.1  # m: within this the robot counts as arrived
-
-
-@dataclass(frozen=True)
-class ObstacleSpec:
-    shape: str
-    center: tuple[float, float]
-    size: tuple[float, float] = (0.0, 0.0)
-    radius: float = 0.0
-
-
-@dataclass(frozen=True)
-class AgentConfig:
-    robot_id: int
-    lcm_url: str = DEFAULT_LCM_URL
-    goal: tuple[float, float] | None = None
-    token: str | None = None
-    autostart: bool = True
-    bridge_host: str = "127.0.0.1"
-    bridge_port: int = 9090
-    public_read: bool = True
-    neighbours: tuple[Neighbour, ...] = ()
-    max_speed: float = 0.5
-    kinematics: str = "omni"
-    pose_source: str = "slam"
-    planner: PlannerSettings = field(default_factory=PlannerSettings)
-    comm: CommSettings = field(default_factory=CommSettings)
-    tracker: TrackerSettings = field(default_factory=TrackerSettings)
-    obstacles: tuple[ObstacleSpec, ...] = ()
-
-
-# ------------------------------------------------------------------------------------------------- checking
+# ------------------------------------------------------------------------------------------------- checks
 
 
 def _kind(v: Any) -> str:
@@ -146,74 +84,249 @@ def _str(v: Any, key: str, choices: tuple[str, ...] | None = None) -> str:
     return v
 
 
+def _bool(v: Any, key: str) -> bool:
+    if not isinstance(v, bool):
+        raise ConfigError(f"{key} must be true or false, got {v!r}")
+    return v
+
+
 def _point(v: Any, key: str) -> tuple[float, float]:
     if not isinstance(v, list | tuple) or len(v) != 2:
         raise ConfigError(f"{key} must be a list of two numbers [x, y], got {v!r}")
     return (_float(v[0], f"{key}[0]"), _float(v[1], f"{key}[1]"))
 
 
-def _table(d: dict[str, Any], key: str) -> dict[str, Any]:
-    v = d.get(key, {})
+def _optional(check: Check) -> Check:
+    return lambda v, k: None if v is None else check(v, k)
+
+
+def _items(cls: type) -> Check:
+    def check(v: Any, key: str) -> tuple:
+        if not isinstance(v, list | tuple) or not all(isinstance(x, cls) for x in v):
+            raise ConfigError(f"{key} must be a sequence of {cls.__name__}, got {v!r}")
+        return tuple(v)
+
+    return check
+
+
+def _instance(cls: type) -> Check:
+    def check(v: Any, key: str) -> Any:
+        if not isinstance(v, cls):
+            raise ConfigError(f"{key} must be a {cls.__name__}, got {_kind(v)}")
+        return v
+
+    return check
+
+
+def _int_in(lo: int | None = None, hi: int | None = None) -> Check:
+    return lambda v, k: _int(v, k, lo, hi)
+
+
+def _positive(hi: float | None = None) -> Check:
+    return lambda v, k: _float(v, k, positive=True, hi=hi)
+
+
+def _nonneg(hi: float | None = None) -> Check:
+    return lambda v, k: _float(v, k, nonneg=True, hi=hi)
+
+
+def _one_of(choices: tuple[str, ...]) -> Check:
+    return lambda v, k: _str(v, k, choices)
+
+
+def checked(check: Check, key: str | None = None) -> dict[str, Any]:
+    """Field metadata: the check of a config field, and its TOML key when that is not the field name
+    (`"bridge.port"`)."""
+    return {"check": check, "key": key}
+
+
+def _key(f: Field) -> str:
+    return f.metadata.get("key") or f.name
+
+
+def _check_fields(obj: Any) -> None:
+    """Run every field's check (in field order) and store the checked value (e.g. an int as a float)."""
+    for f in fields(obj):
+        check = f.metadata.get("check")
+        if check is not None:
+            object.__setattr__(obj, f.name, check(getattr(obj, f.name), _key(f)))
+
+
+# ------------------------------------------------------------------------------------------------- the config
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    id: int = field(metadata=checked(_int_in(0)))
+    url: str = field(metadata=checked(_str))
+
+    def __post_init__(self) -> None:
+        _check_fields(self)
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    TABLE: ClassVar[str] = "planner"
+    particles: int = field(default=50, metadata=checked(_int_in(2, 10_000)))
+    horizon: int = field(default=10, metadata=checked(_int_in(1, 200)))
+    dt: float = field(default=0.25, metadata=checked(_positive()))
+    init_iterations: int = field(default=15, metadata=checked(_int_in(0, 10_000)))
+    iterations: int = field(default=3, metadata=checked(_int_in(1, 1000)))  # SVBP iterations per control step
+    lr: float = field(default=0.05, metadata=checked(_positive()))
+    init_std: float = field(default=0.3, metadata=checked(_positive()))
+    seed: int = field(default=0, metadata=checked(_int_in(0)))
+    collision_radius: float = field(
+        default=0.5, metadata=checked(_positive())
+    )  # r of the collision factor (paper: 0.5 m)
+    goal_running: float = field(default=0.5, metadata=checked(_nonneg()))
+    goal_terminal: float = field(default=6.0, metadata=checked(_nonneg()))
+    control: float = field(default=0.4, metadata=checked(_nonneg()))  # weight of ||u||^2 (u = velocity here)
+    obstacle_margin: float = field(default=0.25, metadata=checked(_nonneg()))
+
+    def __post_init__(self) -> None:
+        _check_fields(self)
+
+
+@dataclass(frozen=True)
+class CommSettings:
+    TABLE: ClassVar[str] = "comm"
+    radius: float = field(default=3.0, metadata=checked(_positive()))  # m: farther robots are not neighbours
+    max_neighbours: int = field(
+        default=0, metadata=checked(_int_in(0))
+    )  # keep the k nearest (0: all within the radius)
+    max_summary_age: float = field(default=1.0, metadata=checked(_positive()))  # s: older summaries are stale
+    stale_policy: str = field(
+        default="absent", metadata=checked(_one_of(STALE_POLICIES))
+    )  # or "predict" (extrapolate the last plan)
+    clock_sync_period: float = field(default=5.0, metadata=checked(_positive()))  # s between `time` calls
+    # Fault injection on received beliefs (loopback experiments only): extra delay (s) and drop probability.
+    inject_latency: float = field(default=0.0, metadata=checked(_nonneg()))
+    inject_drop: float = field(default=0.0, metadata=checked(_nonneg(hi=1.0)))
+
+    def __post_init__(self) -> None:
+        _check_fields(self)
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    TABLE: ClassVar[str] = "tracker"
+    rate_hz: float = field(default=20.0, metadata=checked(_positive(hi=1000.0)))
+    gain: float = field(default=2.0, metadata=checked(_nonneg()))  # 1/s, position feedback
+    goal_tolerance: float = field(default=0.1, metadata=checked(_positive()))  # m: arrived within this
+
+    def __post_init__(self) -> None:
+        _check_fields(self)
+
+
+@dataclass(frozen=True)
+class ObstacleSpec:
+    """A rectangle (center, size = (width, height)) or a circle (center, radius); `runtime.costs.Obstacles.
+    from_specs` turns a list of them into the planner's obstacles."""
+
+    shape: str = field(metadata=checked(_one_of(OBSTACLE_SHAPES)))
+    center: tuple[float, float] = field(metadata=checked(_point))
+    size: tuple[float, float] = field(default=(0.0, 0.0), metadata=checked(_point))
+    radius: float = field(default=0.0, metadata=checked(_nonneg()))
+
+    def __post_init__(self) -> None:
+        _check_fields(self)
+        if self.shape == "rectangle" and min(self.size) <= 0:
+            raise ConfigError(f"size must be positive, got {list(self.size)}")
+        if self.shape == "circle" and not self.radius > 0:
+            raise ConfigError(f"radius must be > 0, got {self.radius}")
+
+    @staticmethod
+    def keys_of(shape: str) -> tuple[str, ...]:
+        """The TOML keys of a shape."""
+        return ("shape", "center", "size") if shape == "rectangle" else ("shape", "center", "radius")
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    robot_id: int = field(metadata=checked(_int_in(0)))
+    lcm_url: str = field(default=DEFAULT_LCM_URL, metadata=checked(_str))
+    goal: tuple[float, float] | None = field(default=None, metadata=checked(_optional(_point)))
+    token: str | None = field(default=None, metadata=checked(_optional(_str)))
+    autostart: bool = field(default=True, metadata=checked(_bool))
+    bridge_host: str = field(default="127.0.0.1", metadata=checked(_str, key="bridge.host"))
+    bridge_port: int = field(default=9090, metadata=checked(_int_in(0, 65535), key="bridge.port"))
+    public_read: bool = field(default=True, metadata=checked(_bool, key="bridge.public_read"))
+    neighbours: tuple[Neighbour, ...] = field(default=(), metadata=checked(_items(Neighbour)))
+    max_speed: float = field(default=0.5, metadata=checked(_positive(hi=1.5), key="limits.max_speed"))
+    kinematics: str = field(default="omni", metadata=checked(_one_of(("omni", "differential")), key="robot.kinematics"))
+    pose_source: str = field(default="slam", metadata=checked(_one_of(("slam", "odometry")), key="robot.pose_source"))
+    planner: PlannerSettings = field(default_factory=PlannerSettings, metadata=checked(_instance(PlannerSettings)))
+    comm: CommSettings = field(default_factory=CommSettings, metadata=checked(_instance(CommSettings)))
+    tracker: TrackerSettings = field(default_factory=TrackerSettings, metadata=checked(_instance(TrackerSettings)))
+    obstacles: tuple[ObstacleSpec, ...] = field(default=(), metadata=checked(_items(ObstacleSpec)))
+
+    def __post_init__(self) -> None:
+        _check_fields(self)
+        seen: set[int] = set()
+        for i, nb in enumerate(self.neighbours):
+            if nb.id == self.robot_id:
+                raise ConfigError(f"neighbours[{i}].id is {nb.id}, this robot's own id")
+            if nb.id in seen:
+                raise ConfigError(f"neighbours[{i}].id {nb.id} is listed twice")
+            seen.add(nb.id)
+
+
+SECTIONS = ("planner", "comm", "tracker")  # fields that are whole TOML tables of their own settings class
+ARRAYS = {"neighbours": Neighbour, "obstacles": ObstacleSpec}  # fields that are arrays of tables
+
+
+def _layout() -> dict[str, list[tuple[str, Field]]]:
+    """AgentConfig's plain fields grouped by TOML table ("" = top level): table -> [(key in table, field)]."""
+    out: dict[str, list[tuple[str, Field]]] = {"": []}
+    for f in fields(AgentConfig):
+        if f.name in SECTIONS or f.name in ARRAYS:
+            continue
+        table, _, name = _key(f).rpartition(".")
+        out.setdefault(table, []).append((name, f))
+    return out
+
+
+TOP_KEYS = sorted({*(t for t in _layout() if t), *(k for k, _ in _layout()[""]), *SECTIONS, *ARRAYS, "token_env"})
+
+# ------------------------------------------------------------------------------------------------- TOML
+
+
+def _table(v: Any, key: str) -> dict[str, Any]:
     if not isinstance(v, dict):
         raise ConfigError(f"{key} must be a table, got {_kind(v)}")
     return v
 
 
-def _section(cls: type, raw: dict[str, Any], prefix: str, checks: dict[str, Any]):
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(raw) - known)
+def _no_unknown(raw: dict[str, Any], known: list[str] | tuple[str, ...], prefix: str, what: str = "") -> None:
+    unknown = sorted(set(raw) - set(known))
     if unknown:
-        raise ConfigError(f"unknown key {prefix}.{unknown[0]}; known keys: {', '.join(sorted(known))}")
-    values = {name: checks[name](raw[name], f"{prefix}.{name}") for name in raw}
-    return cls(**values)
+        raise ConfigError(f"unknown key {prefix}{unknown[0]}{what}; known keys: {', '.join(sorted(known))}")
 
 
-_PLANNER_CHECKS = {
-    "particles": lambda v, k: _int(v, k, 2, 10_000),
-    "horizon": lambda v, k: _int(v, k, 1, 200),
-    "dt": lambda v, k: _float(v, k, positive=True),
-    "init_iterations": lambda v, k: _int(v, k, 0, 10_000),
-    "iterations": lambda v, k: _int(v, k, 1, 1000),
-    "lr": lambda v, k: _float(v, k, positive=True),
-    "init_std": lambda v, k: _float(v, k, positive=True),
-    "seed": lambda v, k: _int(v, k, 0),
-    "collision_radius": lambda v, k: _float(v, k, positive=True),
-    "goal_running": lambda v, k: _float(v, k, nonneg=True),
-    "goal_terminal": lambda v, k: _float(v, k, nonneg=True),
-    "control": lambda v, k: _float(v, k, nonneg=True),
-    "obstacle_margin": lambda v, k: _float(v, k, nonneg=True),
-}
-_COMM_CHECKS = {
-    "radius": lambda v, k: _float(v, k, positive=True),
-    "max_neighbours": lambda v, k: _int(v, k, 0),
-    "max_summary_age": lambda v, k: _float(v, k, positive=True),
-    "stale_policy": lambda v, k: _str(v, k, STALE_POLICIES),
-    "clock_sync_period": lambda v, k: _float(v, k, positive=True),
-    "inject_latency": lambda v, k: _float(v, k, nonneg=True),
-    "inject_drop": lambda v, k: _float(v, k, nonneg=True, hi=1.0),
-}
-_TRACKER_CHECKS = {
-    "rate_hz": lambda v, k: _float(v, k, positive=True, hi=1000.0),
-    "gain": lambda v, k: _float(v, k, nonneg=True),
-    "goal_tolerance": lambda v, k: _float(v, k, positive=True),
-}
+def _build(cls: type, raw: dict[str, Any], prefix: str) -> Any:
+    """`cls(**raw)` with the field checks' errors prefixed by the TOML path of the table (`planner.`)."""
+    try:
+        return cls(**raw)
+    except ConfigError as exc:
+        raise ConfigError(f"{prefix}{exc}") from exc
 
-TOP_KEYS = {
-    "robot_id",
-    "lcm_url",
-    "goal",
-    "token",
-    "token_env",
-    "autostart",
-    "bridge",
-    "neighbours",
-    "limits",
-    "planner",
-    "comm",
-    "tracker",
-    "robot",
-    "obstacles",
-}
+
+def _array_item(cls: type, raw: Any, key: str) -> Any:
+    """One [[neighbours]] or [[obstacles]] table: every key of its kind must be there, and no other."""
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{key} must be a table, got {_kind(raw)}")
+    what = ""
+    names: tuple[str, ...] = tuple(f.name for f in fields(cls))
+    if cls is ObstacleSpec:
+        if "shape" not in raw:
+            raise ConfigError(f"{key}.shape is missing")
+        shape = _str(raw["shape"], f"{key}.shape", OBSTACLE_SHAPES)
+        names, what = ObstacleSpec.keys_of(shape), f" for a {shape}"
+    _no_unknown(raw, names, f"{key}.", what)
+    for name in names:
+        if name not in raw:
+            raise ConfigError(f"{key}.{name} is missing")
+    return _build(cls, raw, f"{key}.")
 
 
 def config_from_dict(d: dict[str, Any], env: dict[str, str] | None = None) -> AgentConfig:
@@ -221,112 +334,35 @@ def config_from_dict(d: dict[str, Any], env: dict[str, str] | None = None) -> Ag
     if not isinstance(d, dict):
         raise ConfigError(f"config must be a table, got {_kind(d)}")
     env = os.environ if env is None else env
-    unknown = sorted(set(d) - TOP_KEYS)
-    if unknown:
-        raise ConfigError(f"unknown key {unknown[0]}; known keys: {', '.join(sorted(TOP_KEYS))}")
+    _no_unknown(d, TOP_KEYS, "")
     if "robot_id" not in d:
         raise ConfigError("robot_id is missing (an integer identifying this robot)")
-    out: dict[str, Any] = {"robot_id": _int(d["robot_id"], "robot_id", 0)}
-    if "lcm_url" in d:
-        out["lcm_url"] = _str(d["lcm_url"], "lcm_url")
-    if "goal" in d:
-        out["goal"] = _point(d["goal"], "goal")
     if "token" in d and "token_env" in d:
         raise ConfigError("token and token_env are both set; give one")
-    if "token" in d:
-        out["token"] = _str(d["token"], "token")
-    elif "token_env" in d:
+    out: dict[str, Any] = {}
+    for table, entries in _layout().items():
+        raw = d if not table else _table(d.get(table, {}), table)
+        if table:
+            _no_unknown(raw, [k for k, _ in entries], f"{table}.")
+        for key, f in entries:
+            if key in raw:
+                out[f.name] = raw[key]
+    if "token_env" in d:
         name = _str(d["token_env"], "token_env")
         if not env.get(name):
             raise ConfigError(f"token_env names ${name}, which is not set or empty")
         out["token"] = env[name]
-    if "autostart" in d:
-        if not isinstance(d["autostart"], bool):
-            raise ConfigError(f"autostart must be true or false, got {d['autostart']!r}")
-        out["autostart"] = d["autostart"]
-
-    bridge = _table(d, "bridge")
-    for key in sorted(set(bridge) - {"host", "port", "public_read"}):
-        raise ConfigError(f"unknown key bridge.{key}; known keys: host, port, public_read")
-    if "host" in bridge:
-        out["bridge_host"] = _str(bridge["host"], "bridge.host")
-    if "port" in bridge:
-        out["bridge_port"] = _int(bridge["port"], "bridge.port", 0, 65535)
-    if "public_read" in bridge:
-        if not isinstance(bridge["public_read"], bool):
-            raise ConfigError(f"bridge.public_read must be true or false, got {bridge['public_read']!r}")
-        out["public_read"] = bridge["public_read"]
-
-    nbs = d.get("neighbours", [])
-    if not isinstance(nbs, list):
-        raise ConfigError(f"neighbours must be an array of tables [[neighbours]], got {_kind(nbs)}")
-    neighbours = []
-    for i, nb in enumerate(nbs):
-        key = f"neighbours[{i}]"
-        if not isinstance(nb, dict):
-            raise ConfigError(f"{key} must be a table with id and url, got {_kind(nb)}")
-        for k in sorted(set(nb) - {"id", "url"}):
-            raise ConfigError(f"unknown key {key}.{k}; known keys: id, url")
-        for k in ("id", "url"):
-            if k not in nb:
-                raise ConfigError(f"{key}.{k} is missing")
-        nid = _int(nb["id"], f"{key}.id", 0)
-        if nid == out["robot_id"]:
-            raise ConfigError(f"{key}.id is {nid}, this robot's own id")
-        if any(n.id == nid for n in neighbours):
-            raise ConfigError(f"{key}.id {nid} is listed twice")
-        neighbours.append(Neighbour(nid, _str(nb["url"], f"{key}.url")))
-    out["neighbours"] = tuple(neighbours)
-
-    limits = _table(d, "limits")
-    for key in sorted(set(limits) - {"max_speed"}):
-        raise ConfigError(f"unknown key limits.{key}; known keys: max_speed")
-    if "max_speed" in limits:
-        out["max_speed"] = _float(limits["max_speed"], "limits.max_speed", positive=True, hi=1.5)
-
-    robot = _table(d, "robot")
-    for key in sorted(set(robot) - {"kinematics", "pose_source"}):
-        raise ConfigError(f"unknown key robot.{key}; known keys: kinematics, pose_source")
-    if "kinematics" in robot:
-        out["kinematics"] = _str(robot["kinematics"], "robot.kinematics", ("omni", "differential"))
-    if "pose_source" in robot:
-        out["pose_source"] = _str(robot["pose_source"], "robot.pose_source", ("slam", "odometry"))
-
-    out["planner"] = _section(PlannerSettings, _table(d, "planner"), "planner", _PLANNER_CHECKS)
-    out["comm"] = _section(CommSettings, _table(d, "comm"), "comm", _COMM_CHECKS)
-    out["tracker"] = _section(TrackerSettings, _table(d, "tracker"), "tracker", _TRACKER_CHECKS)
-    out["obstacles"] = tuple(_obstacle(ob, f"obstacles[{i}]") for i, ob in enumerate(_list(d, "obstacles")))
+    for name in SECTIONS:
+        cls = next(f for f in fields(AgentConfig) if f.name == name).default_factory
+        raw = _table(d.get(name, {}), name)
+        _no_unknown(raw, [f.name for f in fields(cls)], f"{name}.")
+        out[name] = _build(cls, raw, f"{name}.")
+    for name, cls in ARRAYS.items():
+        items = d.get(name, [])
+        if not isinstance(items, list):
+            raise ConfigError(f"{name} must be an array of tables [[{name}]], got {_kind(items)}")
+        out[name] = tuple(_array_item(cls, item, f"{name}[{i}]") for i, item in enumerate(items))
     return AgentConfig(**out)
-
-
-def _list(d: dict[str, Any], key: str) -> list[Any]:
-    v = d.get(key, [])
-    if not isinstance(v, list):
-        raise ConfigError(f"{key} must be an array of tables, got {_kind(v)}")
-    return v
-
-
-def _obstacle(ob: Any, key: str) -> ObstacleSpec:
-    if not isinstance(ob, dict):
-        raise ConfigError(f"{key} must be a table, got {_kind(ob)}")
-    shape = _str(ob.get("shape"), f"{key}.shape", ("rectangle", "circle"))
-    if "center" not in ob:
-        raise ConfigError(f"{key}.center is missing")
-    center = _point(ob["center"], f"{key}.center")
-    if shape == "rectangle":
-        for k in sorted(set(ob) - {"shape", "center", "size"}):
-            raise ConfigError(f"unknown key {key}.{k} for a rectangle; known keys: shape, center, size")
-        if "size" not in ob:
-            raise ConfigError(f"{key}.size is missing")
-        size = _point(ob["size"], f"{key}.size")
-        if min(size) <= 0:
-            raise ConfigError(f"{key}.size must be positive, got {list(size)}")
-        return ObstacleSpec("rectangle", center, size=size)
-    for k in sorted(set(ob) - {"shape", "center", "radius"}):
-        raise ConfigError(f"unknown key {key}.{k} for a circle; known keys: shape, center, radius")
-    if "radius" not in ob:
-        raise ConfigError(f"{key}.radius is missing")
-    return ObstacleSpec("circle", center, radius=_float(ob["radius"], f"{key}.radius", positive=True))
 
 
 def load_config(path: str | os.PathLike[str], env: dict[str, str] | None = None) -> AgentConfig:
@@ -344,34 +380,49 @@ def load_config(path: str | os.PathLike[str], env: dict[str, str] | None = None)
         raise ConfigError(f"{p}: {exc}") from exc
 
 
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, tuple | list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
 def config_to_toml(cfg: AgentConfig) -> str:
-    """Write a config back as TOML (what the loopback launcher hands each agent process)."""
-
-    def val(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, tuple | list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        return repr(v)
-
-    lines = [f"robot_id = {cfg.robot_id}", f"lcm_url = {val(cfg.lcm_url)}", f"autostart = {val(cfg.autostart)}"]
-    if cfg.goal is not None:
-        lines.append(f"goal = {val(list(cfg.goal))}")
-    if cfg.token is not None:
-        lines.append(f"token = {val(cfg.token)}")
-    lines += ["", "[bridge]", f"host = {val(cfg.bridge_host)}", f"port = {cfg.bridge_port}"]
-    lines += [f"public_read = {val(cfg.public_read)}", "", "[limits]", f"max_speed = {cfg.max_speed!r}"]
-    lines += ["", "[robot]", f"kinematics = {val(cfg.kinematics)}", f"pose_source = {val(cfg.pose_source)}"]
-    for name, section in (("planner", cfg.planner), ("comm", cfg.comm), ("tracker", cfg.tracker)):
-        lines += ["", f"[{name}]"] + [f"{f.name} = {val(getattr(section, f.name))}" for f in fields(section)]
-    for nb in cfg.neighbours:
-        lines += ["", "[[neighbours]]", f"id = {nb.id}", f"url = {val(nb.url)}"]
-    for ob in cfg.obstacles:
-        lines += ["", "[[obstacles]]", f"shape = {val(ob.shape)}", f"center = {val(list(ob.center))}"]
-        lines.append(f"size = {val(list(ob.size))}" if ob.shape == "rectangle" else f"radius = {ob.radius!r}")
-    return "\n".join(lines) + "\n"
+    """Write a config back as TOML (what the loopback launcher hands each agent process); `load_config` reads it
+    back to an equal config. Walks the same fields as the loader; None values are left out."""
+    lines: list[str] = []
+    for table, entries in _layout().items():
+        if table:
+            lines += ["", f"[{table}]"]
+        for key, f in entries:
+            v = getattr(cfg, f.name)
+            if v is not None:
+                lines.append(f"{key} = {_toml_value(v)}")
+    for name in SECTIONS:
+        section = getattr(cfg, name)
+        lines += ["", f"[{name}]"] + [f"{f.name} = {_toml_value(getattr(section, f.name))}" for f in fields(section)]
+    for name in ARRAYS:
+        for item in getattr(cfg, name):
+            keys = (
+                ObstacleSpec.keys_of(item.shape) if isinstance(item, ObstacleSpec) else [f.name for f in fields(item)]
+            )
+            lines += ["", f"[[{name}]]"] + [f"{k} = {_toml_value(getattr(item, k))}" for k in keys]
+    return "\n".join(lines).lstrip("\n") + "\n"
 
 
-__all__ = ["AgentConfig", "ConfigError", "config_from_dict", "config_to_toml", "load_config", "replace"]
+__all__ = [
+    "AgentConfig",
+    "CommSettings",
+    "ConfigError",
+    "Neighbour",
+    "ObstacleSpec",
+    "PlannerSettings",
+    "TrackerSettings",
+    "config_from_dict",
+    "config_to_toml",
+    "load_config",
+    "replace",
+]

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 
@@ -114,6 +114,20 @@ class Obstacles(NamedTuple):
             torch.tensor(h, dtype=dtype).reshape(-1, 2),
             torch.tensor(r, dtype=dtype).reshape(-1),
         )
+
+    @staticmethod
+    def from_specs(specs: Sequence[Any], dtype: torch.dtype = torch.float32) -> Obstacles:
+        """Obstacles from rectangle / circle specs: objects with `shape` ("rectangle" or "circle"), `center`, and
+        `size` (width, height) for a rectangle or `radius` for a circle, e.g. an agent config's `ObstacleSpec` or
+        a scene's `Obstacle`. Rectangles come first, then circles, each in the given order."""
+        for spec in specs:
+            if getattr(spec, "shape", None) not in ("rectangle", "circle"):
+                raise GraphError(
+                    f"obstacle shape must be 'rectangle' or 'circle', got {getattr(spec, 'shape', spec)!r}"
+                )
+        rects = [(s.center, s.size) for s in specs if s.shape == "rectangle"]
+        circles = [(s.center, s.radius) for s in specs if s.shape == "circle"]
+        return Obstacles.make(rects, circles, dtype)
 
     def to(self, dtype: torch.dtype) -> Obstacles:
         return Obstacles(self.center.to(dtype), self.half.to(dtype), self.radius.to(dtype))

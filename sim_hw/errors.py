@@ -11,3 +11,7 @@ class SimHwError(SteinswarmError):
 
 class SimConfigError(SimHwError, ValueError):
     """A simulator configuration value is out of range or of the wrong kind."""
+
+
+class SceneError(SimHwError, ValueError):
+    """A scene file is missing, malformed, or has a value of the wrong kind (`sim_hw.scene`)."""

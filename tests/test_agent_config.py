@@ -80,3 +80,80 @@ def test_bad_file_names_the_file(tmp_path):
     p.write_text("robot_id = = 3")
     with pytest.raises(ConfigError, match=r"bad\.toml: not valid TOML"):
         load_config(p)
+
+
+def test_dataclasses_check_their_fields():
+    """A config built in Python passes the same checks as TOML: bad values raise ConfigError naming the key."""
+    from dataclasses import replace
+
+    from agent.config import AgentConfig, CommSettings, Neighbour, ObstacleSpec, PlannerSettings
+
+    with pytest.raises(ConfigError, match=r"particles must be in \[2, 10000\], got 1"):
+        PlannerSettings(particles=1)
+    with pytest.raises(ConfigError, match=r"inject_drop must be <= 1\.0, got 1\.5"):
+        replace(CommSettings(), inject_drop=1.5)
+    with pytest.raises(ConfigError, match="stale_policy must be one of absent, predict"):
+        CommSettings(stale_policy="guess")
+    with pytest.raises(ConfigError, match=r"bridge.port must be in \[0, 65535\]"):
+        AgentConfig(robot_id=0, bridge_port=70000)
+    with pytest.raises(ConfigError, match=r"neighbours\[0\]\.id is 0, this robot.s own id"):
+        AgentConfig(robot_id=0, neighbours=(Neighbour(0, "ws://x"),))
+    with pytest.raises(ConfigError, match="radius must be > 0"):
+        ObstacleSpec("circle", (0.0, 0.0))
+    with pytest.raises(ConfigError, match="planner must be a PlannerSettings"):
+        AgentConfig(robot_id=0, planner={"particles": 10})
+    assert PlannerSettings(dt=1).dt == 1.0 and isinstance(PlannerSettings(dt=1).dt, float)
+
+
+def test_toml_dump_walks_every_field():
+    """config_to_toml writes every non-default field of every section and array, and reads back equal."""
+    from dataclasses import fields
+
+    from agent.config import (
+        AgentConfig,
+        CommSettings,
+        Neighbour,
+        ObstacleSpec,
+        PlannerSettings,
+        TrackerSettings,
+    )
+
+    cfg = AgentConfig(
+        robot_id=3,
+        lcm_url="memq://r3",
+        goal=(0.5, -1.0),
+        token='a "quoted" \\ token',
+        autostart=False,
+        bridge_host="0.0.0.0",
+        bridge_port=0,
+        public_read=False,
+        neighbours=(Neighbour(1, "ws://127.0.0.1:1"), Neighbour(2, "ws://127.0.0.1:2")),
+        max_speed=0.7,
+        kinematics="differential",
+        pose_source="odometry",
+        planner=PlannerSettings(particles=7, seed=4, lr=0.2),
+        comm=CommSettings(stale_policy="predict", inject_drop=1.0),
+        tracker=TrackerSettings(gain=0.0),
+        obstacles=(ObstacleSpec("rectangle", (1.0, 1.0), size=(0.2, 0.3)), ObstacleSpec("circle", (0, 0), radius=1)),
+    )
+    text = config_to_toml(cfg)
+    for section in ("planner", "comm", "tracker"):
+        for f in fields(getattr(cfg, section)):
+            assert f"\n{f.name} = " in text.split(f"[{section}]")[1]
+    assert "[bridge]\nhost = " in text and "[limits]\nmax_speed = 0.7" in text and "[robot]\n" in text
+    import tomllib
+
+    assert config_from_dict(tomllib.loads(text), env={}) == cfg
+
+
+def test_agent_and_launcher_do_not_import_experiments():
+    """The agent package (robot side and launcher) imports no experiments code; the robot side no matplotlib."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, agent.agent, agent.runner, agent.cli, agent.launcher, agent.scene, agent.metrics, agent.plots; "
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'experiments', 'matplotlib', 'pyrvo'}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -13,7 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.swarm import circle_scene, metrics, respawn_agent, run_swarm
+from agent.launcher import respawn_agent, run_swarm
+from agent.metrics import metrics
+from agent.scene import circle_scene
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -116,7 +118,7 @@ def test_neighbour_killed_and_restarted(tmp_path):
 
 def test_run_line_prints_zero_as_zero():
     """The run's report line prints a 0.0 separation or time to goal as 0.0, and inf only for missing values."""
-    from agent.swarm import run_line
+    from agent.metrics import run_line
 
     robot = {"min_separation": 0.0, "time_to_goal": 0.0}
     result = {"scene": "s", "seed": 1, "all_reached": True, "any_collision": True, "robots": [robot, robot]}

@@ -75,9 +75,9 @@ def test_agent_missing_config_is_status_2(tmp_path):
 
 
 def test_swarm_bad_drop_is_status_2(tmp_path):
-    """`steinswarm swarm --drop 1` is refused with the expected range before any process starts."""
-    proc = steinswarm("swarm", "--drop", "1", "--out", str(tmp_path / "out"))
-    assert_one_line_error(proc, "drop")
+    """`steinswarm swarm --drop 1.5` is refused by the config's own check before any process starts."""
+    proc = steinswarm("swarm", "--drop", "1.5", "--out", str(tmp_path / "out"))
+    assert_one_line_error(proc, "--drop: comm.inject_drop must be <= 1.0, got 1.5")
     assert not (tmp_path / "out").exists()
 
 

@@ -403,3 +403,23 @@ def test_pairs_cache_hits_for_an_equal_mask():
     mask[0, 2] = mask[2, 0] = True
     other = p._pairs(mask)
     assert list(other[0]) == [0] and list(other[1]) == [2]
+
+
+def test_obstacles_from_specs_is_make_of_rectangles_then_circles():
+    """Obstacles.from_specs reads any rectangle/circle specs (config or scene) like Obstacles.make; bad shapes fail."""
+    from agent.config import ObstacleSpec
+    from sim_hw.scene import Obstacle
+
+    specs = [
+        ObstacleSpec("circle", (1.0, 2.0), radius=0.5),
+        Obstacle("rectangle", (0.0, 0.0), size=(2.0, 1.0)),
+        ObstacleSpec("rectangle", (3.0, 0.0), size=(0.4, 0.4)),
+    ]
+    got = Obstacles.from_specs(specs, F64)
+    want = Obstacles.make([((0.0, 0.0), (2.0, 1.0)), ((3.0, 0.0), (0.4, 0.4))], [((1.0, 2.0), 0.5)], F64)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert got.half[0].tolist() == [1.0, 0.5] and got.radius.tolist() == [0.0, 0.0, 0.5]
+    with pytest.raises(GraphError, match="obstacle shape must be 'rectangle' or 'circle', got 'box'"):
+        Obstacles.from_specs([Obstacle("box", (0.0, 0.0))])
+    assert len(Obstacles.from_specs([])) == 0

@@ -20,14 +20,6 @@ from experiments.planning.scenes import Scene
 METHODS = ("svbp", "gabp", "orca", "orca-0.4", "stein")
 
 
-def scene_obstacles(scene: Scene):
-    from runtime.costs import Obstacles
-
-    rects = [(o.center, o.size) for o in scene.obstacles if o.shape == "rectangle"]
-    circles = [(o.center, o.radius) for o in scene.obstacles if o.shape == "circle"]
-    return Obstacles.make(rects, circles)
-
-
 class SVBPController:
     def __init__(self, particles: int = 50, iterations: int = 30, stein_only: bool = False, **options):
         self.name = "stein" if stein_only else "svbp"
@@ -39,7 +31,7 @@ class SVBPController:
     def reset(self, scene: Scene, starts: np.ndarray, goals: np.ndarray, seed: int) -> None:
         import torch
 
-        from runtime.costs import CostWeights
+        from runtime.costs import CostWeights, Obstacles
         from runtime.mpc import SVBPMPC, MPCConfig
 
         torch.set_num_threads(1)
@@ -55,7 +47,7 @@ class SVBPController:
             costs=costs,
             **opts,
         )
-        self.mpc = SVBPMPC(cfg, scene_obstacles(scene), seed=seed)
+        self.mpc = SVBPMPC(cfg, Obstacles.from_specs(scene.obstacles), seed=seed)
         self.mpc.reset(torch.as_tensor(starts, dtype=torch.float32), torch.as_tensor(goals, dtype=torch.float32))
 
     def act(self, states: np.ndarray) -> np.ndarray:

@@ -1,0 +1,293 @@
+"""The loopback swarm launcher: one agent process per simulated MBot on 127.0.0.1, and a monitor watching them.
+
+Each robot is a separate `steinswarm agent --sim X,Y,THETA` process (its own bridge server on a free loopback
+port, its simulated MBot on its own in-process `memq://` bus, its own LCM log). The monitor (`agent.monitor`, in
+this process) reads every robot's loopback-only `true_pose` topic and `status` service through the bridge, starts
+all robots together (`resume`) once every agent is initialized and hears all its neighbours, prints progress, and
+ends the run when all robots are within the goal tolerance or at the timeout. Metrics (`agent.metrics`) come from
+the simulators' ground truth; `agent.scene` says where robots start and go; `agent.plots` draws the run.
+
+`agent_configs` builds every agent's config through the config checks (`agent.config`); `run_swarm` does the I/O.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.config import AgentConfig, CommSettings, Neighbour, PlannerSettings, config_to_toml
+from agent.errors import AgentError
+from agent.metrics import GOAL_TOLERANCE, metrics, run_line
+from agent.monitor import Monitor
+from agent.scene import SwarmScene
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_ports(n: int) -> list[int]:
+    """n distinct free loopback ports (bound once to port 0, then released for the agents to take)."""
+    socks, ports = [], []
+    for _ in range(n):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+        ports.append(s.getsockname()[1])
+    for s in socks:
+        s.close()
+    return ports
+
+
+def agent_configs(
+    scene: SwarmScene, ports: list[int], token: str, planner: PlannerSettings, comm: CommSettings
+) -> list[AgentConfig]:
+    """Every robot's config: its simulated bus, goal and loopback port, all others as neighbours, and the shared
+    planner and comm settings (checked like a TOML config: the dataclasses check their fields)."""
+    n = len(scene.starts)
+    out = []
+    for i in range(n):
+        nbs = tuple(Neighbour(j, f"ws://127.0.0.1:{ports[j]}") for j in range(n) if j != i)
+        out.append(
+            AgentConfig(
+                robot_id=i,
+                lcm_url=f"memq://robot-{i}",
+                goal=tuple(scene.goals[i]),
+                token=token,
+                autostart=False,
+                bridge_port=ports[i],
+                neighbours=nbs,
+                planner=planner,
+                comm=comm,
+                obstacles=tuple(scene.obstacles),
+            )
+        )
+    return out
+
+
+@dataclass
+class Proc:
+    id: int
+    popen: subprocess.Popen
+    config_path: Path
+    ready_path: Path
+    log_path: Path
+    start: tuple[float, float, float]
+
+
+def spawn_agent(cfg: AgentConfig, start: tuple[float, float, float], run_dir: Path) -> Proc:
+    i = cfg.robot_id
+    cfg_path = run_dir / f"robot{i}.toml"
+    cfg_path.write_text(config_to_toml(cfg))
+    ready = run_dir / f"robot{i}.ready"
+    ready.unlink(missing_ok=True)
+    log_path = run_dir / f"robot{i}.log"
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    cmd = [
+        sys.executable,
+        "-m",
+        "steinswarm",
+        "agent",
+        "--config",
+        str(cfg_path),
+        "--sim=" + ",".join(f"{v:.6f}" for v in start),  # "=": a start may begin with "-"
+        "--sim-seed",
+        str(i),
+        "--record",
+        str(run_dir / f"robot{i}.lcmlog"),
+        "--ready-file",
+        str(ready),
+    ]
+    with open(log_path, "w") as logf:
+        popen = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    return Proc(i, popen, cfg_path, ready, log_path, start)
+
+
+def respawn_agent(proc: Proc, start: tuple[float, float, float], run_dir: Path) -> Proc:
+    """Start a killed agent again from its config file (same id and port), its robot at `start`."""
+    from agent.config import load_config
+
+    return spawn_agent(load_config(proc.config_path), start, run_dir)
+
+
+def stop_agents(procs: list[Proc], timeout: float = 5.0) -> None:
+    for p in procs:
+        if p.popen.poll() is None:
+            p.popen.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    for p in procs:
+        try:
+            p.popen.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.popen.kill()
+            p.popen.wait()
+
+
+def warm_kernels(progress: bool) -> None:
+    """Compile the fused planning kernels (first run after an install: ~30 s here, minutes on a Pi) or load them
+    from numba's on-disk cache (under a second)."""
+    from runtime.mpc import warm_up
+
+    if progress:
+        print("preparing the planning kernels (compiled on the first run only) ...", flush=True)
+    took = warm_up()
+    if progress and took > 2.0:
+        print(f"planning kernels compiled in {took:.0f} s and cached for later runs", flush=True)
+
+
+async def run_swarm(
+    scene: SwarmScene,
+    run_dir: Path,
+    *,
+    seed: int = 0,
+    planner: PlannerSettings | None = None,
+    comm: CommSettings | None = None,
+    timeout: float = 40.0,
+    startup_timeout: float = 60.0,
+    progress: bool = True,
+    plots: bool = True,
+    chaos: Any = None,
+) -> dict[str, Any]:
+    """One run of the loopback swarm; returns the metrics object (and writes metrics.json, plots, logs).
+
+    `planner` and `comm` (defaults: the config defaults) are every agent's settings; `seed` is the planner seed.
+    `chaos(procs, monitor, t)` (tests): called every monitor tick, may kill and restart agents."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    n = len(scene.starts)
+    token = secrets.token_hex(8)
+    ports = free_ports(n)
+    planner = replace(planner or PlannerSettings(), seed=seed)
+    comm = comm or CommSettings()
+    cfgs = agent_configs(scene, ports, token, planner, comm)
+    starts = []
+    for s, g in zip(scene.starts, scene.goals, strict=True):
+        starts.append((s[0], s[1], math.atan2(g[1] - s[1], g[0] - s[0])))
+    goals = {i: tuple(scene.goals[i]) for i in range(n)}
+    warm_kernels(progress)  # once here, so that the agents load the compiled kernels instead of each compiling them
+    procs = [spawn_agent(c, st, run_dir) for c, st in zip(cfgs, starts, strict=True)]
+    monitor = Monitor({i: f"ws://127.0.0.1:{ports[i]}" for i in range(n)}, token)
+    t0 = time.time()
+    try:
+        await monitor.connect(startup_timeout, procs)
+        # Start together once every agent is initialized and has heard every neighbour.
+        deadline = time.monotonic() + startup_timeout
+        while True:
+            for p in procs:
+                if p.popen.poll() is not None:
+                    raise AgentError(f"agent {p.id} exited with {p.popen.returncode}; see {p.log_path}")
+            st = await monitor.poll()
+            ready = len(st) == n and all(
+                s.get("initialized") and all(nb["received"] > 0 for nb in s["neighbours"]) for s in st.values()
+            )
+            if ready:
+                break
+            if time.monotonic() > deadline:
+                raise AgentError(f"agents not ready within {startup_timeout} s: {st}")
+            await asyncio.sleep(0.1)
+        await monitor.call_all("resume")
+        t_start = time.time()
+        if progress:
+            print(f"[{scene.name}] {n} robots started ({t_start - t0:.1f} s to bring up); timeout {timeout:.0f} s")
+        last_print = 0.0
+        while True:
+            now = time.time() - t_start
+            dists = [monitor.distance(i, goals[i]) for i in range(n)]
+            if chaos is not None:
+                await chaos(procs, monitor, now)
+            else:  # an agent that dies mid-run is an error, not a robot that merely did not arrive
+                for p in procs:
+                    if p.popen.poll() is not None:
+                        raise AgentError(
+                            f"agent {p.id} exited with {p.popen.returncode} at t={now:.1f} s; see {p.log_path}"
+                        )
+            if all(d < GOAL_TOLERANCE for d in dists) or now > timeout:
+                break
+            if progress and now - last_print >= 1.0:
+                last_print = now
+                txt = " ".join(f"r{i}:{d:4.2f}" for i, d in enumerate(dists))
+                print(f"  t={now:5.1f}s  distance to goal [m] {txt}", flush=True)
+            await asyncio.sleep(0.05)
+        t_end = time.time()
+        await asyncio.sleep(0.1)
+        status = await monitor.poll()
+    finally:
+        await monitor.close()
+        stop_agents(procs)
+    tracks = {i: np.array(monitor.tracks[i], dtype=np.float64).reshape(-1, 3) for i in range(n)}
+    robots, grid, pos = metrics(tracks, goals, t_start, t_end)
+    agents = []
+    for i in range(n):
+        loop = status.get(i, {}).get("loop", {})
+        agents.append(
+            {
+                "id": i,
+                "step_ms_median": loop.get("step_ms_median"),
+                "step_ms_p95": loop.get("step_ms_p95"),
+                "missed_deadlines": loop.get("missed_deadlines"),
+                "steps": loop.get("steps"),
+                "clock_offsets_s": {nb["id"]: nb["clock_offset_s"] for nb in status.get(i, {}).get("neighbours", [])},
+                "invalid_beliefs": sum(nb["invalid"] for nb in status.get(i, {}).get("neighbours", [])),
+            }
+        )
+    result = {
+        "scene": scene.name,
+        "seed": seed,
+        "latency": comm.inject_latency,
+        "drop": comm.inject_drop,
+        "duration": t_end - t_start,
+        "all_reached": all(r["reached"] for r in robots),
+        "any_collision": any(r["collided"] for r in robots),
+        "robots": robots,
+        "agents": agents,
+    }
+    (run_dir / "metrics.json").write_text(json.dumps(result, indent=2))
+    if plots:
+        from agent.plots import plot_run
+
+        try:
+            plot_run(scene, grid, pos, goals, run_dir)
+        except ImportError:
+            print("matplotlib is not installed (pip install 'steinswarm[experiments]'): no plots", file=sys.stderr)
+    if progress:
+        print(f"{run_line(result)} -> {run_dir}")
+    return result
+
+
+def run_swarms(
+    scene: SwarmScene,
+    out: Path,
+    runs: int = 1,
+    *,
+    seed: int = 0,
+    json_path: Path | None = None,
+    **options: Any,
+) -> int:
+    """`runs` runs with seeds seed, seed+1, ... (each in its own folder when runs > 1); writes the metrics JSON
+    and returns 0 when every run had all robots reach their goals without a collision, else 1. `options` go to
+    `run_swarm`."""
+    if not (isinstance(runs, int) and runs >= 1):
+        raise AgentError(f"runs must be an integer >= 1, got {runs!r}")
+    results = []
+    for r in range(runs):
+        run_dir = out if runs == 1 else out / f"run{r:02d}"
+        results.append(asyncio.run(run_swarm(scene, run_dir, seed=seed + r, **options)))
+    doc: dict[str, Any] = results[0] if runs == 1 else {"runs": results}
+    if runs > 1:
+        ok = sum(r["all_reached"] and not r["any_collision"] for r in results)
+        doc["summary"] = {"runs": runs, "all_reached_no_collision": ok}
+        print(f"{ok} of {runs} runs: all robots reached their goals with no collision")
+        (out / "metrics.json").write_text(json.dumps(doc, indent=2))
+    if json_path is not None:
+        Path(json_path).write_text(json.dumps(doc, indent=2))
+    return 0 if all(r["all_reached"] and not r["any_collision"] for r in results) else 1
