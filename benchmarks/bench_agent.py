@@ -1,7 +1,8 @@
 """One robot's control step, as the agent runs it: 2 neighbours, 50 particles, horizon 10, one torch thread.
 
 A control step = warm-start shift + `iterations` x (time-align the neighbours' decoded summaries, build
-NeighbourData with the divide-out, `Planner.robot_step`, build and encode the robot's own summary). The robots
+NeighbourData with the divide-out, `Planner.robot_step`, build and encode the robot's own summary), as
+`agent.core.AgentCore` does it. The robots
 sit in a crossing configuration so that the collision factor is active (the expensive case).
 
     PYTHONPATH=. python benchmarks/bench_agent.py [--iterations 3] [--steps 400] [--particles 50]
@@ -18,8 +19,8 @@ import numpy as np
 import torch
 
 from agent import summary as sm
-from agent.agent import mpc_config
 from agent.config import AgentConfig, PlannerSettings
+from agent.core import mpc_config
 from bridge import protocol as bp
 from runtime.mpc import Planner, warm_up
 

@@ -98,7 +98,7 @@ async def test_bad_beliefs_are_dropped_and_counted():
     )
     agent, _, close = await _run_agent(cfg)
     try:
-        await _until(lambda: agent.links[0].client is not None)
+        await _until(lambda: agent.clients.get(1) is not None)
         await asyncio.sleep(0.1)
         pos = np.zeros((50, 11, 2), np.float32) + np.array([0.5, 0.0], np.float32)  # 0.5 m ahead
         good = sm.BeliefSummary(

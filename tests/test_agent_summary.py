@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from agent import summary as sm
-from agent.agent import mpc_config
 from agent.config import AgentConfig
+from agent.core import mpc_config
 from agent.errors import SummaryError
 from bridge import protocol as bp
 from runtime.mpc import Planner, PlanState

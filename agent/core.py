@@ -1,0 +1,313 @@
+"""The agent's core: what one robot knows and decides, with no I/O (no asyncio, bridge, LCM or clock of its own).
+
+`AgentCore` holds the planner state, the goal, the mode and what is known of each neighbour (`Link`: the newest
+valid belief summary, counts, clock offset). Every method takes the time (`now`, this robot's wall clock) and the
+pose (x, y) it needs as arguments, so the timing-sensitive logic (staleness, neighbour selection, the warm-start
+shift, arrival, tracking) is tested by calling it with chosen times, without sockets or an event loop. The shell,
+`agent.agent.Agent`, moves bytes and time: bridge services and topics, neighbour connections and clock
+synchronization, the planner and tracker loops, fault injection.
+
+Per control step the shell calls `control_step` (shift to the measured pose), then `iterate` `planner.iterations`
+times (each returns the summary to publish), then `finish_step`; between control steps the tracker loop calls
+`command`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from agent import summary as sm
+from agent.config import AgentConfig
+from agent.controller import Tracker
+from agent.errors import AgentError, SummaryError
+from runtime.costs import CostWeights, Obstacles
+from runtime.mpc import MPCConfig, NeighbourData, Planner, PlanState
+
+Point = tuple[float, float]
+
+
+def mpc_config(cfg: AgentConfig) -> MPCConfig:
+    """The planner settings of an agent config, in velocity space as on the real robots (single integrator,
+    velocity cost 0: the control is the velocity; the speed and control bounds are the robot's max speed)."""
+    p = cfg.planner
+    costs = CostWeights(
+        goal_running=p.goal_running,
+        goal_terminal=p.goal_terminal,
+        velocity=0.0,
+        control=p.control,
+        max_speed=cfg.max_speed,
+        max_control=cfg.max_speed,
+        collision_radius=p.collision_radius,
+        obstacle_margin=p.obstacle_margin,
+    )
+    return MPCConfig(
+        particles=p.particles,
+        iterations=p.iterations,
+        init_iterations=p.init_iterations,
+        horizon=p.horizon,
+        dt=p.dt,
+        dynamics="single",
+        lr=p.lr,
+        init_std=p.init_std,
+        costs=costs,
+    )
+
+
+@dataclass
+class Link:
+    """What this robot knows about one neighbour (its connection is the shell's)."""
+
+    id: int
+    url: str
+    latest: sm.BeliefSummary | None = None
+    received_at: float = -math.inf  # our clock
+    received: int = 0
+    invalid: int = 0
+    injected_drops: int = 0
+    last_error: str | None = None
+    offset: float = 0.0  # s, neighbour clock - our clock
+    rtt: float | None = None
+    sync_samples: deque = field(default_factory=lambda: deque(maxlen=8))
+    used: bool = False
+
+    def add_clock_sample(self, rtt: float, offset: float) -> None:
+        """One `time` call: round trip and offset estimate; the lowest-RTT sample of the last 8 is kept, since it
+        bounds the offset most tightly."""
+        self.sync_samples.append((rtt, offset))
+        self.rtt, self.offset = min(self.sync_samples)
+
+
+class AgentCore:
+    """One robot's planning and decisions. Pure apart from the torch generator it owns."""
+
+    def __init__(self, config: AgentConfig) -> None:
+        self.config = config
+        self.mpc_config = mpc_config(config)
+        self.planner = Planner(self.mpc_config, Obstacles.from_specs(config.obstacles))
+        self.gen = torch.Generator().manual_seed(config.planner.seed * 1000 + config.robot_id)
+        self.tracker = Tracker(
+            gain=config.tracker.gain, max_speed=config.max_speed, goal_tolerance=config.tracker.goal_tolerance
+        )
+        self.goal: Point | None = config.goal
+        self.enabled = config.autostart
+        self.links = [Link(nb.id, nb.url) for nb in config.neighbours]
+        self.state: PlanState | None = None
+        self.state_ids: list[int] = []  # neighbour ids of state.log_in's rows
+        self.t0 = 0.0  # time of the state's first position (our clock)
+        self.seq = 0
+        self.summary: sm.BeliefSummary | None = None
+        self.plan: tuple[np.ndarray, float] | None = None  # (T+1 2 positions, t0)
+        self.step_ms: deque[float] = deque(maxlen=4000)
+        self.steps = 0
+        self.missed_deadlines = 0
+        self.iterations = 0
+        self.arrived_at: float | None = None
+        self._goal_changed = False
+
+    # ------------------------------------------------------------------ commands and mode
+
+    def set_goal(self, x: float, y: float) -> Point:
+        self.goal = (float(x), float(y))
+        self._goal_changed = True
+        self.arrived_at = None
+        return self.goal
+
+    def stop(self) -> None:
+        self.enabled = False
+
+    def resume(self) -> None:
+        self.enabled = True
+
+    @property
+    def mode(self) -> str:
+        """stopped | no goal | initializing | running | arrived."""
+        if not self.enabled:
+            return "stopped"
+        if self.goal is None:
+            return "no goal"
+        if self.plan is None:
+            return "initializing"
+        return "arrived" if self.arrived_at is not None else "running"
+
+    # ------------------------------------------------------------------ neighbours
+
+    def accept(self, link: Link, msg: Any, now: float) -> bool:
+        """Validate and keep the newest summary of a neighbour (True when kept); a bad one is counted and dropped,
+        an older one than the kept one is ignored."""
+        try:
+            s = sm.decode(msg, expect_particles=self.mpc_config.particles)
+            if s.robot_id != link.id:
+                raise SummaryError(f"belief on robot {link.id}'s bridge claims robot id {s.robot_id}")
+        except SummaryError as exc:
+            link.invalid += 1
+            link.last_error = str(exc)
+            return False
+        if link.latest is not None and s.t0 < link.latest.t0:
+            return False  # out of order
+        link.latest = s
+        link.received += 1
+        link.received_at = now
+        return True
+
+    def select_neighbours(
+        self, now: float, position: Point | None
+    ) -> tuple[list[sm.BeliefSummary], list[float], list[bool]]:
+        """Fresh (or, with stale_policy "predict", predictable) summaries of robots within the comm radius of
+        `position` (all when it is None), nearest first, at most `comm.max_neighbours`: (summaries, their clock
+        offsets, which are stale and to be predicted). Marks each link's `used`."""
+        c = self.config.comm
+        chosen = []
+        for ln in self.links:
+            ln.used = False
+            s = ln.latest
+            if s is None:
+                continue
+            age = now - (s.t0 - ln.offset)
+            stale = age > c.max_summary_age
+            if stale and (c.stale_policy == "absent" or age > 3 * c.max_summary_age + s.dt * s.horizon):
+                continue
+            if position is not None:
+                d = float(np.linalg.norm(s.position_now(now + ln.offset) - np.asarray(position)))
+                if d > c.radius:
+                    continue
+            else:
+                d = 0.0
+            chosen.append((d, ln, stale))
+        chosen.sort(key=lambda x: x[0])
+        if c.max_neighbours:
+            chosen = chosen[: c.max_neighbours]
+        for _, ln, _ in chosen:
+            ln.used = True
+        return [ln.latest for _, ln, _ in chosen], [ln.offset for _, ln, _ in chosen], [st for _, _, st in chosen]
+
+    def neighbour_data(self, now: float, position: Point | None) -> tuple[NeighbourData, list[int]]:
+        """The selected neighbours' summaries time-aligned onto this robot's grid, with the divide-out."""
+        sums, offsets, predict = self.select_neighbours(now, position)
+        c = self.mpc_config
+        nd = sm.neighbour_data(self.config.robot_id, sums, self.t0, c.dt, c.horizon, offsets, predict)
+        return nd, [s.robot_id for s in sums]
+
+    # ------------------------------------------------------------------ planning
+
+    def _tensor(self, point: Point) -> torch.Tensor:
+        return torch.tensor([point], dtype=self.planner.dtype)
+
+    def initialize(self, now: float, position: Point) -> None:
+        """Fresh particles from `position` towards the goal (the shell then runs `init_iterations` iterations)."""
+        if self.goal is None:
+            raise AgentError("cannot initialize the planner without a goal")
+        self.t0 = now
+        self.state = self.planner.init(self._tensor(position), self._tensor(self.goal), self.gen, neighbour_slots=0)
+        self.state_ids = []
+
+    def iterate(self, now: float, position: Point | None) -> sm.BeliefSummary:
+        """One SVBP iteration with the neighbours at hand; returns this robot's new summary (to publish)."""
+        nd, ids = self.neighbour_data(now, position)
+        self.state, _ = self.planner.robot_step(self.state, nd)
+        self.state_ids = ids
+        self.iterations += 1
+        return self.make_summary()
+
+    def make_summary(self) -> sm.BeliefSummary:
+        summ = self.planner.summary(self.state)
+        self.seq += 1
+        self.summary = sm.BeliefSummary(
+            self.config.robot_id,
+            self.seq,
+            self.t0,
+            self.mpc_config.dt,
+            summ.positions.numpy().astype(np.float32),
+            summ.log_unary.numpy().astype(np.float32),
+            summ.log_in.reshape(len(self.state_ids), self.mpc_config.particles).numpy().astype(np.float32),
+            np.array(self.state_ids, dtype=np.int64),
+        )
+        return self.summary
+
+    def control_step(self, now: float, position: Point) -> int:
+        """Warm start for a new control step: shift by the number of dt since the state's first position (at most
+        the horizon), re-roll from `position` (and towards a new goal); returns the steps shifted."""
+        c = self.mpc_config
+        steps = min(max(round((now - self.t0) / c.dt), 0), c.horizon)
+        goal = self._tensor(self.goal) if self._goal_changed else None
+        self._goal_changed = False
+        self.state = self.planner.shift(self.state, self._tensor(position), goal, steps=steps)
+        self.t0 = now
+        return steps
+
+    def update_plan(self) -> None:
+        """Track the highest-weight particle's trajectory from now on."""
+        self.plan = (self.planner.best_trajectory(self.state)[0].numpy().copy(), self.t0)
+
+    def finish_step(self, ms: float, now: float, position: Point) -> None:
+        """After a control step that took `ms`: new plan, timing counts, arrival (within the goal tolerance;
+        left again only beyond twice it)."""
+        self.update_plan()
+        self.step_ms.append(ms)
+        self.steps += 1
+        if ms > self.mpc_config.dt * 1000:
+            self.missed_deadlines += 1
+        d = math.hypot(position[0] - self.goal[0], position[1] - self.goal[1])
+        tol = self.config.tracker.goal_tolerance
+        if d < tol:
+            if self.arrived_at is None:
+                self.arrived_at = now
+        elif d > 2 * tol:
+            self.arrived_at = None
+
+    def command(self, now: float, position: Point | None) -> np.ndarray | None:
+        """The tracker's world-frame velocity `(2,)` at `now`, or None when the robot must stand still (stopped,
+        no goal, no plan, no pose)."""
+        if not self.enabled or self.plan is None or position is None or self.goal is None:
+            return None
+        plan, t0 = self.plan
+        return self.tracker.command(plan, t0, self.mpc_config.dt, now, position, self.goal)
+
+    # ------------------------------------------------------------------ status
+
+    def status(self, now: float, position: Point | None) -> dict[str, Any]:
+        """Mode, goal, neighbours and loop timing (the shell adds pose, connections and the robot's last command)."""
+        steps = np.array(self.step_ms) if self.step_ms else np.zeros(1)
+        dist = None
+        if position is not None and self.goal is not None:
+            dist = math.hypot(position[0] - self.goal[0], position[1] - self.goal[1])
+        return {
+            "robot_id": self.config.robot_id,
+            "mode": self.mode,
+            "goal": None if self.goal is None else list(self.goal),
+            "distance_to_goal": dist,
+            "seq": self.seq,
+            "initialized": self.plan is not None,
+            "neighbours": [
+                {
+                    "id": ln.id,
+                    "url": ln.url,
+                    "summary_age_s": None if ln.latest is None else now - (ln.latest.t0 - ln.offset),
+                    "used": ln.used,
+                    "received": ln.received,
+                    "invalid": ln.invalid,
+                    "injected_drops": ln.injected_drops,
+                    "last_error": ln.last_error,
+                    "clock_offset_s": ln.offset,
+                    "clock_rtt_s": ln.rtt,
+                }
+                for ln in self.links
+            ],
+            "loop": {
+                "steps": self.steps,
+                "iterations": self.iterations,
+                "step_ms_median": float(np.median(steps)),
+                "step_ms_p95": float(np.percentile(steps, 95)),
+                "step_ms_max": float(steps.max()),
+                "missed_deadlines": self.missed_deadlines,
+                "dt": self.mpc_config.dt,
+            },
+        }
+
+
+__all__ = ["AgentCore", "Link", "mpc_config"]

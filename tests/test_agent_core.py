@@ -1,0 +1,173 @@
+"""The agent's pure core (agent/core.py) driven with chosen times and poses: no bridge, no LCM, no event loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from agent import summary as sm
+from agent.config import AgentConfig, CommSettings, Neighbour, PlannerSettings, TrackerSettings
+from agent.core import AgentCore, Link
+from agent.errors import AgentError
+
+N, T, DT = 8, 5, 0.25
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def make_core(**comm) -> AgentCore:
+    cfg = AgentConfig(
+        robot_id=0,
+        goal=(1.0, 0.0),
+        neighbours=(Neighbour(1, "ws://127.0.0.1:1"), Neighbour(2, "ws://127.0.0.1:2")),
+        planner=PlannerSettings(particles=N, horizon=T, dt=DT, init_iterations=2, iterations=1),
+        comm=CommSettings(**comm),
+        tracker=TrackerSettings(goal_tolerance=0.1),
+    )
+    return AgentCore(cfg)
+
+
+def summary_msg(robot: int, t0: float, at: tuple[float, float], seq: int = 1, ids=(0,)) -> dict:
+    """An encoded summary of a neighbour whose particles all sit still at `at`."""
+    pos = np.zeros((N, T + 1, 2), np.float32) + np.asarray(at, np.float32)
+    s = sm.BeliefSummary(
+        robot, seq, t0, DT, pos, np.zeros(N, np.float32), np.zeros((len(ids), N), np.float32), np.array(ids)
+    )
+    return sm.encode(s)
+
+
+def test_mode_follows_goal_enable_plan_and_arrival():
+    """stopped / no goal / initializing / running / arrived, and a new goal clears the arrival."""
+    core = AgentCore(AgentConfig(robot_id=0, autostart=False, planner=PlannerSettings(particles=N, horizon=T)))
+    assert core.mode == "stopped"
+    core.resume()
+    assert core.mode == "no goal"
+    with pytest.raises(AgentError, match="without a goal"):
+        core.initialize(0.0, (0.0, 0.0))
+    core.set_goal(0.05, 0.0)
+    assert core.mode == "initializing"
+    core.initialize(0.0, (0.0, 0.0))
+    core.iterate(0.0, (0.0, 0.0))
+    core.finish_step(1.0, 0.1, (0.0, 0.0))  # 5 cm from the goal: within the 0.1 m tolerance
+    assert core.mode == "arrived" and core.arrived_at == 0.1
+    core.finish_step(1.0, 0.2, (-0.1, 0.0))  # 0.15 m: between tolerance and twice it, still arrived
+    assert core.mode == "arrived" and core.arrived_at == 0.1
+    core.finish_step(1.0, 0.3, (-0.2, 0.0))  # 0.25 m: left
+    assert core.mode == "running"
+    core.finish_step(1.0, 0.4, (0.0, 0.0))
+    core.set_goal(2.0, 0.0)
+    assert core.mode == "running" and core.arrived_at is None
+    core.stop()
+    assert core.mode == "stopped"
+
+
+def test_accept_keeps_the_newest_valid_summary_and_counts_bad_ones():
+    """A bad message or a wrong robot id is counted with its reason; an older summary does not replace a newer."""
+    core = make_core()
+    link = core.links[0]
+    assert not core.accept(link, "garbage", 5.0) and link.invalid == 1
+    assert not core.accept(link, summary_msg(2, 1.0, (0, 0)), 5.0) and "claims robot id 2" in link.last_error
+    assert core.accept(link, summary_msg(1, 2.0, (0, 0), seq=4), 5.0)
+    assert link.received == 1 and link.received_at == 5.0 and link.latest.seq == 4
+    assert not core.accept(link, summary_msg(1, 1.5, (0, 0), seq=5), 6.0)  # older first state
+    assert link.latest.seq == 4 and link.invalid == 2 and link.received == 1
+
+
+def test_neighbour_selection_staleness_radius_and_nearest():
+    """Age counts from the neighbour's first state in our clock; stale ones are absent or predicted; the comm
+    radius and max_neighbours keep the nearest."""
+    core = make_core(max_summary_age=1.0, radius=3.0)
+    a, b = core.links
+    core.accept(a, summary_msg(1, 10.0, (2.0, 0.0)), 10.0)
+    core.accept(b, summary_msg(2, 10.0, (1.0, 0.0)), 10.0)
+    sums, _, stale = core.select_neighbours(10.5, (0.0, 0.0))
+    assert [s.robot_id for s in sums] == [2, 1] and stale == [False, False]  # nearest first
+    assert core.select_neighbours(10.5, (4.5, 0.0))[0][0].robot_id == 1  # robot 2 is 3.5 m away
+    assert core.select_neighbours(11.2, (0.0, 0.0))[0] == []  # 1.2 s old: stale, absent
+    a.offset = 0.5  # the neighbour's clock runs 0.5 s ahead: its t0 = 10.0 is 9.5 in ours
+    b.offset = -0.5
+    sums, offsets, _ = core.select_neighbours(10.8, (0.0, 0.0))
+    assert [s.robot_id for s in sums] == [2] and offsets == [-0.5] and b.used and not a.used
+
+    core = make_core(max_summary_age=1.0, stale_policy="predict", max_neighbours=1)
+    a, b = core.links
+    core.accept(a, summary_msg(1, 10.0, (2.0, 0.0)), 10.0)
+    core.accept(b, summary_msg(2, 10.0, (1.0, 0.0)), 10.0)
+    sums, _, stale = core.select_neighbours(11.2, (0.0, 0.0))
+    assert [s.robot_id for s in sums] == [2] and stale == [True]  # predicted, and only the nearest
+    assert core.select_neighbours(10.0 + 3 * 1.0 + DT * T + 0.01, (0.0, 0.0))[0] == []  # too old to predict
+
+
+def test_control_step_shifts_by_the_elapsed_steps():
+    """The warm start shifts by round(elapsed / dt) steps, at most the horizon, and restarts the time grid."""
+    core = make_core()
+    core.initialize(100.0, (0.0, 0.0))
+    u = core.state.controls.clone()
+    assert core.control_step(100.6, (0.1, 0.0)) == 2  # 0.6 s = 2.4 dt
+    assert core.t0 == 100.6
+    torch.testing.assert_close(core.state.controls[..., : 2 * (T - 2)], u[..., 4:])
+    assert core.state.start.tolist() == [[pytest.approx(0.1), 0.0]]
+    assert core.control_step(110.0, (0.1, 0.0)) == T
+    assert core.control_step(109.0, (0.1, 0.0)) == 0  # a clock step backwards shifts nothing
+
+
+def test_iterate_uses_the_selected_neighbours_and_publishes_their_ids():
+    """Each iteration returns a new summary (seq + 1) whose log_in rows are the neighbours planned with."""
+    core = make_core()
+    core.initialize(10.0, (0.0, 0.0))
+    first = core.iterate(10.0, (0.0, 0.0))
+    assert first.seq == 1 and first.neighbour_ids.tolist() == [] and first.log_in.shape == (0, N)
+    core.accept(core.links[1], summary_msg(2, 10.0, (0.3, 0.0)), 10.0)  # within the collision radius
+    s = core.iterate(10.1, (0.0, 0.0))
+    assert s.seq == 2 and s.neighbour_ids.tolist() == [2] and s.log_in.shape == (1, N)
+    assert (s.log_in < 0).any()  # the neighbour is close: its message is not flat
+    assert s.positions.shape == (N, T + 1, 2) and core.iterations == 2
+
+
+def test_finish_step_counts_missed_deadlines_and_updates_the_plan():
+    """A step longer than dt is a missed deadline; the plan is the highest-weight trajectory at the state's t0."""
+    core = make_core()
+    core.initialize(3.0, (0.0, 0.0))
+    core.iterate(3.0, (0.0, 0.0))
+    core.finish_step(DT * 1000 - 1, 3.2, (0.0, 0.0))
+    core.finish_step(DT * 1000 + 1, 3.4, (0.0, 0.0))
+    assert core.steps == 2 and core.missed_deadlines == 1 and list(core.step_ms) == [249.0, 251.0]
+    plan, t0 = core.plan
+    np.testing.assert_array_equal(plan, core.planner.best_trajectory(core.state)[0].numpy())
+    assert t0 == 3.0
+    st = core.status(3.5, (0.0, 0.0))
+    assert st["loop"]["missed_deadlines"] == 1 and st["distance_to_goal"] == 1.0 and st["initialized"]
+
+
+def test_command_tracks_the_plan_or_stands_still():
+    """No command when stopped or without a plan; otherwise the tracker's velocity, within the speed limit."""
+    core = make_core()
+    assert core.command(0.0, (0.0, 0.0)) is None  # no plan yet
+    core.initialize(0.0, (0.0, 0.0))
+    plan = np.stack([np.linspace(0, 0.5, T + 1), np.zeros(T + 1)], -1)  # 0.4 m/s along x
+    core.plan = (plan, 0.0)
+    v = core.command(0.0, (0.0, 0.0))
+    np.testing.assert_allclose(v, [0.4, 0.0], atol=1e-9)  # on the plan: the feed-forward velocity
+    v = core.command(0.0, (0.0, -1.0))  # 1 m off: feedback, clamped to max_speed
+    assert np.linalg.norm(v) == pytest.approx(core.config.max_speed)
+    core.stop()
+    assert core.command(0.0, (0.0, 0.0)) is None
+    assert core.command(0.0, None) is None
+
+
+def test_clock_offset_keeps_the_lowest_rtt_sample():
+    """Of the last 8 clock samples the one with the lowest round trip sets offset and rtt."""
+    link = Link(1, "ws://x")
+    for rtt, off in ((0.05, 1.0), (0.01, 2.0), (0.03, 3.0)):
+        link.add_clock_sample(rtt, off)
+    assert (link.rtt, link.offset) == (0.01, 2.0)
+    for _ in range(8):
+        link.add_clock_sample(0.02, 4.0)  # the 0.01 sample falls out of the window
+    assert (link.rtt, link.offset) == (0.02, 4.0)
