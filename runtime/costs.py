@@ -27,7 +27,7 @@ from typing import Any, NamedTuple
 import torch
 
 from runtime.errors import GraphError
-from runtime.fused import collision_kernel, unary_kernel
+from runtime.fused import UnaryConsts, collision_kernel, unary_kernel
 
 
 @dataclass(frozen=True)
@@ -194,11 +194,11 @@ def _np(x: torch.Tensor):
     return x.detach().contiguous().numpy()
 
 
-def prepare_unary(obs: Obstacles, w: CostWeights, sch: Schedule, dtype: torch.dtype) -> tuple:
-    """The constant arguments of the fused unary kernel (schedule, obstacles, limits), converted once."""
+def prepare_unary(obs: Obstacles, w: CostWeights, sch: Schedule, dtype: torch.dtype) -> UnaryConsts:
+    """The constants of the fused unary kernel (schedule, obstacles, limits), converted once."""
     arrays = (sch.goal, sch.vel, sch.ctrl, sch.obstacle, obs.center, obs.half, obs.radius)
     floats = (w.max_speed, w.max_control, w.bound_weight, w.obstacle_margin, w.obstacle_power)
-    return (*(_np(a.to(dtype)) for a in arrays), *(float(f) for f in floats))
+    return UnaryConsts(*(_np(a.to(dtype)) for a in arrays), *(float(f) for f in floats))
 
 
 def unary_value_and_grad(
@@ -209,7 +209,7 @@ def unary_value_and_grad(
     obs: Obstacles,
     w: CostWeights,
     sch: Schedule,
-    prepared: tuple | None = None,
+    prepared: UnaryConsts | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Cost and its analytic gradients on flattened trajectories of B robots x N particles (fused kernel).
 
@@ -220,7 +220,7 @@ def unary_value_and_grad(
     """
     dt = pos.dtype
     consts = prepare_unary(obs, w, sch, dt) if prepared is None else prepared
-    out = unary_kernel(_np(pos), _np(vel.to(dt)), _np(u.to(dt)), _np(goal.to(dt)), *consts)
+    out = unary_kernel(_np(pos), _np(vel.to(dt)), _np(u.to(dt)), _np(goal.to(dt)), consts)
     cost, g_pos, g_vel, g_u = (torch.from_numpy(x) for x in out)
     return cost, g_pos, g_vel, g_u
 

@@ -33,51 +33,127 @@ Shapes: B robots, N particles, T horizon, K neighbours; flat trajectories are ti
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 _OPTS = {"cache": True, "fastmath": False, "nogil": True, "error_model": "numpy"}
 
+# The argument groups and results of the kernels. numba compiles NamedTuples as typed tuples: fields are read by
+# name in the kernels at no cost, and the planner builds the constant groups once.
+
+
+class UnaryConsts(NamedTuple):
+    """The constants of the unary cost (`runtime.costs.prepare_unary`): weights, obstacles, bounds."""
+
+    w_goal: np.ndarray  # 2(T+1): weight of (p_k - goal), k = 0..T
+    w_vel: np.ndarray  # 2Tv
+    w_ctrl: np.ndarray  # 2T
+    w_obs: np.ndarray  # T: obstacle weight of k = 1..T
+    o_center: np.ndarray  # O 2
+    o_half: np.ndarray  # O 2
+    o_radius: np.ndarray  # O
+    max_speed: float
+    max_control: float
+    bound_weight: float
+    margin: float
+    power: float
+
+
+class Evaluation(NamedTuple):
+    """What a rollout and unary evaluation needs besides the controls."""
+
+    A: np.ndarray  # 4 4: x' = A x + B u (`runtime.dynamics.pad_step_model`)
+    B: np.ndarray  # 4 2
+    vel_is_state: bool  # the velocity cost sees states 2:4 (double integrator), else the controls
+    start: np.ndarray  # R 4
+    goal: np.ndarray  # R 2
+    unary: UnaryConsts
+
+
+class SteinStep(NamedTuple):
+    """The Stein move's constants: RBF bandwidth (<= 0: median heuristic) and Adam's step size and constants."""
+
+    bandwidth: float
+    lr: float
+    beta1: float
+    beta2: float
+    eps: float
+
+
+class Collision(NamedTuple):
+    """The collision factor (paper Eq. 12) and the message weighting."""
+
+    belief: bool  # sender coefficients: "belief" weighting (True) or "uniform"
+    alpha: np.ndarray  # T: alpha_k of k = 1..T
+    r2: float  # collision radius squared
+    beta: float
+
+
+class Particles(NamedTuple):
+    """What a Stein move changes: controls, the score of the unary at them, Adam's moments, and the Adam step count
+    of the move (>= 1)."""
+
+    controls: np.ndarray  # R N 2T
+    score_phi: np.ndarray  # R N 2T: grad_U log phi
+    m: np.ndarray  # R N 2T
+    v: np.ndarray  # R N 2T
+    step: int
+
+
+class Moved(NamedTuple):
+    """The particles after a move and their evaluation."""
+
+    controls: np.ndarray  # R N 2T
+    m: np.ndarray  # R N 2T
+    v: np.ndarray  # R N 2T
+    pos: np.ndarray  # R N 2(T+1)
+    vel: np.ndarray  # R N 2T
+    log_phi: np.ndarray  # R N
+    score_phi: np.ndarray  # R N 2T
+
+
+class Iterated(NamedTuple):
+    """The result of SVBP iterations: the moved particles, the new incoming log messages and the work counts."""
+
+    moved: Moved
+    log_in: np.ndarray  # R K N
+    slabs: int  # (pair, time) slabs whose particle bounding boxes came within r
+    near: int  # particle pairs within r
+
 
 @njit(**_OPTS)
 def unary_kernel(
-    pos,  # B N 2(T+1)
-    vel,  # B N 2Tv
-    u,  # B N 2T
-    goal,  # B 2
-    w_goal,  # 2(T+1)
-    w_vel,  # 2Tv
-    w_ctrl,  # 2T
-    w_obs,  # T: obstacle weight of k = 1..T
-    o_center,  # O 2
-    o_half,  # O 2
-    o_radius,  # O
-    max_speed,
-    max_control,
-    bound_weight,
-    margin,
-    power,
+    pos,  # R N 2(T+1)
+    vel,  # R N 2Tv
+    u,  # R N 2T
+    goal,  # R 2
+    unary,  # UnaryConsts
 ):
-    """Cost (B, N) and its gradients in pos, vel, u (shapes of the inputs); see `runtime.costs.unary_cost`."""
-    b_n, n_n, d_p = pos.shape
-    t_p = d_p // 2
+    """Cost (R, N) and its gradients in pos, vel, u (shapes of the inputs); see `runtime.costs.unary_cost`."""
+    w_goal, w_vel, w_ctrl, w_obs = unary.w_goal, unary.w_vel, unary.w_ctrl, unary.w_obs
+    o_center, o_half, o_radius = unary.o_center, unary.o_half, unary.o_radius
+    max_speed, max_control, bound_weight = unary.max_speed, unary.max_control, unary.bound_weight
+    margin, power = unary.margin, unary.power
+    n_robots, n_particles, d_p = pos.shape
+    t_p = d_p // 2  # T+1 positions
     n_obs = o_center.shape[0]
-    cost = np.zeros((b_n, n_n), pos.dtype)
+    cost = np.zeros((n_robots, n_particles), pos.dtype)
     g_pos = np.empty_like(pos)
     g_vel = np.empty_like(vel)
     g_u = np.empty_like(u)
     near = np.empty(n_obs, np.int64)
-    for b in range(b_n):
-        gx = goal[b, 0]
-        gy = goal[b, 1]
+    for r in range(n_robots):
+        gx = goal[r, 0]
+        gy = goal[r, 1]
         # Obstacles within reach of this robot's particle bounding box (k = 1..T).
-        lox = hix = pos[b, 0, 2]
-        loy = hiy = pos[b, 0, 3]
-        for n in range(n_n):
+        lox = hix = pos[r, 0, 2]
+        loy = hiy = pos[r, 0, 3]
+        for n in range(n_particles):
             for k in range(1, t_p):
-                x = pos[b, n, 2 * k]
-                y = pos[b, n, 2 * k + 1]
+                x = pos[r, n, 2 * k]
+                y = pos[r, n, 2 * k + 1]
                 lox = min(lox, x)
                 hix = max(hix, x)
                 loy = min(loy, y)
@@ -91,24 +167,24 @@ def unary_kernel(
             if lox < cx + rx and hix > cx - rx and loy < cy + ry and hiy > cy - ry:
                 near[n_near] = o
                 n_near += 1
-        for n in range(n_n):
+        for n in range(n_particles):
             c = 0.0
             for k in range(t_p):
-                dx = pos[b, n, 2 * k] - gx
-                dy = pos[b, n, 2 * k + 1] - gy
+                dx = pos[r, n, 2 * k] - gx
+                dy = pos[r, n, 2 * k + 1] - gy
                 ex = w_goal[2 * k] * dx
                 ey = w_goal[2 * k + 1] * dy
                 c += 0.5 * (ex * dx + ey * dy)
-                g_pos[b, n, 2 * k] = ex
-                g_pos[b, n, 2 * k + 1] = ey
+                g_pos[r, n, 2 * k] = ex
+                g_pos[r, n, 2 * k + 1] = ey
             for which in range(2):
                 x = vel if which == 0 else u
                 g = g_vel if which == 0 else g_u
                 w = w_vel if which == 0 else w_ctrl
                 limit = max_speed if which == 0 else max_control
                 for k in range(x.shape[2] // 2):
-                    vx = x[b, n, 2 * k]
-                    vy = x[b, n, 2 * k + 1]
+                    vx = x[r, n, 2 * k]
+                    vy = x[r, n, 2 * k + 1]
                     ex = w[2 * k] * vx
                     ey = w[2 * k + 1] * vy
                     c += 0.5 * (ex * vx + ey * vy)
@@ -120,8 +196,8 @@ def unary_kernel(
                         s = 2.0 * bound_weight * over / norm
                         ex += s * vx
                         ey += s * vy
-                    g[b, n, 2 * k] = ex
-                    g[b, n, 2 * k + 1] = ey
+                    g[r, n, 2 * k] = ex
+                    g[r, n, 2 * k + 1] = ey
             for q in range(n_near):
                 o = near[q]
                 cx = o_center[o, 0]
@@ -130,8 +206,8 @@ def unary_kernel(
                 hy = o_half[o, 1]
                 reach = o_radius[o] + margin
                 for k in range(1, t_p):
-                    dx = pos[b, n, 2 * k] - cx
-                    dy = pos[b, n, 2 * k + 1] - cy
+                    dx = pos[r, n, 2 * k] - cx
+                    dy = pos[r, n, 2 * k + 1] - cy
                     qx = abs(dx) - hx
                     qy = abs(dy) - hy
                     if qx >= reach or qy >= reach:  # farther than the margin along one axis: no cost
@@ -156,31 +232,31 @@ def unary_kernel(
                     else:
                         ddx = sx if qx >= qy else 0.0
                         ddy = sy if qy > qx else 0.0
-                    g_pos[b, n, 2 * k] += s * ddx
-                    g_pos[b, n, 2 * k + 1] += s * ddy
-            cost[b, n] = c
+                    g_pos[r, n, 2 * k] += s * ddx
+                    g_pos[r, n, 2 * k + 1] += s * ddy
+            cost[r, n] = c
     return cost, g_pos, g_vel, g_u
 
 
 @njit(**_OPTS)
-def _adjoint(a, b, vel_is_state, g_pos, g_vel, g_u):
+def _adjoint(A, B, vel_is_state, g_pos, g_vel, g_u):
     """Reverse pass through x_{k+1} = A x_k + B u_k (4 states, `pad_step_model`): adds d L / d u_k into g_u
     `(2T,)` given the gradients in the positions g_pos `(2(T+1),)` (k = 0..T) and the velocities g_vel `(2T,)`
     (empty: none). Scalar code: these 4 x 4 products are too small for loops."""
-    t_n = g_u.shape[0] // 2
+    horizon = g_u.shape[0] // 2
     has_vel = g_vel.shape[0] > 0
     s_vel = vel_is_state and has_vel
     u_vel = has_vel and not vel_is_state
-    a00, a01, a02, a03 = a[0, 0], a[0, 1], a[0, 2], a[0, 3]
-    a10, a11, a12, a13 = a[1, 0], a[1, 1], a[1, 2], a[1, 3]
-    a20, a21, a22, a23 = a[2, 0], a[2, 1], a[2, 2], a[2, 3]
-    a30, a31, a32, a33 = a[3, 0], a[3, 1], a[3, 2], a[3, 3]
-    b00, b01, b10, b11, b20, b21, b30, b31 = b[0, 0], b[0, 1], b[1, 0], b[1, 1], b[2, 0], b[2, 1], b[3, 0], b[3, 1]
-    l0 = g_pos[2 * t_n]
-    l1 = g_pos[2 * t_n + 1]
-    l2 = g_vel[2 * t_n - 2] if s_vel else 0.0
-    l3 = g_vel[2 * t_n - 1] if s_vel else 0.0
-    for k in range(t_n - 1, -1, -1):
+    a00, a01, a02, a03 = A[0, 0], A[0, 1], A[0, 2], A[0, 3]
+    a10, a11, a12, a13 = A[1, 0], A[1, 1], A[1, 2], A[1, 3]
+    a20, a21, a22, a23 = A[2, 0], A[2, 1], A[2, 2], A[2, 3]
+    a30, a31, a32, a33 = A[3, 0], A[3, 1], A[3, 2], A[3, 3]
+    b00, b01, b10, b11, b20, b21, b30, b31 = B[0, 0], B[0, 1], B[1, 0], B[1, 1], B[2, 0], B[2, 1], B[3, 0], B[3, 1]
+    l0 = g_pos[2 * horizon]
+    l1 = g_pos[2 * horizon + 1]
+    l2 = g_vel[2 * horizon - 2] if s_vel else 0.0
+    l3 = g_vel[2 * horizon - 1] if s_vel else 0.0
+    for k in range(horizon - 1, -1, -1):
         gu0 = b00 * l0 + b10 * l1 + b20 * l2 + b30 * l3
         gu1 = b01 * l0 + b11 * l1 + b21 * l2 + b31 * l3
         if u_vel:
@@ -199,31 +275,31 @@ def _adjoint(a, b, vel_is_state, g_pos, g_vel, g_u):
 
 
 @njit(**_OPTS)
-def rollout_unary(u, start, goal, a, b, vel_is_state, unary_consts):
+def rollout_unary(u, ev):
     """Rollout through x_{k+1} = A x_k + B u_k and the unary at every particle.
 
-    u `(B, N, 2T)`, start `(B, 4)`, goal `(B, 2)`, A `(4, 4)`, B `(4, 2)` (`pad_step_model`), unary_consts: the
-    arguments of `unary_kernel` after goal (`runtime.costs.prepare_unary`). Returns pos `(B, N, 2(T+1))`, vel
-    `(B, N, 2T)` (the state's velocity after each step, or the controls), log phi = -cost `(B, N)` and its gradient
-    in the controls `(B, N, 2T)` (by the reverse recurrence: O(T) per particle, where the dense maps of
-    `runtime.dynamics.maps` cost O(T^2)).
+    u `(R, N, 2T)`, ev: an `Evaluation` (start `(R, 4)`, goal `(R, 2)`, A `(4, 4)`, B `(4, 2)`, the unary's
+    constants). Returns pos `(R, N, 2(T+1))`, vel `(R, N, 2T)` (the state's velocity after each step, or the
+    controls), log phi = -cost `(R, N)` and its gradient in the controls `(R, N, 2T)` (by the reverse recurrence:
+    O(T) per particle, where the dense maps of `runtime.dynamics.maps` cost O(T^2)).
     """
-    b_n, n_n, d_u = u.shape
-    t_n = d_u // 2
-    pos = np.empty((b_n, n_n, 2 * (t_n + 1)), u.dtype)
-    vel = np.empty((b_n, n_n, d_u), u.dtype)
+    A, B, vel_is_state, start = ev.A, ev.B, ev.vel_is_state, ev.start
+    n_robots, n_particles, d_u = u.shape
+    horizon = d_u // 2
+    pos = np.empty((n_robots, n_particles, 2 * (horizon + 1)), u.dtype)
+    vel = np.empty((n_robots, n_particles, d_u), u.dtype)
     # the 24 coefficients as scalars (kept in registers: the stores to pos could alias the arrays otherwise)
-    a00, a01, a02, a03 = a[0, 0], a[0, 1], a[0, 2], a[0, 3]
-    a10, a11, a12, a13 = a[1, 0], a[1, 1], a[1, 2], a[1, 3]
-    a20, a21, a22, a23 = a[2, 0], a[2, 1], a[2, 2], a[2, 3]
-    a30, a31, a32, a33 = a[3, 0], a[3, 1], a[3, 2], a[3, 3]
-    b00, b01, b10, b11, b20, b21, b30, b31 = b[0, 0], b[0, 1], b[1, 0], b[1, 1], b[2, 0], b[2, 1], b[3, 0], b[3, 1]
-    for r in range(b_n):
-        for n in range(n_n):
+    a00, a01, a02, a03 = A[0, 0], A[0, 1], A[0, 2], A[0, 3]
+    a10, a11, a12, a13 = A[1, 0], A[1, 1], A[1, 2], A[1, 3]
+    a20, a21, a22, a23 = A[2, 0], A[2, 1], A[2, 2], A[2, 3]
+    a30, a31, a32, a33 = A[3, 0], A[3, 1], A[3, 2], A[3, 3]
+    b00, b01, b10, b11, b20, b21, b30, b31 = B[0, 0], B[0, 1], B[1, 0], B[1, 1], B[2, 0], B[2, 1], B[3, 0], B[3, 1]
+    for r in range(n_robots):
+        for n in range(n_particles):
             x0, x1, x2, x3 = start[r, 0], start[r, 1], start[r, 2], start[r, 3]
             pos[r, n, 0] = x0
             pos[r, n, 1] = x1
-            for k in range(t_n):
+            for k in range(horizon):
                 u0 = u[r, n, 2 * k]
                 u1 = u[r, n, 2 * k + 1]
                 n0 = a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b00 * u0 + b01 * u1
@@ -235,10 +311,10 @@ def rollout_unary(u, start, goal, a, b, vel_is_state, unary_consts):
                 pos[r, n, 2 * k + 3] = x1
                 vel[r, n, 2 * k] = x2 if vel_is_state else u0
                 vel[r, n, 2 * k + 1] = x3 if vel_is_state else u1
-    cost, g_pos, g_vel, g_u = unary_kernel(pos, vel, u, goal, *unary_consts)
-    for r in range(b_n):
-        for n in range(n_n):  # grad_U cost; the score is its negative
-            _adjoint(a, b, vel_is_state, g_pos[r, n], g_vel[r, n], g_u[r, n])
+    cost, g_pos, g_vel, g_u = unary_kernel(pos, vel, u, ev.goal, ev.unary)
+    for r in range(n_robots):
+        for n in range(n_particles):  # grad_U cost; the score is its negative
+            _adjoint(A, B, vel_is_state, g_pos[r, n], g_vel[r, n], g_u[r, n])
     return pos, vel, -cost, -g_u
 
 
@@ -246,13 +322,13 @@ def rollout_unary(u, start, goal, a, b, vel_is_state, unary_consts):
 def _boxes(p):
     """Per robot and time step k = 1..T, the bounding box of the particles: `(R, N, T+1, 2) -> (R, T, 4)`
     (lo x, lo y, hi x, hi y)."""
-    r_n, n_n, t_p, _ = p.shape
-    box = np.empty((r_n, t_p - 1, 4), p.dtype)
-    for r in range(r_n):
-        for k in range(1, t_p):
+    n_robots, n_particles, n_points, _ = p.shape
+    box = np.empty((n_robots, n_points - 1, 4), p.dtype)
+    for r in range(n_robots):
+        for k in range(1, n_points):
             lx = hx = p[r, 0, k, 0]
             ly = hy = p[r, 0, k, 1]
-            for i in range(1, n_n):
+            for i in range(1, n_particles):
                 x = p[r, i, k, 0]
                 y = p[r, i, k, 1]
                 lx = min(lx, x)
@@ -345,12 +421,12 @@ def collision_kernel(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a):
     not `want_a`), the number of (pair, time) slabs whose bounding boxes come within r, and the number of particle
     pairs within r.
     """
-    t_n = pa.shape[2] - 1
-    p_n = ia.shape[0]
-    log_m_b = np.empty((p_n, pb.shape[1]), pb.dtype)
-    grad_b = np.zeros((pb.shape[0], pb.shape[1], t_n, 2), pb.dtype)
-    log_m_a = np.zeros((p_n, pa.shape[1]), pa.dtype)
-    grad_a = np.zeros((pa.shape[0] if want_a else 0, pa.shape[1], t_n, 2), pa.dtype)
+    horizon = pa.shape[2] - 1
+    n_pairs = ia.shape[0]
+    log_m_b = np.empty((n_pairs, pb.shape[1]), pb.dtype)
+    grad_b = np.zeros((pb.shape[0], pb.shape[1], horizon, 2), pb.dtype)
+    log_m_a = np.zeros((n_pairs, pa.shape[1]), pa.dtype)
+    grad_a = np.zeros((pa.shape[0] if want_a else 0, pa.shape[1], horizon, 2), pa.dtype)
     slabs, near = _collide(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a, log_m_b, grad_b, log_m_a, grad_a)
     return log_m_b, grad_b, log_m_a, grad_a, slabs, near
 
@@ -367,98 +443,108 @@ def _log_softmax(x, out):
 
 
 @njit(**_OPTS)
-def swarm_messages(pos, log_phi, log_in, ia, ib, belief, alpha, r2, beta):
+def swarm_messages(pos, log_phi, log_in, ia, ib, coll):
     """All messages of a centralized SVBP iteration, each unordered robot pair (a, b) evaluated once.
 
-    pos `(B, N, T+1, 2)`, log_phi `(B, N)`, log_in `(B, B, N)` (slot t = the message from robot t, from the last
-    iteration), ia < ib `(P,)`. Coefficients (as `runtime.mpc.Planner.coefficients`): belief: log_softmax(-log m_{b->a})
-    at a's particles; otherwise log_softmax(log phi_a + sum_t log m_{t->a} - log m_{b->a}). Returns the new log_in
-    `(B, B, N)`, the gradient of each robot's incoming log messages in its positions `(B, N, T, 2)`, slabs, near.
+    pos `(R, N, T+1, 2)`, log_phi `(R, N)`, log_in `(R, R, N)` (slot t = the message from robot t, from the last
+    iteration), ia < ib `(P,)`, coll: a `Collision`. Coefficients (as `runtime.mpc.Planner.coefficients`): belief:
+    log_softmax(-log m_{b->a}) at a's particles; otherwise log_softmax(log phi_a + sum_t log m_{t->a} - log m_{b->a}).
+    Returns the new log_in `(R, R, N)`, the gradient of each robot's incoming log messages in its positions
+    `(R, N, T, 2)`, slabs, near.
     """
-    b_n, n_n = log_phi.shape
-    p_n = ia.shape[0]
-    total = np.zeros((b_n, n_n), log_phi.dtype)
-    for b in range(b_n):
-        for i in range(n_n):
-            s = log_phi[b, i]
-            for t in range(b_n):
-                s += log_in[b, t, i]
-            total[b, i] = s
-    c_ab = np.empty((p_n, n_n), log_phi.dtype)
-    c_ba = np.empty((p_n, n_n), log_phi.dtype)
-    tmp = np.empty(n_n, log_phi.dtype)
-    for q in range(p_n):
+    n_robots, n_particles = log_phi.shape
+    n_pairs = ia.shape[0]
+    total = np.zeros((n_robots, n_particles), log_phi.dtype)
+    for r in range(n_robots):
+        for i in range(n_particles):
+            s = log_phi[r, i]
+            for t in range(n_robots):
+                s += log_in[r, t, i]
+            total[r, i] = s
+    c_ab = np.empty((n_pairs, n_particles), log_phi.dtype)
+    c_ba = np.empty((n_pairs, n_particles), log_phi.dtype)
+    tmp = np.empty(n_particles, log_phi.dtype)
+    for q in range(n_pairs):
         for snd, rcv, out in ((ia[q], ib[q], c_ab), (ib[q], ia[q], c_ba)):
-            for i in range(n_n):
-                tmp[i] = -log_in[snd, rcv, i] if belief else total[snd, i] - log_in[snd, rcv, i]
+            for i in range(n_particles):
+                tmp[i] = -log_in[snd, rcv, i] if coll.belief else total[snd, i] - log_in[snd, rcv, i]
             _log_softmax(tmp, out[q])
-    log_m_b = np.empty((p_n, n_n), pos.dtype)
-    log_m_a = np.empty((p_n, n_n), pos.dtype)
-    grad = np.zeros((b_n, n_n, pos.shape[2] - 1, 2), pos.dtype)
-    slabs, near = _collide(pos, pos, ia, ib, c_ab, c_ba, alpha, r2, beta, True, log_m_b, grad, log_m_a, grad)
+    log_m_b = np.empty((n_pairs, n_particles), pos.dtype)
+    log_m_a = np.empty((n_pairs, n_particles), pos.dtype)
+    grad = np.zeros((n_robots, n_particles, pos.shape[2] - 1, 2), pos.dtype)
+    slabs, near = _collide(
+        pos, pos, ia, ib, c_ab, c_ba, coll.alpha, coll.r2, coll.beta, True, log_m_b, grad, log_m_a, grad
+    )
     new_in = np.zeros_like(log_in)
-    for q in range(p_n):
+    for q in range(n_pairs):
         new_in[ib[q], ia[q], :] = log_m_b[q]
         new_in[ia[q], ib[q], :] = log_m_a[q]
     return new_in, grad, slabs, near
 
 
 @njit(**_OPTS)
-def robot_messages(pos, nb_pos, nb_total, nb_from, belief, alpha, r2, beta):
+def robot_messages(pos, nb_pos, nb_total, nb_from, coll):
     """The messages into ONE robot from its K neighbours' summaries (decentralized SVBP).
 
     pos `(1, N, T+1, 2)`: this robot's particles; nb_pos `(K, M, T+1, 2)`, nb_total `(K, M)` (log phi_t + sum of
-    t's incoming log messages), nb_from `(K, M)` (log m_{s->t} as t computed it, divided out). Returns log_in
-    `(1, K, N)`, the gradient in this robot's positions `(1, N, T, 2)`, slabs, near.
+    t's incoming log messages), nb_from `(K, M)` (log m_{s->t} as t computed it, divided out); coll: a
+    `Collision`. Returns log_in `(1, K, N)`, the gradient in this robot's positions `(1, N, T, 2)`, slabs, near.
     """
-    k_n, m_n = nb_total.shape
-    c = np.empty((k_n, m_n), pos.dtype)
-    tmp = np.empty(m_n, pos.dtype)
-    for k in range(k_n):
-        for j in range(m_n):
-            tmp[j] = -nb_from[k, j] if belief else nb_total[k, j] - nb_from[k, j]
+    n_nb, n_sender = nb_total.shape
+    n_particles = pos.shape[1]
+    horizon = pos.shape[2] - 1
+    c = np.empty((n_nb, n_sender), pos.dtype)
+    tmp = np.empty(n_sender, pos.dtype)
+    for k in range(n_nb):
+        for j in range(n_sender):
+            tmp[j] = -nb_from[k, j] if coll.belief else nb_total[k, j] - nb_from[k, j]
         _log_softmax(tmp, c[k])
-    ia = np.arange(k_n)
-    ib = np.zeros(k_n, np.int64)
-    log_in = np.empty((1, k_n, pos.shape[1]), pos.dtype)
-    grad = np.zeros((1, pos.shape[1], pos.shape[2] - 1, 2), pos.dtype)
-    unused = np.zeros((0, nb_pos.shape[1], pos.shape[2] - 1, 2), pos.dtype)
-    slabs, near = _collide(nb_pos, pos, ia, ib, c, c, alpha, r2, beta, False, log_in[0], grad, c, unused)
+    ia = np.arange(n_nb)  # pair k: neighbour k (the "a" side) -> this robot (index 0 of pos)
+    ib = np.zeros(n_nb, np.int64)
+    log_in = np.empty((1, n_nb, n_particles), pos.dtype)
+    grad = np.zeros((1, n_particles, horizon, 2), pos.dtype)
+    # only the messages into this robot are wanted: no output for the other direction
+    no_log_m_a = np.empty((0, n_sender), pos.dtype)
+    no_grad_a = np.empty((0, n_sender, horizon, 2), pos.dtype)
+    slabs, near = _collide(
+        nb_pos, pos, ia, ib, c, c, coll.alpha, coll.r2, coll.beta, False, log_in[0], grad, no_log_m_a, no_grad_a
+    )
     return log_in, grad, slabs, near
 
 
 @njit(**_OPTS)
 def _collide(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a, log_m_b, grad_b, log_m_a, grad_a):
     """The pair loop of the collision messages: writes log_m_b, log_m_a (rows per pair) and adds into grad_b,
-    grad_a (which may be the same array when pa is pb); returns (slabs, near).
+    grad_a (which may be the same array when pa is pb); returns (slabs, near). Pair q is robot ra = ia[q] of pa
+    (the "a" side, particles j) and robot rb = ib[q] of pb (the "b" side, particles i).
 
     Work beyond the distance test is proportional to the particle pairs within r: only their factor values, exps
     and gradient terms are computed (a list of them is kept); far pairs enter the messages through plain sums.
     """
-    na = pa.shape[1]
-    nb = pb.shape[1]
-    t_n = pa.shape[2] - 1
-    p_n = ia.shape[0]
+    n_a = pa.shape[1]
+    n_b = pb.shape[1]
+    horizon = pa.shape[2] - 1
+    n_pairs = ia.shape[0]
     box_a = _boxes(pa)
     box_b = _boxes(pb)
     # Scratch and constants in the input dtype, so that pow and exp run in single precision for float32 input
     # (several times faster than double; the other arithmetic may promote, it is cheap).
-    lp = np.zeros((na, nb), pb.dtype)  # log psi summed over time, for the pairs that came within r
-    hit = np.zeros((na, nb), np.uint8)  # 1 where the pair came within r at some step
-    w_ab = np.empty((na, nb), pb.dtype)  # softmax weights of the near terms, a -> b and b -> a
-    w_ba = np.empty((na, nb), pb.dtype)
-    uj = np.empty(na * nb, np.int64)  # the distinct near (j, i)
-    ui = np.empty(na * nb, np.int64)
-    cap = t_n * na * nb
+    lp = np.zeros((n_a, n_b), pb.dtype)  # log psi summed over time, for the pairs that came within r
+    hit = np.zeros((n_a, n_b), np.uint8)  # 1 where the pair came within r at some step
+    w_ab = np.empty((n_a, n_b), pb.dtype)  # softmax weights of the near terms, a -> b and b -> a
+    w_ba = np.empty((n_a, n_b), pb.dtype)
+    uj = np.empty(n_a * n_b, np.int64)  # the distinct near (j, i)
+    ui = np.empty(n_a * n_b, np.int64)
+    cap = horizon * n_a * n_b
     rk = np.empty(cap, np.int64)  # one record per (k, j, i) within r: k, j, i, d log psi / d p scale, p_a - p_b
     rj = np.empty(cap, np.int64)
     ri = np.empty(cap, np.int64)
     rs = np.empty(cap, pb.dtype)
     rdx = np.empty(cap, pb.dtype)
     rdy = np.empty(cap, pb.dtype)
-    cand = np.empty(nb + 1, np.int64)
-    inside = np.empty(nb + 1, np.int64)
-    d2s = np.empty(nb, pb.dtype)
+    cand = np.empty(n_b + 1, np.int64)
+    inside = np.empty(n_b + 1, np.int64)
+    d2s = np.empty(n_b, pb.dtype)
     consts = np.empty(4, pb.dtype)
     consts[0] = 1.0 / r2
     consts[1] = 0.5 * beta
@@ -468,41 +554,43 @@ def _collide(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a, log_m_b, grad_
     r = math.sqrt(r2)
     slabs = 0
     near = 0
-    for q in range(p_n):
-        a = ia[q]
-        b = ib[q]
+    for q in range(n_pairs):
+        ra = ia[q]
+        rb = ib[q]
         n_rec = 0
         n_hit = 0
-        for k in range(t_n):
-            gx = max(box_b[b, k, 0] - box_a[a, k, 2], box_a[a, k, 0] - box_b[b, k, 2], 0.0)
-            gy = max(box_b[b, k, 1] - box_a[a, k, 3], box_a[a, k, 1] - box_b[b, k, 3], 0.0)
+        for k in range(horizon):
+            gx = max(box_b[rb, k, 0] - box_a[ra, k, 2], box_a[ra, k, 0] - box_b[rb, k, 2], 0.0)
+            gy = max(box_b[rb, k, 1] - box_a[ra, k, 3], box_a[ra, k, 1] - box_b[rb, k, 3], 0.0)
             if gx * gx + gy * gy >= r2:
                 continue
             slabs += 1
             al = alpha[k]
             # b's particles within r of a's box, then a's particles within r of b's box against those
             n_c = 0
-            for i in range(nb):
-                x = pb[b, i, k + 1, 0]
-                y = pb[b, i, k + 1, 1]
+            for i in range(n_b):
+                x = pb[rb, i, k + 1, 0]
+                y = pb[rb, i, k + 1, 1]
                 cand[n_c] = i
                 n_c += (
-                    (box_a[a, k, 0] - r < x)
-                    & (x < box_a[a, k, 2] + r)
-                    & (box_a[a, k, 1] - r < y)
-                    & (y < box_a[a, k, 3] + r)
+                    (box_a[ra, k, 0] - r < x)
+                    & (x < box_a[ra, k, 2] + r)
+                    & (box_a[ra, k, 1] - r < y)
+                    & (y < box_a[ra, k, 3] + r)
                 )
-            for j in range(na):
-                xa = pa[a, j, k + 1, 0]
-                ya = pa[a, j, k + 1, 1]
-                if not (box_b[b, k, 0] - r < xa < box_b[b, k, 2] + r and box_b[b, k, 1] - r < ya < box_b[b, k, 3] + r):
+            for j in range(n_a):
+                xa = pa[ra, j, k + 1, 0]
+                ya = pa[ra, j, k + 1, 1]
+                if not (
+                    box_b[rb, k, 0] - r < xa < box_b[rb, k, 2] + r and box_b[rb, k, 1] - r < ya < box_b[rb, k, 3] + r
+                ):
                     continue
                 # branch-free compaction of the pairs within r (a data-dependent branch mispredicts often)
                 n_in = 0
                 for c_i in range(n_c):
                     i = cand[c_i]
-                    dx = xa - pb[b, i, k + 1, 0]
-                    dy = ya - pb[b, i, k + 1, 1]
+                    dx = xa - pb[rb, i, k + 1, 0]
+                    dy = ya - pb[rb, i, k + 1, 1]
                     d2 = dx * dx + dy * dy
                     d2s[c_i] = d2
                     inside[n_in] = c_i
@@ -522,21 +610,21 @@ def _collide(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a, log_m_b, grad_
                     rj[n_rec] = j
                     ri[n_rec] = i
                     rs[n_rec] = al * beta_t * pw / d2  # grad_{p_b} log psi = rs (p_b - p_a)
-                    rdx[n_rec] = xa - pb[b, i, k + 1, 0]
-                    rdy[n_rec] = ya - pb[b, i, k + 1, 1]
+                    rdx[n_rec] = xa - pb[rb, i, k + 1, 0]
+                    rdy[n_rec] = ya - pb[rb, i, k + 1, 1]
                     n_rec += 1
         near += n_rec
         _messages(c_ab[q], lp, hit, uj, ui, n_hit, True, log_m_b[q], w_ab)
         for h in range(n_rec):  # grad_b = -sum_j w_ji rs (p_a - p_b)
             f = w_ab[rj[h], ri[h]] * rs[h]
-            grad_b[b, ri[h], rk[h], 0] -= f * rdx[h]
-            grad_b[b, ri[h], rk[h], 1] -= f * rdy[h]
+            grad_b[rb, ri[h], rk[h], 0] -= f * rdx[h]
+            grad_b[rb, ri[h], rk[h], 1] -= f * rdy[h]
         if want_a:
             _messages(c_ba[q], lp, hit, uj, ui, n_hit, False, log_m_a[q], w_ba)
             for h in range(n_rec):
                 f = w_ba[rj[h], ri[h]] * rs[h]
-                grad_a[a, rj[h], rk[h], 0] += f * rdx[h]
-                grad_a[a, rj[h], rk[h], 1] += f * rdy[h]
+                grad_a[ra, rj[h], rk[h], 0] += f * rdx[h]
+                grad_a[ra, rj[h], rk[h], 1] += f * rdy[h]
         for h in range(n_hit):  # reset the scratch of this pair
             lp[uj[h], ui[h]] = 0.0
             hit[uj[h], ui[h]] = 0
@@ -546,12 +634,12 @@ def _collide(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a, log_m_b, grad_
 @njit(**{**_OPTS, "fastmath": True})
 def _kernel_times(kmat, y, ky, krow):
     """ky = K y and krow = K 1 for one particle set (fastmath: the inner loops vectorize)."""
-    n_n, d_n = y.shape
-    for i in range(n_n):
+    n_particles, d_n = y.shape
+    for i in range(n_particles):
         s = 0.0
         for d in range(d_n):
             ky[i, d] = 0.0
-        for j in range(n_n):
+        for j in range(n_particles):
             kij = kmat[i, j]
             s += kij
             for d in range(d_n):
@@ -563,11 +651,11 @@ def _kernel_times(kmat, y, ky, krow):
 def _sq_dists(x, sq):
     """sq[i, j] = ||x_i - x_j||^2 for one particle set `(N, D)`. fastmath and an accumulator in the input dtype
     let the sum over D vectorize."""
-    n_n, d_n = x.shape
+    n_particles, d_n = x.shape
     zero = np.zeros(1, x.dtype)
-    for i in range(n_n):
+    for i in range(n_particles):
         sq[i, i] = 0.0
-        for j in range(i + 1, n_n):
+        for j in range(i + 1, n_particles):
             s = zero[0]
             for d in range(d_n):
                 diff = x[i, d] - x[j, d]
@@ -618,112 +706,122 @@ def _select(a, k):
 
 
 @njit(**_OPTS)
-def stein_move(x, score_phi, pos_grad, a_mat, b_mat, m, v, step, h_fixed, lr, beta1, beta2, eps):
-    """Score, Stein direction (paper Eq. 6) and one Adam ascent step, for B particle sets at once.
+def stein_move(particles, pos_grad, A, B, stein):
+    """Score, Stein direction (paper Eq. 6) and one Adam ascent step, for R particle sets at once.
 
-    x, score_phi, m, v `(B, N, D)` (D = 2T controls); pos_grad `(B, N, T, 2)`: the gradient of the incoming log
-    messages in the positions k = 1..T, taken to the controls by the reverse pass through x' = A x + B u.
-    `h_fixed <= 0`: median heuristic h = median(d^2) / log N (floor 1e-6), as `runtime.kernels.median_bandwidth`.
-    `step`: the Adam step count after this step (>= 1).
+    particles: `Particles` (controls x, score_phi, m, v `(R, N, D)`, D = 2T; `step`: the Adam step count after
+    this step, >= 1); pos_grad `(R, N, T, 2)`: the gradient of the incoming log messages in the positions
+    k = 1..T, taken to the controls by the reverse pass through x' = A x + B u; stein: `SteinStep` (bandwidth
+    <= 0: median heuristic h = median(d^2) / log N, floor 1e-6, as `runtime.kernels.median_bandwidth`).
 
     gamma_i = 1/N sum_j [k(x_j, x_i) score_j + 2/h (x_i - x_j) k(x_j, x_i)] = 1/N [K (score - 2/h x) + 2/h x K1]_i.
     Returns new x, m, v (fresh arrays: the caller's state is not modified).
     """
-    b_n, n_n, d_n = x.shape
+    x, score_phi, m, v, step = particles.controls, particles.score_phi, particles.m, particles.v, particles.step
+    h_fixed, lr, beta1, beta2, eps = stein.bandwidth, stein.lr, stein.beta1, stein.beta2, stein.eps
+    n_sets, n_particles, d_n = x.shape
     x_new = np.empty_like(x)
     m_new = np.empty_like(m)
     v_new = np.empty_like(v)
-    score = np.empty((n_n, d_n), x.dtype)
-    y = np.empty((n_n, d_n), x.dtype)
-    sq = np.empty((n_n, n_n), x.dtype)
-    kmat = np.empty((n_n, n_n), x.dtype)
-    upper = np.empty(n_n * (n_n - 1) // 2, x.dtype)
-    ky = np.empty((n_n, d_n), x.dtype)
-    krow = np.empty(n_n, x.dtype)
+    score = np.empty((n_particles, d_n), x.dtype)
+    y = np.empty((n_particles, d_n), x.dtype)
+    sq = np.empty((n_particles, n_particles), x.dtype)
+    kmat = np.empty((n_particles, n_particles), x.dtype)
+    upper = np.empty(n_particles * (n_particles - 1) // 2, x.dtype)
+    ky = np.empty((n_particles, d_n), x.dtype)
+    krow = np.empty(n_particles, x.dtype)
     nih = np.empty(1, x.dtype)
-    log_n = math.log(max(n_n, 2))
+    log_n = math.log(max(n_particles, 2))
     c1 = 1.0 - beta1**step
     c2 = 1.0 - beta2**step
-    inv_n = 1.0 / n_n
-    flat_g = pos_grad.reshape(b_n, n_n, d_n)
+    inv_n = 1.0 / n_particles
+    flat_g = pos_grad.reshape(n_sets, n_particles, d_n)
     g_full = np.zeros(d_n + 2, np.float64)  # positions k = 0..T (k = 0 is fixed)
     no_vel = np.zeros(0, np.float64)
-    for b in range(b_n):
+    for r in range(n_sets):
         # score = grad log phi + (grad of the messages in the positions) through the dynamics
-        for i in range(n_n):
+        for i in range(n_particles):
             for d in range(d_n):
-                score[i, d] = score_phi[b, i, d]
-                g_full[d + 2] = flat_g[b, i, d]
-            _adjoint(a_mat, b_mat, False, g_full, no_vel, score[i])
-        _sq_dists(x[b], sq)
+                score[i, d] = score_phi[r, i, d]
+                g_full[d + 2] = flat_g[r, i, d]
+            _adjoint(A, B, False, g_full, no_vel, score[i])
+        _sq_dists(x[r], sq)
         if h_fixed > 0:
             h = h_fixed
         else:
             # median of the N^2 entries = of the off-diagonal pairs with the N zeros of the diagonal counted
             q = 0
-            for i in range(n_n):
-                for j in range(i + 1, n_n):
+            for i in range(n_particles):
+                for j in range(i + 1, n_particles):
                     upper[q] = sq[i, j]
                     q += 1
-            k_med = (n_n * n_n) // 2
-            med = 0.0 if k_med < n_n else _select(upper, (k_med - n_n) // 2)
+            k_med = (n_particles * n_particles) // 2
+            med = 0.0 if k_med < n_particles else _select(upper, (k_med - n_particles) // 2)
             h = max(med / log_n, 1e-6)
         nih[0] = -1.0 / h
         neg_inv_h = nih[0]  # in the input dtype: exp runs in single precision for float32
         two_h = 2.0 / h
-        for i in range(n_n):
+        for i in range(n_particles):
             kmat[i, i] = 1.0
-            for j in range(i + 1, n_n):
+            for j in range(i + 1, n_particles):
                 e = math.exp(sq[i, j] * neg_inv_h)
                 kmat[i, j] = e
                 kmat[j, i] = e
             for d in range(d_n):
-                y[i, d] = score[i, d] - two_h * x[b, i, d]
+                y[i, d] = score[i, d] - two_h * x[r, i, d]
         _kernel_times(kmat, y, ky, krow)
-        for i in range(n_n):
+        for i in range(n_particles):
             ci = two_h * krow[i]
             for d in range(d_n):
-                g = (ky[i, d] + ci * x[b, i, d]) * inv_n
-                mi = beta1 * m[b, i, d] + (1.0 - beta1) * g
-                vi = beta2 * v[b, i, d] + (1.0 - beta2) * g * g
-                m_new[b, i, d] = mi
-                v_new[b, i, d] = vi
-                x_new[b, i, d] = x[b, i, d] + (lr / c1) * mi / (math.sqrt(vi / c2) + eps)
+                g = (ky[i, d] + ci * x[r, i, d]) * inv_n
+                mi = beta1 * m[r, i, d] + (1.0 - beta1) * g
+                vi = beta2 * v[r, i, d] + (1.0 - beta2) * g * g
+                m_new[r, i, d] = mi
+                v_new[r, i, d] = vi
+                x_new[r, i, d] = x[r, i, d] + (lr / c1) * mi / (math.sqrt(vi / c2) + eps)
     return x_new, m_new, v_new
 
 
 @njit(**_OPTS)
-def move_evaluate(grad, x, score_phi, m, v, step, hyper, ev):
-    """`stein_move` then `rollout_unary` at the moved particles. hyper = (h_fixed, lr, beta1, beta2, eps);
-    ev = (A, B, vel_is_state, start, goal, unary_consts). Returns the new x, m, v, pos, vel, log phi, score."""
-    a, b, vel_is_state, start, goal, unary_consts = ev
-    u, m2, v2 = stein_move(x, score_phi, grad, a, b, m, v, step, *hyper)
-    pos, vel, log_phi, score = rollout_unary(u, start, goal, a, b, vel_is_state, unary_consts)
-    return u, m2, v2, pos, vel, log_phi, score
+def move_evaluate(grad, particles, stein, ev):
+    """`stein_move` then `rollout_unary` at the moved particles: a `Moved`."""
+    u, m, v = stein_move(particles, grad, ev.A, ev.B, stein)
+    pos, vel, log_phi, score = rollout_unary(u, ev)
+    return Moved(u, m, v, pos, vel, log_phi, score)
 
 
 @njit(**_OPTS)
-def swarm_iterations(iters, pos, log_phi, log_in, ia, ib, coll, x, score_phi, m, v, step, hyper, ev):
-    """`iters` >= 1 centralized SVBP-MPC iterations in one call: per iteration `swarm_messages` (coll = (belief,
-    alpha, r2, beta)) and `move_evaluate`. pos `(B, N, T+1, 2)`; `step`: the Adam step count of the first
-    iteration. Returns the new x, m, v, pos `(B, N, 2(T+1))`, vel, log phi, score, log_in, and slabs and near
-    summed over the iterations."""
-    b_n, n_n = log_phi.shape
-    vel = np.empty((b_n, n_n, x.shape[2]), x.dtype)
+def swarm_iterations(iters, pos, log_phi, log_in, ia, ib, coll, particles, stein, ev):
+    """`iters` >= 1 centralized SVBP-MPC iterations in one call: per iteration `swarm_messages` and
+    `move_evaluate`. pos `(R, N, T+1, 2)`, log_phi `(R, N)`, log_in `(R, R, N)`, the robot pairs ia < ib;
+    `particles.step`: the Adam step count of the first iteration. Returns an `Iterated` (pos `(R, N, 2(T+1))`;
+    slabs and near summed over the iterations)."""
+    n_robots, n_particles = log_phi.shape
     slabs = 0
     near = 0
+    moved = Moved(
+        particles.controls,
+        particles.m,
+        particles.v,
+        pos.reshape(n_robots, n_particles, -1),
+        np.empty((n_robots, n_particles, particles.controls.shape[2]), particles.controls.dtype),
+        log_phi,
+        particles.score_phi,
+    )
     for it in range(iters):
-        log_in, grad, s, nr = swarm_messages(pos, log_phi, log_in, ia, ib, *coll)
-        x, m, v, flat, vel, log_phi, score_phi = move_evaluate(grad, x, score_phi, m, v, step + it, hyper, ev)
-        pos = flat.reshape(b_n, n_n, -1, 2)
+        log_in, grad, s, nr = swarm_messages(pos, log_phi, log_in, ia, ib, coll)
+        p = Particles(moved.controls, moved.score_phi, moved.m, moved.v, particles.step + it)
+        moved = move_evaluate(grad, p, stein, ev)
+        pos = moved.pos.reshape(n_robots, n_particles, -1, 2)
+        log_phi = moved.log_phi
         slabs += s
         near += nr
-    return x, m, v, pos.reshape(b_n, n_n, -1), vel, log_phi, score_phi, log_in, slabs, near
+    return Iterated(moved, log_in, slabs, near)
 
 
 @njit(**_OPTS)
-def robot_iteration(pos, nb_pos, nb_total, nb_from, coll, x, score_phi, m, v, step, hyper, ev):
-    """One decentralized iteration of one robot in one call: `robot_messages` then `move_evaluate`. Returns
-    what `swarm_iterations` returns."""
-    log_in, grad, slabs, near = robot_messages(pos, nb_pos, nb_total, nb_from, *coll)
-    return (*move_evaluate(grad, x, score_phi, m, v, step, hyper, ev), log_in, slabs, near)
+def robot_iteration(pos, nb_pos, nb_total, nb_from, coll, particles, stein, ev):
+    """One decentralized iteration of one robot in one call: `robot_messages` then `move_evaluate`; an
+    `Iterated`."""
+    log_in, grad, slabs, near = robot_messages(pos, nb_pos, nb_total, nb_from, coll)
+    return Iterated(move_evaluate(grad, particles, stein, ev), log_in, slabs, near)

@@ -41,7 +41,18 @@ import torch
 from runtime.costs import CostWeights, Obstacles, prepare_unary, schedule
 from runtime.dynamics import make_dynamics, pad_step_model
 from runtime.errors import GraphError
-from runtime.fused import move_evaluate, robot_iteration, rollout_unary, swarm_iterations
+from runtime.fused import (
+    Collision,
+    Evaluation,
+    Iterated,
+    Moved,
+    Particles,
+    SteinStep,
+    move_evaluate,
+    robot_iteration,
+    rollout_unary,
+    swarm_iterations,
+)
 from runtime.optim import AdamState
 
 WEIGHTINGS = ("uniform", "belief")
@@ -139,7 +150,7 @@ class Planner:
         # numpy views of the constants, for the fused kernels (runtime/fused.py)
         np_ = lambda x: x.contiguous().numpy()  # noqa: E731
         model = pad_step_model(self.dyn.step_model(dtype))
-        self._step_np = (np_(model.a), np_(model.b))
+        self._step_np = (np_(model.a), np_(model.b))  # A, B of x' = A x + B u
         self._vel_is_state = model.vel_is_state
         self._unary_consts = prepare_unary(self.obstacles, config.costs, self.sch, dtype)
         self._alpha_np = np_(self.sch.alpha)
@@ -147,9 +158,8 @@ class Planner:
         self._start_cache: tuple = (None, None)
         self._pairs_cache: tuple = (None, None, None)
         w = config.costs
-        self._coll = (self._belief, self._alpha_np, float(w.collision_radius**2), float(w.collision_beta))
-        # Stein move: bandwidth (<= 0: median heuristic), Adam lr, betas, eps
-        self._hyper = (-1.0 if self.bandwidth is None else self.bandwidth, float(config.lr), 0.9, 0.999, 1e-8)
+        self._coll = Collision(self._belief, self._alpha_np, float(w.collision_radius**2), float(w.collision_beta))
+        self._stein = SteinStep(-1.0 if self.bandwidth is None else self.bandwidth, float(config.lr), 0.9, 0.999, 1e-8)
 
     # ------------------------------------------------------------------ state handling
 
@@ -189,9 +199,8 @@ class Planner:
     def evaluate(self, controls: torch.Tensor, start: torch.Tensor, goal: torch.Tensor):
         """Rollout and unary at the particles: `(pos (B, N, 2(T+1)), vel (B, N, 2Tv), log_phi (B, N),
         score_phi = grad_U log phi (B, N, 2T))` (one fused kernel)."""
-        a, b, vel_is_state, start_np, goal_np, consts = self._ev(start, goal)
         u = controls.detach().to(self.dtype).contiguous().numpy()
-        out = rollout_unary(u, start_np, goal_np, a, b, vel_is_state, consts)
+        out = rollout_unary(u, self._ev(start, goal))
         pos, vel, log_phi, score = (torch.from_numpy(x) for x in out)
         return pos, vel, log_phi, score
 
@@ -236,24 +245,33 @@ class Planner:
         pos, vel, log_phi, score = self.evaluate(u, start, goal)
         return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt)
 
-    def _moving(self, state: PlanState) -> tuple:
+    def _moving(self, state: PlanState) -> Particles:
         """What the fused Stein move changes: controls, score, Adam moments and the Adam step count of this move."""
         x = state.controls.detach().contiguous()
         opt = state.opt
         m, v, t = (torch.zeros_like(x), torch.zeros_like(x), 0) if opt is None else (opt.m[0], opt.v[0], opt.t)
         score = state.score_phi.contiguous().numpy()
-        return x.numpy(), score, m.contiguous().numpy(), v.contiguous().numpy(), t + 1
+        return Particles(x.numpy(), score, m.contiguous().numpy(), v.contiguous().numpy(), t + 1)
 
-    def _ev(self, start: torch.Tensor, goal: torch.Tensor) -> tuple:
-        """The evaluation constants of `runtime.fused.move_evaluate`: (A, B, vel_is_state, start, goal, unary)."""
+    def _ev(self, start: torch.Tensor, goal: torch.Tensor) -> Evaluation:
+        """The evaluation constants of the fused kernels for these start states and goals."""
         goal_np = goal.detach().to(self.dtype).contiguous().numpy()
-        return (*self._step_np, self._vel_is_state, self._pad_start(start), goal_np, self._unary_consts)
+        return Evaluation(*self._step_np, self._vel_is_state, self._pad_start(start), goal_np, self._unary_consts)
 
-    def _state(self, state: PlanState, out: tuple, log_in: torch.Tensor, steps: int = 1) -> PlanState:
-        """A new PlanState from the kernels' controls, Adam moments and evaluation (after `steps` Adam steps)."""
-        u, m, v, pos, vel, log_phi, score = (torch.from_numpy(a) for a in out)
-        opt = AdamState([m], [v], (0 if state.opt is None else state.opt.t) + steps)
-        return PlanState(u, state.start, state.goal, pos, vel, log_phi, score, log_in, opt)
+    def _state(self, state: PlanState, moved: Moved, log_in: torch.Tensor, steps: int = 1) -> PlanState:
+        """A new PlanState from the kernels' moved particles and evaluation (after `steps` Adam steps)."""
+        t = torch.from_numpy
+        opt = AdamState([t(moved.m)], [t(moved.v)], (0 if state.opt is None else state.opt.t) + steps)
+        return PlanState(
+            t(moved.controls), state.start, state.goal, t(moved.pos), t(moved.vel), t(moved.log_phi),
+            t(moved.score_phi), log_in, opt,
+        )  # fmt: skip
+
+    def _iterated(self, state: PlanState, out: Iterated, steps: int = 1) -> tuple[PlanState, dict]:
+        return self._state(state, out.moved, torch.from_numpy(out.log_in), steps), {
+            "slabs": out.slabs,
+            "near": out.near,
+        }
 
     def _move(self, state: PlanState, pos_grad: torch.Tensor, log_in: torch.Tensor) -> PlanState:
         """Stein direction + Adam on the controls, then evaluation at the moved particles (one fused call).
@@ -262,8 +280,8 @@ class Planner:
         is grad_U [log phi + sum_t log m_{t->s}] (the message part through the dynamics map); the Stein direction
         (paper Eq. 6) uses an RBF kernel on the control sequences, i.e. on what is optimized."""
         grad = pos_grad.contiguous().numpy()
-        out = move_evaluate(grad, *self._moving(state), self._hyper, self._ev(state.start, state.goal))
-        return self._state(state, out, log_in)
+        moved = move_evaluate(grad, self._moving(state), self._stein, self._ev(state.start, state.goal))
+        return self._state(state, moved, log_in)
 
     def trajectories(self, pos: torch.Tensor) -> torch.Tensor:
         """`(B, N, 2(T+1))` flat positions -> `(B, N, T+1, 2)` (a view)."""
@@ -319,12 +337,11 @@ class Planner:
             ia,
             ib,
             self._coll,
-            *self._moving(state),
-            self._hyper,
+            self._moving(state),
+            self._stein,
             self._ev(state.start, state.goal),
         )
-        new = self._state(state, out[:7], torch.from_numpy(out[7]), steps=iterations)
-        return new, {"slabs": out[8], "near": out[9]}
+        return self._iterated(state, out, steps=iterations)
 
     # ------------------------------------------------------------------ the per-robot (decentralized) step
 
@@ -351,11 +368,11 @@ class Planner:
             np_(neighbours.log_total),
             np_(neighbours.log_from_receiver),
             self._coll,
-            *self._moving(state),
-            self._hyper,
+            self._moving(state),
+            self._stein,
             self._ev(state.start, state.goal),
         )
-        return self._state(state, out[:7], torch.from_numpy(out[7])), {"slabs": out[8], "near": out[9]}
+        return self._iterated(state, out)
 
     def check_neighbours(self, nb: NeighbourData) -> None:
         t = self.config.horizon
