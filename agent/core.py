@@ -53,7 +53,7 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
         horizon=p.horizon,
         dt=p.dt,
         dynamics="single",
-        lr=p.lr,
+        step_size=p.lr,
         init_std=p.init_std,
         costs=costs,
     )

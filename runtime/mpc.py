@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import torch
 
@@ -54,27 +54,35 @@ from runtime.fused import (
     swarm_iterations,
 )
 from runtime.optim import AdamState
+from runtime.options import SteinOptions
+from runtime.reference import coefficients as reference_coefficients
 
-WEIGHTINGS = ("uniform", "belief")
+WEIGHTINGS = ("uniform", "belief")  # = MPCConfig.WEIGHTINGS
 
 
 @dataclass(frozen=True)
-class MPCConfig:
+class MPCConfig(SteinOptions):
+    """The planner's settings: the shared Stein options (`runtime.options`; Adam only, the fused kernels
+    implement it) and these."""
+
+    WEIGHTINGS: ClassVar[tuple[str, ...]] = ("uniform", "belief")
+    OPTIMIZERS: ClassVar[tuple[str, ...]] = ("adam",)
+
+    weighting: str = "uniform"
+    step_size: float = 0.01  # Adam's learning rate
     particles: int = 50
     iterations: int = 30  # SVBP iterations per control step
     init_iterations: int = 0  # extra iterations before the first control (the real robots use 15)
     horizon: int = 20
     dt: float = 0.1
     dynamics: str = "double"  # "double" (acceleration control) or "single" (velocity control)
-    lr: float = 0.01  # Adam step size
     init_std: float = 0.5  # initial controls ~ N(0, init_std^2)
-    weighting: str = "uniform"
-    bandwidth: str | float = "median"
     shift_fill: str = "zero"  # the control appended when shifting: "zero" or "last"
     comm_radius: float = 10.0  # robots closer than this (start positions) are neighbours in swarm_step
     costs: CostWeights = field(default_factory=CostWeights)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name in ("particles", "horizon"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
@@ -85,21 +93,12 @@ class MPCConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise GraphError(f"{name} must be an integer >= 0, got {v!r}")
-        for name in ("dt", "lr", "init_std", "comm_radius"):
+        for name in ("dt", "init_std", "comm_radius"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise GraphError(f"{name} must be a finite number > 0, got {v!r}")
-        if self.weighting not in WEIGHTINGS:
-            raise GraphError(f"weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
         if self.shift_fill not in ("zero", "last"):
             raise GraphError(f"shift_fill must be 'zero' or 'last', got {self.shift_fill!r}")
-        bw = self.bandwidth
-        if isinstance(bw, str):
-            if bw != "median":
-                raise GraphError(f"bandwidth must be 'median' or a finite number > 0, got {bw!r}")
-        elif isinstance(bw, bool) or not (isinstance(bw, int | float) and math.isfinite(bw) and bw > 0):
-            # the kernels read a bandwidth <= 0 as "median": a numeric 0 must not silently become the heuristic
-            raise GraphError(f"bandwidth must be 'median' or a finite number > 0, got {bw!r}")
         make_dynamics(self.dynamics, self.dt)
 
 
@@ -146,7 +145,7 @@ class Planner:
         # both models have T velocities in the cost: v_1..v_T (double integrator) or the controls (single)
         self.sch = schedule(config.costs, t, t, dtype)
         self.obstacles = (obstacles or Obstacles.make()).to(dtype)
-        self.bandwidth = None if config.bandwidth == "median" else float(config.bandwidth)
+        self.bandwidth = config.fixed_bandwidth
         # numpy views of the constants, for the fused kernels (runtime/fused.py)
         np_ = lambda x: x.contiguous().numpy()  # noqa: E731
         model = pad_step_model(self.dyn.step_model(dtype))
@@ -159,7 +158,8 @@ class Planner:
         self._pairs_cache: tuple = (None, None, None)
         w = config.costs
         self._coll = Collision(self._belief, self._alpha_np, float(w.collision_radius**2), float(w.collision_beta))
-        self._stein = SteinStep(-1.0 if self.bandwidth is None else self.bandwidth, float(config.lr), 0.9, 0.999, 1e-8)
+        h = -1.0 if self.bandwidth is None else self.bandwidth  # <= 0: the kernels' median heuristic
+        self._stein = SteinStep(h, float(config.step_size), *config.betas, float(config.eps))
 
     # ------------------------------------------------------------------ state handling
 
@@ -299,13 +299,9 @@ class Planner:
         return mask
 
     def coefficients(self, log_total: torch.Tensor, log_from_receiver: torch.Tensor) -> torch.Tensor:
-        """c^j of sender particles in a message to a receiver: `(..., M), (..., M) -> (..., M)`."""
-        # Normalized over the sender's particles: a message is defined up to a constant, and without this the
-        # constants of a loopy, fully connected graph grow without bound (log m would overflow in ~50 iterations).
-        # Normalized, log m is a log-average of psi in [-sum_k alpha_k, 0], and 0 (to rounding) where no pair is near.
-        if self.config.weighting == "belief":
-            return torch.log_softmax(-log_from_receiver, -1)
-        return torch.log_softmax(log_total - log_from_receiver, -1)
+        """c^j of sender particles in a message to a receiver, readable form (`runtime.reference.coefficients` with
+        this planner's weighting; the fused kernels compute the same): `(..., M), (..., M) -> (..., M)`."""
+        return reference_coefficients(log_total, log_from_receiver, self.config.weighting)
 
     def swarm_step(self, state: PlanState, mask: torch.Tensor | None = None) -> tuple[PlanState, dict]:
         """One synchronous SVBP iteration of all B robots (neighbour slots K = B, slot t = sender t)."""

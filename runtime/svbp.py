@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import torch
 
@@ -27,34 +27,25 @@ from runtime.factors import pairwise_value_and_vjp, unary_value_and_grad
 from runtime.graph import CompiledGraph
 from runtime.kernels import svgd_direction
 from runtime.optim import OPTIMIZERS, AdamState, ascent_step
+from runtime.options import SteinOptions
 
 
 @dataclass(frozen=True)
-class SVBPOptions:
-    weighting: str = "belief"
-    optimizer: str = "adam"
-    step_size: float = 0.05
-    bandwidth: str | float = "median"
+class SVBPOptions(SteinOptions):
+    """SVBP's options: the shared Stein options (weighting, optimizer and its constants, bandwidth) and these."""
+
+    WEIGHTINGS: ClassVar[tuple[str, ...]] = msg.WEIGHTINGS
+    OPTIMIZERS: ClassVar[tuple[str, ...]] = OPTIMIZERS
+
     tol: float | None = None  # stop when no particle moved more than tol in an iteration
     final_sweeps: int = 5
-    betas: tuple[float, float] = (0.9, 0.999)
     # Re-seed particles whose weight is below reset_threshold x the best weight next to high-weight particles
     # every reset_every iterations (0: never). The paper notes such particles "could be reset in practice".
     reset_every: int = 0
     reset_threshold: float = 0.01
 
     def __post_init__(self) -> None:
-        if self.weighting not in msg.WEIGHTINGS:
-            raise GraphError(f"weighting must be one of {msg.WEIGHTINGS}, got {self.weighting!r}")
-        if self.optimizer not in OPTIMIZERS:
-            raise GraphError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
-        if not (isinstance(self.step_size, int | float) and math.isfinite(self.step_size) and self.step_size > 0):
-            raise GraphError(f"step_size must be a finite number > 0, got {self.step_size!r}")
-        if isinstance(self.bandwidth, str):
-            if self.bandwidth != "median":
-                raise GraphError(f"bandwidth must be 'median' or a number > 0, got {self.bandwidth!r}")
-        elif not (math.isfinite(self.bandwidth) and self.bandwidth > 0):
-            raise GraphError(f"bandwidth must be 'median' or a number > 0, got {self.bandwidth!r}")
+        super().__post_init__()
         if self.reset_every < 0 or not (0 < self.reset_threshold < 1):
             raise GraphError("reset_every must be >= 0 and reset_threshold in (0, 1)")
 
@@ -135,7 +126,7 @@ class SVBP:
             d, hb = svgd_direction(x, gr, h)  # G N D
             directions.append(d)
             bandwidths.append(hb.reshape(-1))
-        new_xs, opt_state = ascent_step(state.xs, directions, state.opt, o.optimizer, o.step_size, o.betas)
+        new_xs, opt_state = ascent_step(state.xs, directions, state.opt, o.optimizer, o.step_size, o.betas, o.eps)
         info = {"iteration": state.iteration + 1, "bandwidth": bandwidths}
         if o.tol is not None:
             info["max_move"] = max(float((a - b).abs().max()) for a, b in zip(new_xs, state.xs, strict=True))

@@ -7,19 +7,10 @@ import math
 import pytest
 import torch
 
-from runtime.costs import (
-    CostWeights,
-    Obstacles,
-    collision_log_psi,
-    collision_messages,
-    schedule,
-    signed_distance,
-    unary_cost,
-    unary_value_and_grad,
-)
-from runtime.dynamics import DoubleIntegrator, SingleIntegrator
+from runtime.costs import CostWeights, Obstacles, collision_messages, schedule, unary_value_and_grad
 from runtime.errors import GraphError
 from runtime.mpc import SVBPMPC, MPCConfig, NeighbourData, Planner
+from runtime.reference import DoubleIntegrator, SingleIntegrator, collision_log_psi, signed_distance, unary_cost
 
 F64 = torch.float64
 
@@ -291,10 +282,9 @@ def test_fused_rollout_and_score_match_maps_and_autograd(dynamics):
 def test_fused_stein_move_matches_reference_svgd_and_adam(bandwidth):
     """One fused move equals the readable path: score through the transposed dynamics map, the Stein direction
     of runtime.kernels and the Adam step of runtime.optim."""
-    from runtime.kernels import svgd_direction
-    from runtime.optim import ascent_step
+    from runtime.reference import ascent_step, svgd_direction
 
-    cfg = MPCConfig(particles=9, horizon=5, bandwidth=bandwidth, lr=0.05)
+    cfg = MPCConfig(particles=9, horizon=5, bandwidth=bandwidth, step_size=0.05)
     planner = Planner(cfg, dtype=F64)
     g = torch.Generator().manual_seed(5)
     state = planner.init(torch.zeros(2, 4, dtype=F64), torch.ones(2, 2, dtype=F64), g)
@@ -304,7 +294,7 @@ def test_fused_stein_move_matches_reference_svgd_and_adam(bandwidth):
     m = planner.dyn.maps(5, F64)
     score = state.score_phi + pos_grad.reshape(2, 9, 10) @ m.pu[:, 2:].T
     direction, _ = svgd_direction(state.controls, score, None if bandwidth == "median" else bandwidth)
-    (u,), opt = ascent_step([state.controls], [direction], state.opt, "adam", cfg.lr)
+    (u,), opt = ascent_step([state.controls], [direction], state.opt, "adam", cfg.step_size)
     torch.testing.assert_close(new.controls, u, rtol=1e-9, atol=1e-10)
     torch.testing.assert_close(new.opt.v[0], opt.v[0], rtol=1e-9, atol=1e-12)
     assert new.opt.t == opt.t == 2
@@ -312,7 +302,8 @@ def test_fused_stein_move_matches_reference_svgd_and_adam(bandwidth):
 
 @pytest.mark.parametrize("weighting", ["uniform", "belief"])
 def test_swarm_step_messages_match_reference_coefficients(weighting):
-    """The fused centralized messages equal collision_messages with the coefficients of Planner.coefficients."""
+    """The fused centralized messages equal collision_messages with the reference coefficients
+    (Planner.coefficients)."""
     cfg = MPCConfig(particles=10, horizon=6, weighting=weighting)
     planner = Planner(cfg, dtype=F64)
     starts = torch.tensor([[0.0, 0.0, 0, 0], [0.8, 0.2, 0, 0], [0.3, 0.9, 0, 0]], dtype=F64)
@@ -364,7 +355,7 @@ def test_swarm_steps_equals_repeated_swarm_step():
 @pytest.mark.parametrize("bandwidth", [0, 0.0, -1.0, float("nan"), float("inf"), True, "mean"])
 def test_bad_bandwidth_is_refused_not_median(bandwidth):
     """A numeric bandwidth <= 0 (or not finite, or not a number) is a clear error, not a silent median heuristic."""
-    with pytest.raises(GraphError, match="bandwidth must be 'median' or a finite number > 0"):
+    with pytest.raises(GraphError, match=r"bandwidth must be 'median' or a number > 0 \(finite\)"):
         MPCConfig(bandwidth=bandwidth)
     assert MPCConfig(bandwidth=0.5).bandwidth == 0.5
 
@@ -423,3 +414,38 @@ def test_obstacles_from_specs_is_make_of_rectangles_then_circles():
     with pytest.raises(GraphError, match="obstacle shape must be 'rectangle' or 'circle', got 'box'"):
         Obstacles.from_specs([Obstacle("box", (0.0, 0.0))])
     assert len(Obstacles.from_specs([])) == 0
+
+
+def test_shared_stein_options_checked_once_and_used_by_the_kernels():
+    """SVBP and the planner share SteinOptions (one check of weighting, optimizer, step size, Adam constants,
+    bandwidth); the planner's fused Adam uses the configured betas and eps, matching the reference step."""
+    from runtime.options import SteinOptions
+    from runtime.reference import ascent_step, svgd_direction
+    from runtime.svbp import SVBPOptions
+
+    for cls in (SVBPOptions, MPCConfig):
+        assert issubclass(cls, SteinOptions)
+        with pytest.raises(GraphError, match=r"betas must be two numbers in \[0, 1\), got \(0.9, 1.0\)"):
+            cls(betas=(0.9, 1.0))
+        with pytest.raises(GraphError, match="eps must be a finite number > 0"):
+            cls(eps=0.0)
+    with pytest.raises(GraphError, match=r"optimizer must be one of \('adam',\), got 'sgd'"):
+        MPCConfig(optimizer="sgd")
+    assert SVBPOptions(optimizer="sgd").optimizer == "sgd"
+    with pytest.raises(GraphError, match="weighting must be one of"):
+        MPCConfig(weighting="density")  # the planner implements uniform and belief only
+
+    cfg = MPCConfig(particles=7, horizon=4, step_size=0.03, betas=(0.5, 0.9), eps=1e-3)
+    planner = Planner(cfg, dtype=F64)
+    g = torch.Generator().manual_seed(2)
+    state = planner.init(torch.zeros(1, 4, dtype=F64), torch.ones(1, 2, dtype=F64), g)
+    state, _ = planner.swarm_step(state)
+    pos_grad = torch.randn(1, 7, 4, 2, generator=g, dtype=F64)
+    new = planner._move(state, pos_grad, state.log_in)
+    score = state.score_phi + pos_grad.reshape(1, 7, 8) @ planner.dyn.maps(4, F64).pu[:, 2:].T
+    direction, _ = svgd_direction(state.controls, score, None)
+    (u,), opt = ascent_step([state.controls], [direction], state.opt, "adam", 0.03, (0.5, 0.9), 1e-3)
+    torch.testing.assert_close(new.controls, u, rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(new.opt.v[0], opt.v[0], rtol=1e-9, atol=1e-12)
+    (u_default,), _ = ascent_step([state.controls], [direction], state.opt, "adam", 0.03)
+    assert not torch.allclose(new.controls, u_default, rtol=1e-6, atol=1e-8)  # the constants took effect
