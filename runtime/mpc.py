@@ -214,12 +214,12 @@ class Planner:
         """Fresh particles (controls ~ N(0, init_std^2)) for B robots. `neighbour_slots`: K (default B)."""
         start, goal = self._check_states(start, goal)
         c = self.config
-        b = start.shape[0]
-        u = torch.randn((b, c.particles, 2 * c.horizon), generator=gen, dtype=torch.float64).to(self.dtype)
+        n_robots = start.shape[0]
+        u = torch.randn((n_robots, c.particles, 2 * c.horizon), generator=gen, dtype=torch.float64).to(self.dtype)
         u = u * c.init_std
-        k = b if neighbour_slots is None else neighbour_slots
+        n_slots = n_robots if neighbour_slots is None else neighbour_slots
         pos, vel, log_phi, score = self.evaluate(u, start, goal)
-        log_in = u.new_zeros((b, k, c.particles))
+        log_in = u.new_zeros((n_robots, n_slots, c.particles))
         return PlanState(u, start, goal, pos, vel, log_phi, score, log_in, None)
 
     def shift(
@@ -285,8 +285,8 @@ class Planner:
 
     def trajectories(self, pos: torch.Tensor) -> torch.Tensor:
         """`(B, N, 2(T+1))` flat positions -> `(B, N, T+1, 2)` (a view)."""
-        b, n, _ = pos.shape
-        return pos.view(b, n, -1, 2)
+        n_robots, n_particles, _ = pos.shape
+        return pos.view(n_robots, n_particles, -1, 2)
 
     # ------------------------------------------------------------------ the centralized step
 
@@ -312,16 +312,17 @@ class Planner:
     ) -> tuple[PlanState, dict]:
         """`iterations` synchronous SVBP iterations of all B robots in one fused call (the same as calling
         `swarm_step` that often; info sums slabs and near)."""
-        b, n, _ = state.controls.shape
-        if state.log_in.shape[1] != b:
-            raise GraphError(f"swarm state needs {b} neighbour slots, got {state.log_in.shape[1]}")
+        n_robots, n_particles, _ = state.controls.shape
+        if state.log_in.shape[1] != n_robots:
+            raise GraphError(f"swarm state needs {n_robots} neighbour slots, got {state.log_in.shape[1]}")
         if not (isinstance(iterations, int) and iterations >= 1):
             raise GraphError(f"iterations must be an integer >= 1, got {iterations!r}")
         mask = self.neighbour_mask(state) if mask is None else mask
         ia, ib = self._pairs(mask)  # P, P: a < b
         if ia.shape[0] == 0:
             for _ in range(iterations):
-                state = self._move(state, state.pos.new_zeros(b, n, self.config.horizon, 2), state.log_in)
+                no_grad = state.pos.new_zeros(n_robots, n_particles, self.config.horizon, 2)
+                state = self._move(state, no_grad, state.log_in)
             return state, {"slabs": 0, "near": 0}
         # one fused call: per iteration the coefficients and both message directions of every pair, the Stein
         # move and the evaluation
@@ -349,11 +350,12 @@ class Planner:
         """
         if state.controls.shape[0] != 1:
             raise GraphError(f"robot_step takes one robot's state (B = 1), got B = {state.controls.shape[0]}")
-        k = neighbours.positions.shape[0]
-        t = self.config.horizon
-        n = state.controls.shape[1]
-        if k == 0:
-            moved = self._move(state, state.pos.new_zeros(1, n, t, 2), state.pos.new_zeros(1, 0, n))
+        n_neighbours = neighbours.positions.shape[0]
+        horizon = self.config.horizon
+        n_particles = state.controls.shape[1]
+        if n_neighbours == 0:
+            no_grad = state.pos.new_zeros(1, n_particles, horizon, 2)
+            moved = self._move(state, no_grad, state.pos.new_zeros(1, 0, n_particles))
             return moved, {"slabs": 0, "near": 0}
         self.check_neighbours(neighbours)
         np_ = lambda x: x.detach().to(self.dtype).contiguous().numpy()  # noqa: E731
