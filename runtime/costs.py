@@ -27,7 +27,7 @@ from typing import Any, NamedTuple
 import torch
 
 from runtime.errors import GraphError
-from runtime.fused import UnaryConsts, collision_kernel, unary_kernel
+from runtime.fused import UnaryConsts, as_args, collision_kernel, unary_kernel
 
 
 @dataclass(frozen=True)
@@ -220,7 +220,7 @@ def unary_value_and_grad(
     """
     dt = pos.dtype
     consts = prepare_unary(obs, w, sch, dt) if prepared is None else prepared
-    out = unary_kernel(_np(pos), _np(vel.to(dt)), _np(u.to(dt)), _np(goal.to(dt)), consts)
+    out = unary_kernel(_np(pos), _np(vel.to(dt)), _np(u.to(dt)), _np(goal.to(dt)), as_args(consts))
     cost, g_pos, g_vel, g_u = (torch.from_numpy(x) for x in out)
     return cost, g_pos, g_vel, g_u
 

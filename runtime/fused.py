@@ -41,7 +41,16 @@ from numba import njit
 _OPTS = {"cache": True, "fastmath": False, "nogil": True, "error_model": "numpy"}
 
 # The argument groups and results of the kernels. numba compiles NamedTuples as typed tuples: fields are read by
-# name in the kernels at no cost, and the planner builds the constant groups once.
+# name in the kernels at no cost. The entry points also accept each group as a plain tuple in field order
+# (`as_args`) and name it on entry: numba's dispatcher types a plain tuple argument in C but a NamedTuple through
+# Python, some 10 us per group and call, which is 2 % of a decentralized iteration.
+
+
+def as_args(group: tuple) -> tuple:
+    """A group (NamedTuple, nested ones included) as the plain tuple the entry points take; plain tuples pass."""
+    if type(group) is tuple:
+        return group
+    return tuple(as_args(x) if isinstance(x, tuple) else x for x in group)
 
 
 class UnaryConsts(NamedTuple):
@@ -132,6 +141,7 @@ def unary_kernel(
     unary,  # UnaryConsts
 ):
     """Cost (R, N) and its gradients in pos, vel, u (shapes of the inputs); see `runtime.costs.unary_cost`."""
+    unary = UnaryConsts(*unary)
     w_goal, w_vel, w_ctrl, w_obs = unary.w_goal, unary.w_vel, unary.w_ctrl, unary.w_obs
     o_center, o_half, o_radius = unary.o_center, unary.o_half, unary.o_radius
     max_speed, max_control, bound_weight = unary.max_speed, unary.max_control, unary.bound_weight
@@ -275,6 +285,12 @@ def _adjoint(A, B, vel_is_state, g_pos, g_vel, g_u):
 
 
 @njit(**_OPTS)
+def _evaluation(ev):
+    """An `Evaluation` from itself or from its plain tuple (`as_args`)."""
+    return Evaluation(ev[0], ev[1], ev[2], ev[3], ev[4], UnaryConsts(*ev[5]))
+
+
+@njit(**_OPTS)
 def rollout_unary(u, ev):
     """Rollout through x_{k+1} = A x_k + B u_k and the unary at every particle.
 
@@ -283,6 +299,7 @@ def rollout_unary(u, ev):
     controls), log phi = -cost `(R, N)` and its gradient in the controls `(R, N, 2T)` (by the reverse recurrence:
     O(T) per particle, where the dense maps of `runtime.dynamics.maps` cost O(T^2)).
     """
+    ev = _evaluation(ev)
     A, B, vel_is_state, start = ev.A, ev.B, ev.vel_is_state, ev.start
     n_robots, n_particles, d_u = u.shape
     horizon = d_u // 2
@@ -452,6 +469,7 @@ def swarm_messages(pos, log_phi, log_in, ia, ib, coll):
     Returns the new log_in `(R, R, N)`, the gradient of each robot's incoming log messages in its positions
     `(R, N, T, 2)`, slabs, near.
     """
+    coll = Collision(*coll)
     n_robots, n_particles = log_phi.shape
     n_pairs = ia.shape[0]
     total = np.zeros((n_robots, n_particles), log_phi.dtype)
@@ -490,6 +508,7 @@ def robot_messages(pos, nb_pos, nb_total, nb_from, coll):
     t's incoming log messages), nb_from `(K, M)` (log m_{s->t} as t computed it, divided out); coll: a
     `Collision`. Returns log_in `(1, K, N)`, the gradient in this robot's positions `(1, N, T, 2)`, slabs, near.
     """
+    coll = Collision(*coll)
     n_nb, n_sender = nb_total.shape
     n_particles = pos.shape[1]
     horizon = pos.shape[2] - 1
@@ -717,6 +736,7 @@ def stein_move(particles, pos_grad, A, B, stein):
     gamma_i = 1/N sum_j [k(x_j, x_i) score_j + 2/h (x_i - x_j) k(x_j, x_i)] = 1/N [K (score - 2/h x) + 2/h x K1]_i.
     Returns new x, m, v (fresh arrays: the caller's state is not modified).
     """
+    particles, stein = Particles(*particles), SteinStep(*stein)
     x, score_phi, m, v, step = particles.controls, particles.score_phi, particles.m, particles.v, particles.step
     h_fixed, lr, beta1, beta2, eps = stein.bandwidth, stein.lr, stein.beta1, stein.beta2, stein.eps
     n_sets, n_particles, d_n = x.shape
@@ -785,6 +805,7 @@ def stein_move(particles, pos_grad, A, B, stein):
 @njit(**_OPTS)
 def move_evaluate(grad, particles, stein, ev):
     """`stein_move` then `rollout_unary` at the moved particles: a `Moved`."""
+    ev = _evaluation(ev)
     u, m, v = stein_move(particles, grad, ev.A, ev.B, stein)
     pos, vel, log_phi, score = rollout_unary(u, ev)
     return Moved(u, m, v, pos, vel, log_phi, score)
@@ -796,6 +817,7 @@ def swarm_iterations(iters, pos, log_phi, log_in, ia, ib, coll, particles, stein
     `move_evaluate`. pos `(R, N, T+1, 2)`, log_phi `(R, N)`, log_in `(R, R, N)`, the robot pairs ia < ib;
     `particles.step`: the Adam step count of the first iteration. Returns an `Iterated` (pos `(R, N, 2(T+1))`;
     slabs and near summed over the iterations)."""
+    coll, particles, stein, ev = Collision(*coll), Particles(*particles), SteinStep(*stein), _evaluation(ev)
     n_robots, n_particles = log_phi.shape
     slabs = 0
     near = 0
@@ -823,5 +845,6 @@ def swarm_iterations(iters, pos, log_phi, log_in, ia, ib, coll, particles, stein
 def robot_iteration(pos, nb_pos, nb_total, nb_from, coll, particles, stein, ev):
     """One decentralized iteration of one robot in one call: `robot_messages` then `move_evaluate`; an
     `Iterated`."""
+    coll, particles, stein, ev = Collision(*coll), Particles(*particles), SteinStep(*stein), _evaluation(ev)
     log_in, grad, slabs, near = robot_messages(pos, nb_pos, nb_total, nb_from, coll)
     return Iterated(move_evaluate(grad, particles, stein, ev), log_in, slabs, near)

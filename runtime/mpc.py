@@ -48,6 +48,7 @@ from runtime.fused import (
     Moved,
     Particles,
     SteinStep,
+    as_args,
     move_evaluate,
     robot_iteration,
     rollout_unary,
@@ -152,14 +153,17 @@ class Planner:
         self._step_np = (np_(model.a), np_(model.b))  # A, B of x' = A x + B u
         self._vel_is_state = model.vel_is_state
         self._unary_consts = prepare_unary(self.obstacles, config.costs, self.sch, dtype)
+        self._unary_args = as_args(self._unary_consts)
         self._alpha_np = np_(self.sch.alpha)
         self._belief = config.weighting == "belief"
         self._start_cache: tuple = (None, None)
         self._pairs_cache: tuple = (None, None, None)
         w = config.costs
         self._coll = Collision(self._belief, self._alpha_np, float(w.collision_radius**2), float(w.collision_beta))
+        self._coll_args = as_args(self._coll)
         h = -1.0 if self.bandwidth is None else self.bandwidth  # <= 0: the kernels' median heuristic
         self._stein = SteinStep(h, float(config.step_size), *config.betas, float(config.eps))
+        self._stein_args = as_args(self._stein)
 
     # ------------------------------------------------------------------ state handling
 
@@ -245,18 +249,20 @@ class Planner:
         pos, vel, log_phi, score = self.evaluate(u, start, goal)
         return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt)
 
-    def _moving(self, state: PlanState) -> Particles:
+    def _moving(self, state: PlanState) -> tuple:
         """What the fused Stein move changes: controls, score, Adam moments and the Adam step count of this move."""
         x = state.controls.detach().contiguous()
         opt = state.opt
         m, v, t = (torch.zeros_like(x), torch.zeros_like(x), 0) if opt is None else (opt.m[0], opt.v[0], opt.t)
         score = state.score_phi.contiguous().numpy()
-        return Particles(x.numpy(), score, m.contiguous().numpy(), v.contiguous().numpy(), t + 1)
+        return tuple(Particles(x.numpy(), score, m.contiguous().numpy(), v.contiguous().numpy(), t + 1))
 
-    def _ev(self, start: torch.Tensor, goal: torch.Tensor) -> Evaluation:
-        """The evaluation constants of the fused kernels for these start states and goals."""
+    def _ev(self, start: torch.Tensor, goal: torch.Tensor) -> tuple:
+        """The evaluation constants of the fused kernels for these start states and goals (an `Evaluation`, as the
+        plain tuple the entry points take)."""
         goal_np = goal.detach().to(self.dtype).contiguous().numpy()
-        return Evaluation(*self._step_np, self._vel_is_state, self._pad_start(start), goal_np, self._unary_consts)
+        ev = Evaluation(*self._step_np, self._vel_is_state, self._pad_start(start), goal_np, self._unary_args)
+        return tuple(ev)
 
     def _state(self, state: PlanState, moved: Moved, log_in: torch.Tensor, steps: int = 1) -> PlanState:
         """A new PlanState from the kernels' moved particles and evaluation (after `steps` Adam steps)."""
@@ -280,7 +286,7 @@ class Planner:
         is grad_U [log phi + sum_t log m_{t->s}] (the message part through the dynamics map); the Stein direction
         (paper Eq. 6) uses an RBF kernel on the control sequences, i.e. on what is optimized."""
         grad = pos_grad.contiguous().numpy()
-        moved = move_evaluate(grad, self._moving(state), self._stein, self._ev(state.start, state.goal))
+        moved = move_evaluate(grad, self._moving(state), self._stein_args, self._ev(state.start, state.goal))
         return self._state(state, moved, log_in)
 
     def trajectories(self, pos: torch.Tensor) -> torch.Tensor:
@@ -333,9 +339,9 @@ class Planner:
             state.log_in.contiguous().numpy(),
             ia,
             ib,
-            self._coll,
+            self._coll_args,
             self._moving(state),
-            self._stein,
+            self._stein_args,
             self._ev(state.start, state.goal),
         )
         return self._iterated(state, out, steps=iterations)
@@ -365,9 +371,9 @@ class Planner:
             np_(neighbours.positions),
             np_(neighbours.log_total),
             np_(neighbours.log_from_receiver),
-            self._coll,
+            self._coll_args,
             self._moving(state),
-            self._stein,
+            self._stein_args,
             self._ev(state.start, state.goal),
         )
         return self._iterated(state, out)
