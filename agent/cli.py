@@ -1,13 +1,18 @@
 """Subcommands of the agent: `steinswarm agent` (one robot) and `steinswarm swarm` (a loopback swarm).
 
-argparse only here; the handlers import torch, websockets and lcm.
+Registration is argparse only; the handlers check the arguments (the swarm's flags that set agent config fields go
+through the config's own checks, `swarm_settings`) and import torch, websockets and lcm.
 """
 
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from steinswarm.errors import CommandLineError
+
+if TYPE_CHECKING:
+    from agent.config import CommSettings, PlannerSettings
 
 
 def _start(text: str) -> tuple[float, float, float]:
@@ -124,7 +129,7 @@ SWARM_FLAGS = {
 }
 
 
-def swarm_settings(args: argparse.Namespace):
+def swarm_settings(args: argparse.Namespace) -> tuple[PlannerSettings, CommSettings]:
     """The planner and comm settings of `steinswarm swarm`'s flags, checked by the config dataclasses; a bad value
     raises CommandLineError naming the flag and the config key."""
     from dataclasses import replace
