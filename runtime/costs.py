@@ -1,35 +1,38 @@
-"""Planning costs: the unary trajectory cost (paper Eq. unary_factor) and the inter-robot collision factor
-(paper Eq. inter_robot), each in two forms.
+"""Planning costs: the unary trajectory cost (paper Eq. 11) and the inter-robot collision factor (paper Eq. 12),
+each in two forms.
 
 - Readable reference forms (`unary_cost`, `collision_log_psi`, `signed_distance`): plain differentiable torch on
   `(..., T+1, 2)` trajectories. Tests check the fast forms against their autograd gradients.
-- Fast forms used by the MPC (`unary_value_and_grad`, `collision_messages`): analytic gradients on flattened,
-  batched tensors, with culling. Obstacles are only evaluated for robots whose particle bounding box comes within
+- Fast forms (`unary_value_and_grad`, `collision_messages`): torch wrappers of the fused kernels with analytic
+  gradients on flattened, batched tensors, with culling. The planner itself calls the fused kernels directly, a
+  whole iteration at a time (`runtime.mpc`); these wrappers expose the same arithmetic piece by piece, so tests can
+  check it against the readable forms. Obstacles are only evaluated for robots whose particle bounding box comes within
   reach of them; robot pairs and time steps are only evaluated where the two particle clouds' bounding boxes come
   within the collision radius, and the power in the collision factor is computed only where a particle pair is
   actually within the radius (it is exactly zero beyond it).
 
 Conventions: `signed_distance` is positive outside an obstacle and negative inside. The obstacle cost is
-w_k max(0, margin - sd)^power, i.e. the reference's max(0, sd_in + 0.5)^1.3 with sd_in = -sd positive inside.
+w_k max(0, margin - sd)^power, i.e. the paper experiments' max(0, sd_in + 0.5)^1.3 with sd_in = -sd positive
+inside.
 Obstacles are rounded boxes (center, half size, rounding radius): a rectangle has radius 0, a circle half size 0,
-so one code path serves both. Pure torch, no I/O.
+so one code path serves both. No I/O.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 
 from runtime.errors import GraphError
-from runtime.fused import collision_kernel, unary_kernel
+from runtime.fused import UnaryConsts, as_args, collision_kernel, unary_kernel
 
 
 @dataclass(frozen=True)
 class CostWeights:
-    """The paper's planning cost settings (`reference/paper-experiments.md`, "Planning in simulation")."""
+    """The paper's planning cost settings (section VI, as its experiments ran them; docs/design.md)."""
 
     goal_running: float = 0.1  # ||p_k - goal||^2, k = 1..T-1
     goal_terminal: float = 6.0  # ||p_T - goal||^2
@@ -112,6 +115,20 @@ class Obstacles(NamedTuple):
             torch.tensor(r, dtype=dtype).reshape(-1),
         )
 
+    @staticmethod
+    def from_specs(specs: Sequence[Any], dtype: torch.dtype = torch.float32) -> Obstacles:
+        """Obstacles from rectangle / circle specs: objects with `shape` ("rectangle" or "circle"), `center`, and
+        `size` (width, height) for a rectangle or `radius` for a circle, e.g. an agent config's `ObstacleSpec` or
+        a scene's `Obstacle`. Rectangles come first, then circles, each in the given order."""
+        for spec in specs:
+            if getattr(spec, "shape", None) not in ("rectangle", "circle"):
+                raise GraphError(
+                    f"obstacle shape must be 'rectangle' or 'circle', got {getattr(spec, 'shape', spec)!r}"
+                )
+        rects = [(s.center, s.size) for s in specs if s.shape == "rectangle"]
+        circles = [(s.center, s.radius) for s in specs if s.shape == "circle"]
+        return Obstacles.make(rects, circles, dtype)
+
     def to(self, dtype: torch.dtype) -> Obstacles:
         return Obstacles(self.center.to(dtype), self.half.to(dtype), self.radius.to(dtype))
 
@@ -134,7 +151,7 @@ def signed_distance(points: torch.Tensor, obs: Obstacles) -> torch.Tensor:
 def unary_cost(
     pos: torch.Tensor, vel: torch.Tensor, u: torch.Tensor, goal: torch.Tensor, obs: Obstacles, w: CostWeights
 ) -> torch.Tensor:
-    """The trajectory cost (= -log phi) of Eq. unary_factor, readable form.
+    """The trajectory cost (= -log phi) of paper Eq. 11, readable form.
 
     pos `(..., T+1, 2)` (k = 0 is the start), vel `(..., Tv, 2)` (the velocities the dynamics exposes), u
     `(..., T, 2)`, goal `(..., 2)`. Returns `(...)`.
@@ -155,7 +172,7 @@ def unary_cost(
 
 
 def collision_log_psi(pa: torch.Tensor, pb: torch.Tensor, w: CostWeights) -> torch.Tensor:
-    """log psi of Eq. inter_robot between trajectories, readable form: `(..., T, 2), (..., T, 2) -> (...)`.
+    """log psi of paper Eq. 12 between trajectories, readable form: `(..., T, 2), (..., T, 2) -> (...)`.
 
     Time steps are k = 1..T (the start, k = 0, is shared by all particles of a robot and only adds a constant).
     Exactly zero where the distance exceeds r.
@@ -177,11 +194,11 @@ def _np(x: torch.Tensor):
     return x.detach().contiguous().numpy()
 
 
-def prepare_unary(obs: Obstacles, w: CostWeights, sch: Schedule, dtype: torch.dtype) -> tuple:
-    """The constant arguments of the fused unary kernel (schedule, obstacles, limits), converted once."""
+def prepare_unary(obs: Obstacles, w: CostWeights, sch: Schedule, dtype: torch.dtype) -> UnaryConsts:
+    """The constants of the fused unary kernel (schedule, obstacles, limits), converted once."""
     arrays = (sch.goal, sch.vel, sch.ctrl, sch.obstacle, obs.center, obs.half, obs.radius)
     floats = (w.max_speed, w.max_control, w.bound_weight, w.obstacle_margin, w.obstacle_power)
-    return (*(_np(a.to(dtype)) for a in arrays), *(float(f) for f in floats))
+    return UnaryConsts(*(_np(a.to(dtype)) for a in arrays), *(float(f) for f in floats))
 
 
 def unary_value_and_grad(
@@ -192,7 +209,7 @@ def unary_value_and_grad(
     obs: Obstacles,
     w: CostWeights,
     sch: Schedule,
-    prepared: tuple | None = None,
+    prepared: UnaryConsts | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Cost and its analytic gradients on flattened trajectories of B robots x N particles (fused kernel).
 
@@ -203,7 +220,7 @@ def unary_value_and_grad(
     """
     dt = pos.dtype
     consts = prepare_unary(obs, w, sch, dt) if prepared is None else prepared
-    out = unary_kernel(_np(pos), _np(vel.to(dt)), _np(u.to(dt)), _np(goal.to(dt)), *consts)
+    out = unary_kernel(_np(pos), _np(vel.to(dt)), _np(u.to(dt)), _np(goal.to(dt)), as_args(consts))
     cost, g_pos, g_vel, g_u = (torch.from_numpy(x) for x in out)
     return cost, g_pos, g_vel, g_u
 

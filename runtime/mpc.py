@@ -2,13 +2,14 @@
 
 Every iteration, for each robot s with particles U_s `(N, T, 2)` (controls, flattened to `(N, 2T)`):
 1. roll the controls out through the (linear) dynamics: positions `(N, T+1, 2)`;
-2. messages from each neighbour t through the collision factor, at s's particles (Eq. pbp_msg, log space):
+2. messages from each neighbour t through the collision factor, at s's particles (paper Eq. 4, log space):
    log m_{t->s}(x_s^i) = logsumexp_j [c_t^j + log psi(x_t^j, x_s^i)] with, at t's particles,
    - "uniform" (the paper): c_t^j = log_softmax_j(log phi_t + sum_{u != s} log m_{u->t}) (normalized),
-   - "belief" (importance-corrected, design.md): c_t^j = log_softmax_j(-log m_{s->t}(x_t^j));
+   - "belief" (importance-corrected, docs/design.md): c_t^j = log_softmax_j(-log m_{s->t}(x_t^j));
 3. score = grad_U [log phi_s + sum_t log m_{t->s}] (analytic, through the transposed dynamics map);
-4. Stein direction with an RBF kernel on the control sequences (what is optimized; defect 2 of the reference code)
-   and an Adam step;
+4. Stein direction (paper Eq. 6) with an RBF kernel on the control sequences, i.e. on what is optimized (a kernel
+   on positions that are recomputed from the controls would never repel the controls; docs/design.md), and an
+   Adam step;
 5. roll out the moved particles and evaluate log phi and its gradient there, for the next iteration.
 
 Between control steps the particles are warm-started by shifting one step (`shift`), and the robot executes the
@@ -24,7 +25,8 @@ Two entry points compute the same update:
 the robot-s part of `swarm_step` (tested).
 
 State tensors carry a leading robot dimension B (B = 1 for one robot). Shapes: N particles, T horizon, S state
-dimension, K neighbour slots. Pure torch, no I/O, no globals.
+dimension, K neighbour slots. No I/O: torch holds the state and the numba kernels of `runtime.fused` do the
+arithmetic. The one module-level state is `_WARM`, the dtypes whose kernels `warm_up` has already loaded.
 """
 
 from __future__ import annotations
@@ -32,36 +34,56 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import torch
 
 from runtime.costs import CostWeights, Obstacles, prepare_unary, schedule
 from runtime.dynamics import make_dynamics, pad_step_model
 from runtime.errors import GraphError
-from runtime.fused import move_evaluate, robot_iteration, rollout_unary, swarm_iterations
+from runtime.fused import (
+    Collision,
+    Evaluation,
+    Iterated,
+    Moved,
+    Particles,
+    SteinStep,
+    as_args,
+    move_evaluate,
+    robot_iteration,
+    rollout_unary,
+    swarm_iterations,
+)
 from runtime.optim import AdamState
+from runtime.options import SteinOptions
+from runtime.reference import coefficients as reference_coefficients
 
-WEIGHTINGS = ("uniform", "belief")
+WEIGHTINGS = ("uniform", "belief")  # = MPCConfig.WEIGHTINGS
 
 
 @dataclass(frozen=True)
-class MPCConfig:
+class MPCConfig(SteinOptions):
+    """The planner's settings: the shared Stein options (`runtime.options`; Adam only, the fused kernels
+    implement it) and these."""
+
+    WEIGHTINGS: ClassVar[tuple[str, ...]] = ("uniform", "belief")
+    OPTIMIZERS: ClassVar[tuple[str, ...]] = ("adam",)
+
+    weighting: str = "uniform"
+    step_size: float = 0.01  # Adam's learning rate
     particles: int = 50
     iterations: int = 30  # SVBP iterations per control step
     init_iterations: int = 0  # extra iterations before the first control (the real robots use 15)
     horizon: int = 20
     dt: float = 0.1
     dynamics: str = "double"  # "double" (acceleration control) or "single" (velocity control)
-    lr: float = 0.01  # Adam step size
     init_std: float = 0.5  # initial controls ~ N(0, init_std^2)
-    weighting: str = "uniform"
-    bandwidth: str | float = "median"
     shift_fill: str = "zero"  # the control appended when shifting: "zero" or "last"
     comm_radius: float = 10.0  # robots closer than this (start positions) are neighbours in swarm_step
     costs: CostWeights = field(default_factory=CostWeights)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name in ("particles", "horizon"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
@@ -72,16 +94,12 @@ class MPCConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise GraphError(f"{name} must be an integer >= 0, got {v!r}")
-        for name in ("dt", "lr", "init_std", "comm_radius"):
+        for name in ("dt", "init_std", "comm_radius"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise GraphError(f"{name} must be a finite number > 0, got {v!r}")
-        if self.weighting not in WEIGHTINGS:
-            raise GraphError(f"weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
         if self.shift_fill not in ("zero", "last"):
             raise GraphError(f"shift_fill must be 'zero' or 'last', got {self.shift_fill!r}")
-        if isinstance(self.bandwidth, str) and self.bandwidth != "median":
-            raise GraphError(f"bandwidth must be 'median' or a number > 0, got {self.bandwidth!r}")
         make_dynamics(self.dynamics, self.dt)
 
 
@@ -106,7 +124,7 @@ class NeighbourData(NamedTuple):
 
 
 class Summary(NamedTuple):
-    """One robot's belief summary (design.md "Decentralized SVBP"), without the time stamp and ids."""
+    """One robot's belief summary (docs/design.md, "What robots exchange"), without the time stamp and ids."""
 
     positions: torch.Tensor  # N T+1 2
     log_unary: torch.Tensor  # N
@@ -125,25 +143,27 @@ class Planner:
         self.dtype = dtype
         self.dyn = make_dynamics(config.dynamics, config.dt)
         t = config.horizon
-        self.maps = self.dyn.maps(t, dtype)
-        vel_steps = self.maps.vu.shape[1] // 2
-        self.sch = schedule(config.costs, t, vel_steps, dtype)
+        # both models have T velocities in the cost: v_1..v_T (double integrator) or the controls (single)
+        self.sch = schedule(config.costs, t, t, dtype)
         self.obstacles = (obstacles or Obstacles.make()).to(dtype)
-        self.bandwidth = None if config.bandwidth == "median" else float(config.bandwidth)
+        self.bandwidth = config.fixed_bandwidth
         # numpy views of the constants, for the fused kernels (runtime/fused.py)
         np_ = lambda x: x.contiguous().numpy()  # noqa: E731
         model = pad_step_model(self.dyn.step_model(dtype))
-        self._step_np = (np_(model.a), np_(model.b))
+        self._step_np = (np_(model.a), np_(model.b))  # A, B of x' = A x + B u
         self._vel_is_state = model.vel_is_state
         self._unary_consts = prepare_unary(self.obstacles, config.costs, self.sch, dtype)
+        self._unary_args = as_args(self._unary_consts)
         self._alpha_np = np_(self.sch.alpha)
         self._belief = config.weighting == "belief"
         self._start_cache: tuple = (None, None)
         self._pairs_cache: tuple = (None, None, None)
         w = config.costs
-        self._coll = (self._belief, self._alpha_np, float(w.collision_radius**2), float(w.collision_beta))
-        # Stein move: bandwidth (<= 0: median heuristic), Adam lr, betas, eps
-        self._hyper = (-1.0 if self.bandwidth is None else self.bandwidth, float(config.lr), 0.9, 0.999, 1e-8)
+        self._coll = Collision(self._belief, self._alpha_np, float(w.collision_radius**2), float(w.collision_beta))
+        self._coll_args = as_args(self._coll)
+        h = -1.0 if self.bandwidth is None else self.bandwidth  # <= 0: the kernels' median heuristic
+        self._stein = SteinStep(h, float(config.step_size), *config.betas, float(config.eps))
+        self._stein_args = as_args(self._stein)
 
     # ------------------------------------------------------------------ state handling
 
@@ -171,18 +191,20 @@ class Planner:
         return out
 
     def _pairs(self, mask: torch.Tensor) -> tuple:
-        """The robot pairs a < b of a neighbour mask as numpy index arrays; cached per mask tensor."""
-        if self._pairs_cache[0] is not mask:
+        """The robot pairs a < b of a neighbour mask as numpy index arrays; cached per mask value (each control
+        step builds a new mask tensor, which is almost always equal to the last one)."""
+        cached = self._pairs_cache[0]
+        if cached is None or cached.shape != mask.shape or not torch.equal(cached, mask):
             pairs = torch.triu(mask, diagonal=1).nonzero()  # P 2
-            self._pairs_cache = (mask, pairs[:, 0].contiguous().numpy(), pairs[:, 1].contiguous().numpy())
+            ia, ib = pairs[:, 0].contiguous().numpy(), pairs[:, 1].contiguous().numpy()
+            self._pairs_cache = (mask.clone(), ia, ib)
         return self._pairs_cache[1:]
 
     def evaluate(self, controls: torch.Tensor, start: torch.Tensor, goal: torch.Tensor):
         """Rollout and unary at the particles: `(pos (B, N, 2(T+1)), vel (B, N, 2Tv), log_phi (B, N),
         score_phi = grad_U log phi (B, N, 2T))` (one fused kernel)."""
-        a, b, vel_is_state, start_np, goal_np, consts = self._ev(start, goal)
         u = controls.detach().to(self.dtype).contiguous().numpy()
-        out = rollout_unary(u, start_np, goal_np, a, b, vel_is_state, consts)
+        out = rollout_unary(u, self._ev(start, goal))
         pos, vel, log_phi, score = (torch.from_numpy(x) for x in out)
         return pos, vel, log_phi, score
 
@@ -196,12 +218,12 @@ class Planner:
         """Fresh particles (controls ~ N(0, init_std^2)) for B robots. `neighbour_slots`: K (default B)."""
         start, goal = self._check_states(start, goal)
         c = self.config
-        b = start.shape[0]
-        u = torch.randn((b, c.particles, 2 * c.horizon), generator=gen, dtype=torch.float64).to(self.dtype)
+        n_robots = start.shape[0]
+        u = torch.randn((n_robots, c.particles, 2 * c.horizon), generator=gen, dtype=torch.float64).to(self.dtype)
         u = u * c.init_std
-        k = b if neighbour_slots is None else neighbour_slots
+        n_slots = n_robots if neighbour_slots is None else neighbour_slots
         pos, vel, log_phi, score = self.evaluate(u, start, goal)
-        log_in = u.new_zeros((b, k, c.particles))
+        log_in = u.new_zeros((n_robots, n_slots, c.particles))
         return PlanState(u, start, goal, pos, vel, log_phi, score, log_in, None)
 
     def shift(
@@ -233,33 +255,44 @@ class Planner:
         opt = state.opt
         m, v, t = (torch.zeros_like(x), torch.zeros_like(x), 0) if opt is None else (opt.m[0], opt.v[0], opt.t)
         score = state.score_phi.contiguous().numpy()
-        return x.numpy(), score, m.contiguous().numpy(), v.contiguous().numpy(), t + 1
+        return tuple(Particles(x.numpy(), score, m.contiguous().numpy(), v.contiguous().numpy(), t + 1))
 
     def _ev(self, start: torch.Tensor, goal: torch.Tensor) -> tuple:
-        """The evaluation constants of `runtime.fused.move_evaluate`: (A, B, vel_is_state, start, goal, unary)."""
+        """The evaluation constants of the fused kernels for these start states and goals (an `Evaluation`, as the
+        plain tuple the entry points take)."""
         goal_np = goal.detach().to(self.dtype).contiguous().numpy()
-        return (*self._step_np, self._vel_is_state, self._pad_start(start), goal_np, self._unary_consts)
+        ev = Evaluation(*self._step_np, self._vel_is_state, self._pad_start(start), goal_np, self._unary_args)
+        return tuple(ev)
 
-    def _state(self, state: PlanState, out: tuple, log_in: torch.Tensor, steps: int = 1) -> PlanState:
-        """A new PlanState from the kernels' controls, Adam moments and evaluation (after `steps` Adam steps)."""
-        u, m, v, pos, vel, log_phi, score = (torch.from_numpy(a) for a in out)
-        opt = AdamState([m], [v], (0 if state.opt is None else state.opt.t) + steps)
-        return PlanState(u, state.start, state.goal, pos, vel, log_phi, score, log_in, opt)
+    def _state(self, state: PlanState, moved: Moved, log_in: torch.Tensor, steps: int = 1) -> PlanState:
+        """A new PlanState from the kernels' moved particles and evaluation (after `steps` Adam steps)."""
+        t = torch.from_numpy
+        opt = AdamState([t(moved.m)], [t(moved.v)], (0 if state.opt is None else state.opt.t) + steps)
+        return PlanState(
+            t(moved.controls), state.start, state.goal, t(moved.pos), t(moved.vel), t(moved.log_phi),
+            t(moved.score_phi), log_in, opt,
+        )  # fmt: skip
+
+    def _iterated(self, state: PlanState, out: Iterated, steps: int = 1) -> tuple[PlanState, dict]:
+        return self._state(state, out.moved, torch.from_numpy(out.log_in), steps), {
+            "slabs": out.slabs,
+            "near": out.near,
+        }
 
     def _move(self, state: PlanState, pos_grad: torch.Tensor, log_in: torch.Tensor) -> PlanState:
         """Stein direction + Adam on the controls, then evaluation at the moved particles (one fused call).
 
         pos_grad `(B, N, T, 2)`: the gradient of the incoming log messages in the positions k = 1..T. The score
         is grad_U [log phi + sum_t log m_{t->s}] (the message part through the dynamics map); the Stein direction
-        (paper Eq. stein-op) uses an RBF kernel on the control sequences, i.e. on what is optimized."""
+        (paper Eq. 6) uses an RBF kernel on the control sequences, i.e. on what is optimized."""
         grad = pos_grad.contiguous().numpy()
-        out = move_evaluate(grad, *self._moving(state), self._hyper, self._ev(state.start, state.goal))
-        return self._state(state, out, log_in)
+        moved = move_evaluate(grad, self._moving(state), self._stein_args, self._ev(state.start, state.goal))
+        return self._state(state, moved, log_in)
 
     def trajectories(self, pos: torch.Tensor) -> torch.Tensor:
         """`(B, N, 2(T+1))` flat positions -> `(B, N, T+1, 2)` (a view)."""
-        b, n, _ = pos.shape
-        return pos.view(b, n, -1, 2)
+        n_robots, n_particles, _ = pos.shape
+        return pos.view(n_robots, n_particles, -1, 2)
 
     # ------------------------------------------------------------------ the centralized step
 
@@ -272,13 +305,9 @@ class Planner:
         return mask
 
     def coefficients(self, log_total: torch.Tensor, log_from_receiver: torch.Tensor) -> torch.Tensor:
-        """c^j of sender particles in a message to a receiver: `(..., M), (..., M) -> (..., M)`."""
-        # Normalized over the sender's particles: a message is defined up to a constant, and without this the
-        # constants of a loopy, fully connected graph grow without bound (log m would overflow in ~50 iterations).
-        # Normalized, log m is a log-average of psi in [-sum_k alpha_k, 0], and 0 (to rounding) where no pair is near.
-        if self.config.weighting == "belief":
-            return torch.log_softmax(-log_from_receiver, -1)
-        return torch.log_softmax(log_total - log_from_receiver, -1)
+        """c^j of sender particles in a message to a receiver, readable form (`runtime.reference.coefficients` with
+        this planner's weighting; the fused kernels compute the same): `(..., M), (..., M) -> (..., M)`."""
+        return reference_coefficients(log_total, log_from_receiver, self.config.weighting)
 
     def swarm_step(self, state: PlanState, mask: torch.Tensor | None = None) -> tuple[PlanState, dict]:
         """One synchronous SVBP iteration of all B robots (neighbour slots K = B, slot t = sender t)."""
@@ -289,16 +318,17 @@ class Planner:
     ) -> tuple[PlanState, dict]:
         """`iterations` synchronous SVBP iterations of all B robots in one fused call (the same as calling
         `swarm_step` that often; info sums slabs and near)."""
-        b, n, _ = state.controls.shape
-        if state.log_in.shape[1] != b:
-            raise GraphError(f"swarm state needs {b} neighbour slots, got {state.log_in.shape[1]}")
+        n_robots, n_particles, _ = state.controls.shape
+        if state.log_in.shape[1] != n_robots:
+            raise GraphError(f"swarm state needs {n_robots} neighbour slots, got {state.log_in.shape[1]}")
         if not (isinstance(iterations, int) and iterations >= 1):
             raise GraphError(f"iterations must be an integer >= 1, got {iterations!r}")
         mask = self.neighbour_mask(state) if mask is None else mask
         ia, ib = self._pairs(mask)  # P, P: a < b
         if ia.shape[0] == 0:
             for _ in range(iterations):
-                state = self._move(state, state.pos.new_zeros(b, n, self.config.horizon, 2), state.log_in)
+                no_grad = state.pos.new_zeros(n_robots, n_particles, self.config.horizon, 2)
+                state = self._move(state, no_grad, state.log_in)
             return state, {"slabs": 0, "near": 0}
         # one fused call: per iteration the coefficients and both message directions of every pair, the Stein
         # move and the evaluation
@@ -309,13 +339,12 @@ class Planner:
             state.log_in.contiguous().numpy(),
             ia,
             ib,
-            self._coll,
-            *self._moving(state),
-            self._hyper,
+            self._coll_args,
+            self._moving(state),
+            self._stein_args,
             self._ev(state.start, state.goal),
         )
-        new = self._state(state, out[:7], torch.from_numpy(out[7]), steps=iterations)
-        return new, {"slabs": out[8], "near": out[9]}
+        return self._iterated(state, out, steps=iterations)
 
     # ------------------------------------------------------------------ the per-robot (decentralized) step
 
@@ -327,11 +356,13 @@ class Planner:
         """
         if state.controls.shape[0] != 1:
             raise GraphError(f"robot_step takes one robot's state (B = 1), got B = {state.controls.shape[0]}")
-        k = neighbours.positions.shape[0]
-        t = self.config.horizon
-        n = state.controls.shape[1]
-        if k == 0:
-            return self._move(state, state.pos.new_zeros(1, n, t, 2), state.pos.new_zeros(1, 0, n)), {"slabs": 0}
+        n_neighbours = neighbours.positions.shape[0]
+        horizon = self.config.horizon
+        n_particles = state.controls.shape[1]
+        if n_neighbours == 0:
+            no_grad = state.pos.new_zeros(1, n_particles, horizon, 2)
+            moved = self._move(state, no_grad, state.pos.new_zeros(1, 0, n_particles))
+            return moved, {"slabs": 0, "near": 0}
         self.check_neighbours(neighbours)
         np_ = lambda x: x.detach().to(self.dtype).contiguous().numpy()  # noqa: E731
         # one fused call: coefficients (with the divide-out) and the messages into this robot, move, evaluation
@@ -340,12 +371,12 @@ class Planner:
             np_(neighbours.positions),
             np_(neighbours.log_total),
             np_(neighbours.log_from_receiver),
-            self._coll,
-            *self._moving(state),
-            self._hyper,
+            self._coll_args,
+            self._moving(state),
+            self._stein_args,
             self._ev(state.start, state.goal),
         )
-        return self._state(state, out[:7], torch.from_numpy(out[7])), {"slabs": out[8], "near": out[9]}
+        return self._iterated(state, out)
 
     def check_neighbours(self, nb: NeighbourData) -> None:
         t = self.config.horizon

@@ -13,7 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.swarm import circle_scene, metrics, respawn_agent, run_swarm
+from agent.launcher import respawn_agent, run_swarm
+from agent.metrics import metrics
+from agent.scene import circle_scene
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -58,7 +60,7 @@ def test_two_robot_swarm_reaches_goals(tmp_path):
 
 
 def test_three_robot_swarm_via_cli(tmp_path):
-    """`steinswarm swarm` (default scene: 3 crossing robots) succeeds and writes the issue's JSON and plots."""
+    """`steinswarm swarm` (default scene: 3 crossing robots) succeeds and writes metrics JSON and plots."""
     env = dict(os.environ, PYTHONPATH=str(REPO))
     out = tmp_path / "out"
     proc = subprocess.run(
@@ -112,3 +114,17 @@ def test_neighbour_killed_and_restarted(tmp_path):
         assert r["reached"], r
     status0 = result["agents"][0]
     assert status0["steps"] > 0
+
+
+def test_run_line_prints_zero_as_zero():
+    """The run's report line prints a 0.0 separation or time to goal as 0.0, and inf only for missing values."""
+    from agent.metrics import run_line
+
+    robot = {"min_separation": 0.0, "time_to_goal": 0.0}
+    result = {"scene": "s", "seed": 1, "all_reached": True, "any_collision": True, "robots": [robot, robot]}
+    result["agents"] = [{"step_ms_median": 4.0}, {"step_ms_median": None}]
+    line = run_line(result)
+    assert "min separation 0.00 m" in line and "time to goal 0.0 s" in line and "step median 4.0 ms" in line
+    result["robots"] = [{"min_separation": None, "time_to_goal": None}, {"min_separation": 0.7, "time_to_goal": 2.5}]
+    line = run_line(result)
+    assert "min separation 0.70 m" in line and "time to goal inf s" in line

@@ -111,7 +111,7 @@ def test_missing_glib_is_named_in_one_line(tmp_path: Path) -> None:
     for name, args in commands.items():
         proc = run_without_glib(*STEINSWARM, *args)
         assert proc.returncode == 2, (name, proc.stdout, proc.stderr)
-        assert proc.stderr.strip() == f"steinswarm: error: {expected}", (name, proc.stderr)
+        assert proc.stderr.strip() == f"error: {expected}", (name, proc.stderr)
 
 
 def test_robot_side_imports_no_desktop_packages() -> None:

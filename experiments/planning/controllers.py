@@ -3,7 +3,7 @@
 - `svbp`: SVBP-MPC (`runtime.mpc`), all robots in one batched step (mathematically the per-robot update).
 - `stein`: single-robot Stein MPC: the same planner with no inter-robot factors (a reference, not a baseline
   of the paper).
-- `gabp`: Gaussian BP over control sequences with costs linearized about the mean (`runtime.gabp_mpc`).
+- `gabp`: Gaussian BP over control sequences with costs linearized about the mean (`experiments.planning.gabp`).
 - `orca`, `orca-0.4`: ORCA through PyPI `pyrvo` (RVO2) with a 0.2 m or 0.4 m radius. ORCA returns a velocity; the
   acceleration sent to the double integrator is (v_orca - v) / dt (the simulator clips it to norm 5).
 """
@@ -20,14 +20,6 @@ from experiments.planning.scenes import Scene
 METHODS = ("svbp", "gabp", "orca", "orca-0.4", "stein")
 
 
-def scene_obstacles(scene: Scene):
-    from runtime.costs import Obstacles
-
-    rects = [(o.center, o.size) for o in scene.obstacles if o.shape == "rectangle"]
-    circles = [(o.center, o.radius) for o in scene.obstacles if o.shape == "circle"]
-    return Obstacles.make(rects, circles)
-
-
 class SVBPController:
     def __init__(self, particles: int = 50, iterations: int = 30, stein_only: bool = False, **options):
         self.name = "stein" if stein_only else "svbp"
@@ -39,7 +31,7 @@ class SVBPController:
     def reset(self, scene: Scene, starts: np.ndarray, goals: np.ndarray, seed: int) -> None:
         import torch
 
-        from runtime.costs import CostWeights
+        from runtime.costs import CostWeights, Obstacles
         from runtime.mpc import SVBPMPC, MPCConfig
 
         torch.set_num_threads(1)
@@ -55,7 +47,7 @@ class SVBPController:
             costs=costs,
             **opts,
         )
-        self.mpc = SVBPMPC(cfg, scene_obstacles(scene), seed=seed)
+        self.mpc = SVBPMPC(cfg, Obstacles.from_specs(scene.obstacles), seed=seed)
         self.mpc.reset(torch.as_tensor(starts, dtype=torch.float32), torch.as_tensor(goals, dtype=torch.float32))
 
     def act(self, states: np.ndarray) -> np.ndarray:
