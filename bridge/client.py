@@ -2,7 +2,8 @@
 
     async with BridgeClient("ws://robot2.local:9090", token="s3cret") as client:
         info = await client.call("info")
-        async for msg in client.subscribe("belief", throttle_rate=100):
+        sub = await client.subscribe("belief", throttle_rate=100)
+        async for msg in sub:
             ...
 
 It only moves bytes; frames are built and checked by `bridge.protocol`. When a connection drops, pending
@@ -27,6 +28,12 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 
 from bridge import protocol as p
 
+# Re-exported: every bridge error lives in bridge.errors.
+from bridge.errors import ConnectionLost as ConnectionLost
+from bridge.errors import RequestRefused as RequestRefused
+from bridge.errors import RequestTimeout as RequestTimeout
+from bridge.errors import ServiceFailed as ServiceFailed
+
 log = logging.getLogger("bridge.client")
 
 _TIMED_OUT = object()  # what the request timer resolves an overdue request's future with
@@ -34,26 +41,6 @@ _TIMED_OUT = object()  # what the request timer resolves an overdue request's fu
 # Seconds the background reader keeps reading after something that may bring frames nobody asked for (a timed-out
 # request, a publish without wait, an unsubscribe), when the client has no request_timeout to go by.
 STRAY_WINDOW = 5.0
-
-
-class ConnectionLost(p.BridgeError):
-    """The connection is down (or went down while a request waited for its reply)."""
-
-
-class RequestTimeout(p.BridgeError):
-    """No reply arrived within the request's timeout."""
-
-
-class RequestRefused(p.BridgeError):
-    """The server answered with a `status` error (bad request, unknown name, not authenticated)."""
-
-
-class ServiceFailed(p.BridgeError):
-    """The service ran and reported `result: false`; `values` holds what it sent back."""
-
-    def __init__(self, msg: str, values: Any = None) -> None:
-        super().__init__(msg)
-        self.values = values
 
 
 def normalize_url(url: str) -> str:

@@ -6,12 +6,14 @@ back; it must not import asyncio or websockets (the server and client only move 
 torch (tensors are recognised by duck typing when torch happens to be loaded already).
 
 Errors come in two kinds, after h11: `ProtocolError` means the peer sent something invalid (the text is
-sent back to it in a `status` frame), `UsageError` means the local program misused this API. Both derive
-from `BridgeError`."""
+sent back to it in a `status` frame), `UsageError` means the local program misused this API. Both live in
+`bridge.errors` under `BridgeError` and are re-exported here."""
 
 from __future__ import annotations
 
+import base64
 import itertools
+import json
 import math
 import sys
 import threading
@@ -22,12 +24,13 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from steinswarm.errors import SteinswarmError
+from bridge.errors import BridgeError as BridgeError  # re-exported: every bridge error lives in bridge.errors
+from bridge.errors import ProtocolError, UsageError
 
-# Ops each side accepts (the state machine is small enough to be a pair of tables).
-CLIENT_OPS = ("auth", "subscribe", "unsubscribe", "publish", "call_service")
+# Ops a server sends (what a client accepts); the ops a client sends are the keys of `OPS` below.
 SERVER_OPS = ("publish", "service_response", "status")
 STATUS_LEVELS = ("info", "warning", "error")
+SET_LEVELS = (*STATUS_LEVELS, "none")  # rosbridge set_level: statuses below it are not sent
 
 # Application close codes (4000-4999 are free for the protocol's own errors).
 CLOSE_AUTH_FAILED = 4001
@@ -44,22 +47,6 @@ ARRAY_DTYPES = frozenset(
     ["|b1", "|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<u8", "<i8", "<f2", "<f4", "<f8", "<c8", "<c16"]
 )
 _ARRAY_KEYS = frozenset(["dtype", "shape", "data"])
-
-
-class BridgeError(SteinswarmError):
-    """Base of every error the bridge raises."""
-
-
-class ProtocolError(BridgeError):
-    """The peer sent something invalid; `str(err)` is the hint sent back, `request_id` the offending id."""
-
-    def __init__(self, msg: str, request_id: int | str | None = None) -> None:
-        super().__init__(msg)
-        self.request_id = request_id
-
-
-class UsageError(BridgeError):
-    """The local program misused the bridge API (wrong argument, duplicate name, not connected, ...)."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -216,6 +203,122 @@ def decode(data: bytes | str) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------------------------------
+# JSON frames (rosbridge v2 on text frames): arrays as nested lists, uint8 arrays and bytes as base64
+
+
+def _json_default(obj: Any) -> Any:
+    """json's hook for values it cannot encode itself: arrays, numpy scalars, torch tensors, bytes."""
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(obj, torch.Tensor):
+        obj = obj.detach().cpu().numpy()
+    if isinstance(obj, np.ndarray):
+        if obj.dtype == np.uint8:  # rosbridge sends uint8[] as base64, C order
+            return base64.b64encode(obj.tobytes()).decode("ascii")
+        if obj.dtype.kind not in "biuf":
+            raise UsageError(f"cannot send an array of dtype {obj.dtype} as JSON, expected a real numeric dtype")
+        return obj.tolist()  # nested lists, row-major
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, bytes | bytearray):
+        return base64.b64encode(obj).decode("ascii")
+    if isinstance(obj, tuple | set | frozenset):
+        return list(obj)
+    raise UsageError(f"cannot send a value of type {type(obj).__name__}")
+
+
+# allow_nan=False: NaN and infinity are not JSON, so a frame holding one is refused instead of sent invalid.
+_json_encoder = json.JSONEncoder(default=_json_default, allow_nan=False, separators=(",", ":"), ensure_ascii=False)
+
+
+def encode_json(frame: Mapping[str, Any]) -> str:
+    """Text of one frame as rosbridge JSON; UsageError for values JSON cannot hold (NaN, inf, complex, ...)."""
+    try:
+        return _json_encoder.encode(frame)
+    except ValueError as exc:  # what allow_nan=False raises
+        raise UsageError(f"cannot encode frame as JSON: {exc} (NaN and infinity have no JSON form)") from exc
+    except (TypeError, OverflowError, RecursionError) as exc:
+        raise UsageError(f"cannot encode frame as JSON: {exc}") from exc
+
+
+def _refuse_constant(name: str) -> Any:
+    raise ProtocolError(f"{name} is not a JSON number: NaN and infinity are refused, expected finite numbers")
+
+
+def _json_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ProtocolError(f"number {text[:24]} is out of range, expected a finite double")
+    return value
+
+
+def _json_int(text: str) -> int:
+    value = int(text) if len(text) <= 21 else None
+    if value is None or not -(2**63) <= value < 2**64:
+        raise ProtocolError(f"integer {text[:24]} is out of range, expected -2**63 to 2**64 - 1")
+    return value
+
+
+_json_decoder = json.JSONDecoder(parse_float=_json_float, parse_int=_json_int, parse_constant=_refuse_constant)
+_JSON_TYPES = {dict: "object", list: "array", str: "string", int: "number", float: "number", bool: "bool"}
+
+
+def _too_deep(obj: Any, depth: int) -> bool:
+    if depth > MAX_DEPTH:
+        return True
+    values = obj.values() if type(obj) is dict else obj
+    return any(type(v) in (dict, list) and _too_deep(v, depth + 1) for v in values)
+
+
+def decode_json(data: str) -> dict[str, Any]:
+    """The object in one text frame; raises ProtocolError for invalid JSON, NaN/inf, huge numbers, non-objects."""
+    try:
+        obj = _json_decoder.decode(data)
+    except ProtocolError:
+        raise
+    except json.JSONDecodeError as exc:
+        raise ProtocolError(
+            f"undecodable text frame: expected a binary frame holding msgpack or a text frame holding a JSON "
+            f"object, got invalid JSON ({exc})"
+        ) from None
+    except RecursionError:
+        raise ProtocolError(f"frame: nested deeper than {MAX_DEPTH} levels") from None
+    if type(obj) is not dict:
+        raise ProtocolError(f"frame must be a JSON object, got {_JSON_TYPES.get(type(obj), 'null')}")
+    if _too_deep(obj, 1):
+        request_id = obj.get("id")
+        raise ProtocolError(
+            f"frame: nested deeper than {MAX_DEPTH} levels",
+            request_id if type(request_id) in (int, str) else None,
+        )
+    if obj.get("op") == "subscribe" and obj.get("queue_length") == 0 and type(obj["queue_length"]) is int:
+        del obj["queue_length"]  # rosbridge's default 0 ("no queue"): ours keeps the newest one
+    return obj
+
+
+def bare_name(name: str) -> str:
+    """A topic or service name without its leading `/` (rosbridge clients write `/belief` for `belief`)."""
+    return name[1:] if name[:1] == "/" else name
+
+
+@dataclass(frozen=True)
+class Codec:
+    """One wire encoding: msgpack on binary frames, rosbridge JSON on text frames."""
+
+    name: str
+    encode: Any  # frame -> bytes | str; UsageError for values it cannot hold
+    decode: Any  # bytes | str -> frame; ProtocolError for anything invalid
+
+
+MSGPACK = Codec("msgpack", encode, decode)
+JSON = Codec("json", encode_json, decode_json)
+
+
+def codec_of(data: bytes | str) -> Codec:
+    """The codec of a received frame: text frames are JSON, binary ones msgpack."""
+    return JSON if type(data) is str else MSGPACK
+
+
+# --------------------------------------------------------------------------------------------------
 # Typed ops
 
 
@@ -231,11 +334,31 @@ class Subscribe:
     throttle_rate: float = 0.0  # ms between two messages sent to this client
     queue_length: int = 1
     id: int | str | None = None
+    type: str | None = None  # rosbridge's message type; checked against the topic's when given
 
 
 @dataclass(frozen=True)
 class Unsubscribe:
     topic: str
+    id: int | str | None = None
+
+
+@dataclass(frozen=True)
+class Advertise:
+    topic: str
+    type: str
+    id: int | str | None = None
+
+
+@dataclass(frozen=True)
+class Unadvertise:
+    topic: str
+    id: int | str | None = None
+
+
+@dataclass(frozen=True)
+class SetLevel:
+    level: str
     id: int | str | None = None
 
 
@@ -268,7 +391,7 @@ class Status:
     id: int | str | None = None
 
 
-Request = Auth | Subscribe | Unsubscribe | Publish | CallService
+Request = Auth | Subscribe | Unsubscribe | Advertise | Unadvertise | Publish | CallService | SetLevel
 Reply = Publish | ServiceResponse | Status
 
 
@@ -332,32 +455,116 @@ def _op(frame: Mapping[str, Any], accepted: tuple[str, ...], rid: Any, side: str
     return op
 
 
-def parse_request(frame: Mapping[str, Any]) -> Request:
-    """A validated client-to-server op from a decoded frame; raises ProtocolError naming the problem."""
-    rid = _frame_id(frame)
-    op = _op(frame, CLIENT_OPS, rid, "client")
-    if op == "auth":
-        return Auth(_get(frame, "token", str, rid), rid)
-    if op == "subscribe":
-        throttle = _get(frame, "throttle_rate", (int, float), rid, required=False)
-        throttle = 0.0 if throttle is None else float(throttle)
-        if not (math.isfinite(throttle) and 0 <= throttle <= MAX_THROTTLE_MS):
-            raise ProtocolError(f"subscribe: throttle_rate must be 0 to {MAX_THROTTLE_MS} ms, got {throttle}", rid)
-        length = _get(frame, "queue_length", int, rid, required=False)
-        length = 1 if length is None else length
-        if not 1 <= length <= MAX_QUEUE_LENGTH:
-            raise ProtocolError(f"subscribe: queue_length must be 1 to {MAX_QUEUE_LENGTH}, got {length}", rid)
-        return Subscribe(_name(frame, "topic", rid), throttle, length, rid)
-    if op == "unsubscribe":
-        return Unsubscribe(_name(frame, "topic", rid), rid)
-    if op == "publish":
-        topic = _name(frame, "topic", rid)
-        if "msg" not in frame:
-            raise ProtocolError("publish: missing field 'msg'", rid)
-        return Publish(topic, frame["msg"], rid)
+def _parse_auth(frame: Mapping[str, Any], rid: Any) -> Auth:
+    if "token" not in frame and "mac" in frame:
+        raise ProtocolError(
+            'auth: only token auth is supported, send {"op": "auth", "token": ...}; '
+            "rosauth mac/client/dest/rand fields are not",
+            rid,
+        )
+    return Auth(_get(frame, "token", str, rid), rid)
+
+
+def _parse_subscribe(frame: Mapping[str, Any], rid: Any) -> Subscribe:
+    throttle = _get(frame, "throttle_rate", (int, float), rid, required=False)
+    throttle = 0.0 if throttle is None else float(throttle)
+    if not (math.isfinite(throttle) and 0 <= throttle <= MAX_THROTTLE_MS):
+        raise ProtocolError(f"subscribe: throttle_rate must be 0 to {MAX_THROTTLE_MS} ms, got {throttle}", rid)
+    length = _get(frame, "queue_length", int, rid, required=False)
+    length = 1 if length is None else length
+    if not 1 <= length <= MAX_QUEUE_LENGTH:
+        raise ProtocolError(f"subscribe: queue_length must be 1 to {MAX_QUEUE_LENGTH}, got {length}", rid)
+    if frame.get("fragment_size") is not None:
+        raise ProtocolError(
+            f"subscribe: fragment_size is not supported (messages are never fragmented), "
+            f"got {frame['fragment_size']!r}; leave it out",
+            rid,
+        )
+    compression = frame.get("compression")
+    if compression is not None and not (type(compression) is str and compression == "none"):
+        raise ProtocolError(f"subscribe: compression {compression!r} is not supported, expected 'none'", rid)
+    return Subscribe(_name(frame, "topic", rid), throttle, length, rid, _type_field(frame, rid))
+
+
+def _parse_unsubscribe(frame: Mapping[str, Any], rid: Any) -> Unsubscribe:
+    return Unsubscribe(_name(frame, "topic", rid), rid)
+
+
+def _parse_advertise(frame: Mapping[str, Any], rid: Any) -> Advertise:
+    return Advertise(_name(frame, "topic", rid), _type_field(frame, rid, required=True), rid)
+
+
+def _parse_unadvertise(frame: Mapping[str, Any], rid: Any) -> Unadvertise:
+    return Unadvertise(_name(frame, "topic", rid), rid)
+
+
+def _parse_publish(frame: Mapping[str, Any], rid: Any) -> Publish:
+    topic = _name(frame, "topic", rid)
+    if "msg" not in frame:
+        raise ProtocolError("publish: missing field 'msg'", rid)
+    return Publish(topic, frame["msg"], rid)
+
+
+def _parse_call_service(frame: Mapping[str, Any], rid: Any) -> CallService:
     service = _name(frame, "service", rid)
     args = _get(frame, "args", dict, rid, required=False)
     return CallService(service, {} if args is None else args, rid)
+
+
+def _parse_set_level(frame: Mapping[str, Any], rid: Any) -> SetLevel:
+    level = _get(frame, "level", str, rid)
+    if level not in SET_LEVELS:
+        raise ProtocolError(f"set_level: level must be one of {', '.join(SET_LEVELS)}, got {level!r}", rid)
+    return SetLevel(level, rid)
+
+
+def _type_field(frame: Mapping[str, Any], rid: Any, required: bool = False) -> str | None:
+    kind = _get(frame, "type", str, rid, required=required)
+    if required and not kind:
+        raise ProtocolError(f"{frame['op']}: field 'type' must be a non-empty string", rid)
+    return kind or None
+
+
+@dataclass(frozen=True)
+class Op:
+    """One client op on the wire: the fields it may carry (`?` = optional) and its parser.
+
+    The server's per-connection `Session` handles each op in its method `op_<name>` (checked at import there),
+    so an op is this entry plus that method; both codecs share them."""
+
+    fields: tuple[str, ...]
+    parse: Any  # (frame, request id) -> the typed request; raises ProtocolError
+
+
+OPS: dict[str, Op] = {
+    "auth": Op(("token",), _parse_auth),
+    "subscribe": Op(
+        ("topic", "type?", "throttle_rate?", "queue_length?", "fragment_size?", "compression?"), _parse_subscribe
+    ),
+    "unsubscribe": Op(("topic",), _parse_unsubscribe),
+    "advertise": Op(("topic", "type"), _parse_advertise),
+    "unadvertise": Op(("topic",), _parse_unadvertise),
+    "publish": Op(("topic", "msg"), _parse_publish),
+    "call_service": Op(("service", "args?"), _parse_call_service),
+    "set_level": Op(("level",), _parse_set_level),
+}
+CLIENT_OPS = tuple(OPS)
+
+
+def frame_id(frame: Mapping[str, Any]) -> int | str | None:
+    """The request id of a decoded frame (None when absent); ProtocolError when it is not an int or string."""
+    return _frame_id(frame)
+
+
+def op_name(frame: Mapping[str, Any], rid: Any = None) -> str:
+    """The client op a decoded frame names (a key of `OPS`); ProtocolError otherwise."""
+    return _op(frame, CLIENT_OPS, rid, "client")
+
+
+def parse_request(frame: Mapping[str, Any]) -> Request:
+    """A validated client-to-server op from a decoded frame; raises ProtocolError naming the problem."""
+    rid = _frame_id(frame)
+    return OPS[_op(frame, CLIENT_OPS, rid, "client")].parse(frame, rid)
 
 
 def parse_reply(frame: Mapping[str, Any]) -> Reply:
@@ -384,6 +591,14 @@ def to_frame(op: Request | Reply) -> dict[str, Any]:
     elif isinstance(op, Subscribe):
         frame = {"op": "subscribe", "topic": op.topic, "throttle_rate": op.throttle_rate}
         frame["queue_length"] = op.queue_length
+        if op.type is not None:
+            frame["type"] = op.type
+    elif isinstance(op, Advertise):
+        frame = {"op": "advertise", "topic": op.topic, "type": op.type}
+    elif isinstance(op, Unadvertise):
+        frame = {"op": "unadvertise", "topic": op.topic}
+    elif isinstance(op, SetLevel):
+        frame = {"op": "set_level", "level": op.level}
     elif isinstance(op, Unsubscribe):
         frame = {"op": "unsubscribe", "topic": op.topic}
     elif isinstance(op, Publish):
@@ -401,9 +616,11 @@ def to_frame(op: Request | Reply) -> dict[str, Any]:
     return frame
 
 
-def status_frame(msg: str, level: str = "error", request_id: int | str | None = None) -> bytes:
+def status_frame(
+    msg: str, level: str = "error", request_id: int | str | None = None, codec: Codec = MSGPACK
+) -> bytes | str:
     """Encoded `status` frame: what the server sends back for a problem (or `ok` acknowledgements)."""
-    return encode(to_frame(Status(level, msg, request_id)))
+    return codec.encode(to_frame(Status(level, msg, request_id)))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -430,8 +647,11 @@ class Schema:
     required: Mapping[str, Any] = field(default_factory=dict)
     optional: Mapping[str, Any] = field(default_factory=dict)
 
-    def check(self, value: Any, where: str) -> dict[str, Any]:
-        """`value` if it fits the schema (ints promoted where floats are asked for); else ProtocolError."""
+    def check(self, value: Any, where: str, from_json: bool = False) -> dict[str, Any]:
+        """`value` if it fits the schema (ints promoted where floats are asked for); else ProtocolError.
+
+        from_json: the value came in a JSON frame, so `Array` fields may arrive as nested lists (uint8 ones
+        also as base64 text) and are converted; msgpack senders must send arrays."""
         if not isinstance(value, dict):
             raise ProtocolError(f"{where} must be a map, got {_type_name(value)}")
         unknown = [k for k in value if k not in self.required and k not in self.optional]
@@ -442,10 +662,10 @@ class Schema:
         for key, kind in self.required.items():
             if key not in value:
                 raise ProtocolError(f"{where}: missing field '{key}'")
-            out[key] = _check_value(value[key], kind, f"{where}.{key}")
+            out[key] = _check_value(value[key], kind, f"{where}.{key}", from_json)
         for key, kind in self.optional.items():
             if key in value:
-                out[key] = _check_value(value[key], kind, f"{where}.{key}")
+                out[key] = _check_value(value[key], kind, f"{where}.{key}", from_json)
         return out
 
     def describe(self) -> dict[str, str]:
@@ -462,8 +682,26 @@ def _describe(kind: Any) -> str:
     return getattr(kind, "__name__", str(kind))
 
 
-def _check_value(value: Any, kind: Any, where: str) -> Any:
+def _array_from_json(value: list | str, kind: Array, where: str) -> np.ndarray:
+    """An array from its JSON form: nested lists in row-major order, or base64 text for uint8."""
+    if isinstance(value, str):
+        try:
+            return np.frombuffer(base64.b64decode(value, validate=True), np.uint8).copy()
+        except ValueError as exc:
+            raise ProtocolError(f"{where}: not valid base64 for a uint8 array ({exc})") from None
+    try:
+        arr = np.array(value, dtype=kind.dtype)
+    except (ValueError, TypeError, OverflowError) as exc:
+        raise ProtocolError(f"{where}: expected nested lists of numbers of equal lengths ({exc})") from None
+    if arr.dtype.kind not in "biuf":
+        raise ProtocolError(f"{where}: expected nested lists of numbers, got elements of type {arr.dtype}")
+    return arr
+
+
+def _check_value(value: Any, kind: Any, where: str, from_json: bool = False) -> Any:
     if isinstance(kind, Array):
+        if from_json and (type(value) is list or (type(value) is str and kind.dtype == "|u1")):
+            value = _array_from_json(value, kind, where)
         if not isinstance(value, np.ndarray):
             raise ProtocolError(f"{where} must be an array, got {_type_name(value)}")
         if kind.dtype is not None and value.dtype.str != kind.dtype:

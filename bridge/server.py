@@ -1,10 +1,12 @@
-"""The bridge's asyncio websocket server: topics, services, auth and bounded per-client queues.
+"""The bridge's asyncio websocket server: the I/O pump around `bridge.session`.
 
-It only moves bytes: every frame is decoded and validated by `bridge.protocol`, every reply is encoded
-there. Each connection has one reader (this module's handler) and one writer task, the only code that sends
-on the socket. Subscriptions are per-client, per-topic deques that keep the newest `queue_length` frames,
-so a client that never reads costs at most its queues plus websockets' bounded write buffer; control
-replies are bounded too, because the reader stops reading while they pile up.
+All protocol policy (auth, subscriptions and their keep-newest queues, throttling, replies, handler calls) lives
+in the pure `Session`, one per connection; this module reads frames into it, sends what it hands out and sleeps
+until its next wake-up. Binary frames are msgpack, text frames rosbridge v2 JSON, on the same port. Each
+connection has one reader (this module's handler) and one writer task; only one of them sends at a time (the
+reader sends replies itself when the writer is idle, saving a task wake-up per call). A client that never reads
+costs at most its queues plus websockets' bounded write buffer; the reader stops reading it while replies or
+handler calls pile up (`Session.paused`).
 
     server = BridgeServer("127.0.0.1", 9090, token="s3cret", info={"robot_id": 2})
     server.add_topic("belief", "steinswarm/Belief")
@@ -19,13 +21,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import hmac
-import inspect
 import itertools
 import logging
 import socket
-import time
-from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,73 +32,28 @@ from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 from bridge import protocol as p
-from steinswarm import PROTOCOL_VERSION, __version__
+from bridge import services
+from bridge.errors import ServiceError as ServiceError  # re-exported: every bridge error lives in bridge.errors
+from bridge.session import CONTROL_LIMIT as CONTROL_LIMIT
+from bridge.session import MAX_IN_FLIGHT as MAX_IN_FLIGHT
+from bridge.session import Close, Endpoint, Pending, Service, Session, Topic
 
 log = logging.getLogger("bridge.server")
 
 Handler = Callable[[Any], Any | Awaitable[Any]]
 
-# A reader pauses while this many replies wait to be written; with MAX_IN_FLIGHT service calls per client this
-# bounds what a client that sends requests but never reads replies can make the server hold.
-CONTROL_LIMIT = 32
-MAX_IN_FLIGHT = 16
 
-
-class ServiceError(p.BridgeError):
-    """Raised by a service handler for an expected failure: the caller gets `result: false`."""
-
-
-@dataclass
-class _Topic:
-    name: str
-    type: str
-    writable: bool
-    handler: Handler | None
-    schema: p.Schema | None
-    description: str
-
-
-@dataclass
-class _Service:
-    name: str
-    handler: Handler
-    commanding: bool
-    args: p.Schema | None
-    description: str
-    is_async: bool = False  # inspect.iscoroutinefunction(handler), asked once instead of on every call
-
-
-@dataclass
-class _Subscription:
-    queue: deque[bytes]
-    throttle_s: float
-    next_send: float = 0.0
-    sent: int = 0
-    dropped: int = 0
-
-
-@dataclass
+@dataclass(eq=False)
 class _Connection:
-    cid: str
+    """The asyncio side of one connection; its protocol state is `session`."""
+
+    session: Session
     ws: ServerConnection
-    authed: bool
-    subs: dict[str, _Subscription] = field(default_factory=dict)
-    control: deque[bytes | tuple[int, str]] = field(default_factory=deque)
-    wake: asyncio.Event = field(default_factory=asyncio.Event)
-    space: asyncio.Event = field(default_factory=asyncio.Event)
-    in_flight: asyncio.Semaphore = field(default_factory=lambda: asyncio.Semaphore(MAX_IN_FLIGHT))
+    wake: asyncio.Event = field(default_factory=asyncio.Event)  # the writer has something to look at
+    space: asyncio.Event = field(default_factory=asyncio.Event)  # the session may have stopped being paused
     tasks: set[asyncio.Task] = field(default_factory=set)
-    closing: bool = False
-    sending: bool = False  # a send is in progress (writer or an inline reply): one writer at a time
-    writer_parked: bool = False  # the writer waits for an inline reply's send to finish
-
-    def enqueue(self, frame: bytes | tuple[int, str]) -> None:
-        self.control.append(frame)
-        self.wake.set()
-
-    def queued_bytes(self) -> int:
-        subs = sum(len(f) for s in self.subs.values() for f in s.queue)
-        return subs + sum(len(f) for f in self.control if isinstance(f, bytes))
+    sending: bool = False  # the reader or the writer is sending: one at a time
+    writer_parked: bool = False  # the writer waits for the reader's send to finish
 
 
 class BridgeServer:
@@ -112,7 +65,7 @@ class BridgeServer:
         work without auth.
     host: 127.0.0.1 by default; pass "0.0.0.0" (or "::") explicitly to serve other machines.
     port: 0 picks a free port; `server.port` is the bound one after `start()`.
-    max_size: largest accepted frame in bytes; bigger frames close the connection with 1009.
+    max_size: largest accepted frame in bytes (binary or text); bigger frames close the connection with 1009.
     info: extra fields for the `info` service (e.g. {"robot_id": 3}).
     """
 
@@ -143,15 +96,12 @@ class BridgeServer:
         self.ping_interval, self.ping_timeout, self.write_limit = ping_interval, ping_timeout, write_limit
         self.close_timeout = close_timeout
         self.info = {"hostname": socket.gethostname(), **(info or {})}
-        self._topics: dict[str, _Topic] = {}
-        self._services: dict[str, _Service] = {}
+        self.endpoint = Endpoint(token, public_read)
         self._conns: dict[str, _Connection] = {}
         self._ids = itertools.count(1)
         self._server: Server | None = None
         self._published = 0
-        self.add_service("list", self._list, description="topics and services with their types")
-        self.add_service("info", self._info, description="robot id, hostname, software and protocol version")
-        self.add_service("time", self._time, description="server clock in microseconds since the Unix epoch")
+        services.register(self)
 
     # -- registration (the agent's API) ---------------------------------------------------------------------
 
@@ -165,19 +115,13 @@ class BridgeServer:
         schema: p.Schema | None = None,
         description: str = "",
     ) -> None:
-        """Offer a topic. Writable topics need `handler(msg)` (sync or async), called per client publish.
+        """Offer a topic of message type `type` (a schema name such as `steinswarm/BeliefSummary`).
 
-        `schema` checks client publishes before the handler sees them. A client's publish reaches only the
-        handler; the handler calls `server.publish` if subscribers should see it too.
+        Writable topics need `handler(msg)` (sync or async), called per client publish. `schema` checks client
+        publishes before the handler sees them. A client's publish reaches only the handler; the handler calls
+        `server.publish` if subscribers should see it too. Clients may write the name with a leading `/`.
         """
-        _check_name(name, "topic")
-        if name in self._topics:
-            raise p.UsageError(f"topic {name!r} is already registered")
-        if writable and handler is None:
-            raise p.UsageError(f"writable topic {name!r} needs a handler")
-        if not writable and handler is not None:
-            raise p.UsageError(f"topic {name!r} has a handler but is not writable")
-        self._topics[name] = _Topic(name, type, writable, handler, schema, description)
+        self.endpoint.add_topic(Topic(name, type, writable, handler, schema, description))
 
     def add_service(
         self,
@@ -187,39 +131,28 @@ class BridgeServer:
         commanding: bool = False,
         args: p.Schema | None = None,
         description: str = "",
+        type: str | None = None,
     ) -> None:
         """Offer a service: `handler(args: dict)` (sync or async) returns the response values.
 
         Commanding services (those that move a robot or change its state) need auth when a token is set.
         The handler raises `ServiceError` for an expected failure (`result: false`) and `ProtocolError`
         for bad arguments (a `status` error); any other exception is logged and reported as an internal error.
+        `type` is the service type rosapi reports (default `steinswarm/<Name>`).
         """
-        _check_name(name, "service")
-        if name in self._services:
-            raise p.UsageError(f"service {name!r} is already registered")
-        if not callable(handler):
-            raise p.UsageError(f"handler of service {name!r} is not callable")
-        self._services[name] = _Service(
-            name, handler, commanding, args, description, inspect.iscoroutinefunction(handler)
-        )
+        kind = type or "steinswarm/" + "".join(part.capitalize() for part in str(name).replace("/", "_").split("_"))
+        self.endpoint.add_service(Service(name, handler, commanding, args, description, kind))
 
     def publish(self, topic: str, msg: Any) -> int:
         """Queue `msg` for each subscriber of `topic` (dropping its oldest); returns the subscriber count."""
-        if topic not in self._topics:
+        if topic not in self.endpoint.topics:
             raise p.UsageError(f"unknown topic {topic!r}; add_topic() it first")
-        frame = None
+        cache: dict[tuple[str, str], bytes | str] = {}  # one encoding per codec and spelling, shared
         count = 0
         for conn in self._conns.values():
-            sub = conn.subs.get(topic)
-            if sub is None:
-                continue
-            if frame is None:  # encoded once, shared by every subscriber
-                frame = p.encode({"op": "publish", "topic": topic, "msg": msg})
-            if len(sub.queue) == sub.queue.maxlen:
-                sub.dropped += 1
-            sub.queue.append(frame)
-            conn.wake.set()
-            count += 1
+            if conn.session.offer(topic, msg, cache):
+                conn.wake.set()
+                count += 1
         self._published += 1
         return count
 
@@ -275,18 +208,20 @@ class BridgeServer:
         clients = {}
         for cid, conn in self._conns.items():
             transport = conn.ws.transport
+            session = conn.session
             clients[cid] = {
-                "queued_bytes": conn.queued_bytes(),
+                "queued_bytes": session.queued_bytes(),
                 "transport_bytes": transport.get_write_buffer_size() if transport is not None else 0,
-                "control_frames": len(conn.control),
+                "control_frames": len(session.control),
                 "subscriptions": {
-                    t: {"queued": len(s.queue), "sent": s.sent, "dropped": s.dropped} for t, s in conn.subs.items()
+                    t: {"queued": len(s.queue), "sent": s.sent, "dropped": s.dropped, "codec": s.codec.name}
+                    for t, s in session.subs.items()
                 },
             }
         total = sum(c["queued_bytes"] + c["transport_bytes"] for c in clients.values())
         return {"clients": clients, "total_queued_bytes": total, "published": self._published}
 
-    # -- one connection ----------------------------------------------------------------------------
+    # -- one connection: the pump ------------------------------------------------------------------
 
     async def _handle(self, ws: ServerConnection) -> None:
         cid = f"c{next(self._ids)}"
@@ -295,22 +230,31 @@ class BridgeServer:
             log.warning("[%s] refused %s: %d clients already", cid, peer, len(self._conns))
             await ws.close(p.CLOSE_SERVER_FULL, "server full")
             return
-        conn = _Connection(cid, ws, authed=self.token is None)
-        conn.space.set()
+        conn = _Connection(Session(self.endpoint, cid), ws)
+        session = conn.session
         self._conns[cid] = conn
         log.info("[%s] connected from %s", cid, peer)
+        loop = asyncio.get_running_loop()
         writer = asyncio.create_task(self._writer(conn), name=f"bridge-writer-{cid}")
         try:
             # recv() in a loop rather than `async for`: the async generator around it cost a few us per frame.
-            # The loop ends with ConnectionClosed, or with a break once this connection is being closed.
-            while True:
-                await self._receive(conn, await ws.recv())
-                if conn.closing:
-                    break
-                while len(conn.control) >= CONTROL_LIMIT:
+            while not session.closing:
+                data = await ws.recv()
+                for pending in session.receive(data, loop.time()):
+                    task = loop.create_task(self._run(conn, pending))
+                    conn.tasks.add(task)
+                    task.add_done_callback(conn.tasks.discard)
+                if conn.sending:  # the writer is on the wire; it takes the replies next
+                    conn.wake.set()
+                elif session.control:
+                    # Reply at once from here: saves the writer task's wake-up, about a quarter of a call's
+                    # round trip. Awaiting the send also applies the client's backpressure to its own requests.
+                    await self._flush(conn)
+                while session.paused:
                     conn.space.clear()
                     await conn.space.wait()
-            await writer  # flushes the last status and closes with the queued code
+            conn.wake.set()
+            await writer  # flushes the last status and closes with the queued code (unless the reader did)
         except ConnectionClosed:
             pass
         finally:
@@ -321,59 +265,32 @@ class BridgeServer:
             await asyncio.gather(writer, *conn.tasks, return_exceptions=True)
             log.info("[%s] closed (%s %s)", cid, ws.close_code, ws.close_reason or "")
 
-    async def _writer(self, conn: _Connection) -> None:
-        """The only code that sends on this connection: control replies first, then ready subscriptions."""
-        loop = asyncio.get_running_loop()
-        ws = conn.ws
+    async def _run(self, conn: _Connection, pending: Pending) -> None:
+        """Await a handler's awaitable and hand the outcome to the session."""
         try:
-            while True:
-                conn.wake.clear()
-                if conn.sending:  # an inline reply is on the wire; it wakes us when done
-                    conn.writer_parked = True
-                    try:
-                        await conn.wake.wait()
-                    finally:
-                        conn.writer_parked = False
-                    continue
-                if conn.control:
-                    item = conn.control.popleft()
-                    if len(conn.control) < CONTROL_LIMIT:
-                        conn.space.set()
-                    if isinstance(item, tuple):
-                        await ws.close(*item)
-                        return
-                    await self._send(conn, item)
-                    continue
-                now = loop.time()
-                ready, wait = None, None
-                for topic, sub in conn.subs.items():
-                    if not sub.queue:
-                        continue
-                    if sub.next_send <= now:
-                        ready = topic
-                        break
-                    wait = sub.next_send - now if wait is None else min(wait, sub.next_send - now)
-                if ready is not None:
-                    sub = conn.subs.pop(ready)
-                    conn.subs[ready] = sub  # to the back: round robin between busy topics
-                    frame = sub.queue.popleft()
-                    sub.next_send = now + sub.throttle_s
-                    sub.sent += 1
-                    await self._send(conn, frame)
-                    continue
-                if wait is None:
-                    await conn.wake.wait()
-                else:
-                    with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(conn.wake.wait(), wait)
-        except ConnectionClosed:
-            pass
+            result, exc = await pending.awaitable, None
+        except asyncio.CancelledError:
+            raise
+        except Exception as err:
+            result, exc = None, err
+        conn.session.finish(pending, result, exc)
+        conn.space.set()
+        conn.wake.set()
 
-    @staticmethod
-    async def _send(conn: _Connection, data: bytes) -> None:
+    async def _flush(self, conn: _Connection) -> bool:
+        """Send everything the session has due; False once the connection is closed by a queued `Close`."""
+        loop = asyncio.get_running_loop()
+        ws, session = conn.ws, conn.session
         conn.sending = True
         try:
-            await conn.ws.send(data)
+            while frames := session.frames_to_send(loop.time()):
+                conn.space.set()
+                for frame in frames:
+                    if isinstance(frame, Close):
+                        await ws.close(frame.code, frame.reason)
+                        return False
+                    await ws.send(frame)
+            return True
         finally:
             conn.sending = False
             # Only a writer parked behind this send needs waking: anything queued meanwhile woke it already, and
@@ -381,201 +298,29 @@ class BridgeServer:
             if conn.writer_parked:
                 conn.wake.set()
 
-    async def _reply(self, conn: _Connection, data: bytes) -> None:
-        """Send a service response at once when nothing else is queued or on the wire (saves the writer task's
-        wake-up, about a quarter of a call's round trip); otherwise queue it behind what is there, in order.
-        Awaiting the send here also applies the client's backpressure to its own requests."""
-        if conn.control or conn.sending or conn.closing:
-            conn.enqueue(data)
-            return
-        with contextlib.suppress(ConnectionClosed):
-            await self._send(conn, data)
-
-    def _error(self, conn: _Connection, msg: str, request_id: Any = None, level: str = "error") -> None:
-        log.debug("[%s] %s: %s", conn.cid, level, msg)
-        conn.enqueue(p.status_frame(msg, level, request_id))
-
-    def _ok(self, conn: _Connection, request_id: Any) -> None:
-        if request_id is not None:
-            conn.enqueue(p.status_frame("ok", "info", request_id))
-
-    async def _receive(self, conn: _Connection, data: bytes | str) -> None:
+    async def _writer(self, conn: _Connection) -> None:
+        """Sends what the reader does not: subscription frames, async replies, throttled frames when due."""
+        loop = asyncio.get_running_loop()
+        session = conn.session
         try:
-            await self._dispatch(conn, data)
-        except Exception as exc:  # a bug here must cost one reply, never the connection
-            log.exception("[%s] internal error handling a frame", conn.cid)
-            self._error(conn, f"internal error: {type(exc).__name__}: {exc}")
-
-    async def _dispatch(self, conn: _Connection, data: bytes | str) -> None:
-        try:
-            req = p.parse_request(p.decode(data))
-        except p.ProtocolError as exc:
-            self._error(conn, str(exc), exc.request_id)
-            return
-        if isinstance(req, p.Auth):
-            self._auth(conn, req)
-            return
-        denied = self._denied(conn, req)
-        if denied:
-            self._error(conn, denied, req.id)
-            return
-        if isinstance(req, p.Subscribe):
-            self._subscribe(conn, req)
-        elif isinstance(req, p.Unsubscribe):
-            if conn.subs.pop(req.topic, None) is None:
-                self._error(conn, f"not subscribed to {req.topic!r}", req.id, level="warning")
-            else:
-                self._ok(conn, req.id)
-        elif isinstance(req, p.Publish):
-            await self._client_publish(conn, req)
-        else:
-            await self._call(conn, req)
-
-    def _auth(self, conn: _Connection, req: p.Auth) -> None:
-        if self.token is None or hmac.compare_digest(req.token.encode(), self.token.encode()):
-            conn.authed = True
-            self._ok(conn, req.id)
-            return
-        log.warning("[%s] auth failed from %s", conn.cid, conn.ws.remote_address)
-        self._error(conn, "auth failed: wrong token", req.id)
-        conn.enqueue((p.CLOSE_AUTH_FAILED, "auth failed"))
-        conn.closing = True
-
-    def _denied(self, conn: _Connection, req: p.Request) -> str | None:
-        """Why this request needs auth first, or None."""
-        if conn.authed:
-            return None
-        if isinstance(req, p.Publish):
-            commanding = True
-        elif isinstance(req, p.CallService):
-            service = self._services.get(req.service)
-            commanding = service is not None and service.commanding
-        else:
-            commanding = False
-        if commanding or not self.public_read:
-            what = req.service if isinstance(req, p.CallService) else req.topic
-            op = p.to_frame(req)["op"]
-            return f"not authenticated: send auth with the token before {op} {what!r}"
-        return None
-
-    def _subscribe(self, conn: _Connection, req: p.Subscribe) -> None:
-        if req.topic not in self._topics:
-            self._error(conn, f"unknown topic {req.topic!r}, known topics: {_names(self._topics)}", req.id)
-            return
-        old = conn.subs.get(req.topic)
-        queue = deque(old.queue if old else (), maxlen=req.queue_length)
-        conn.subs[req.topic] = _Subscription(queue, req.throttle_rate / 1000.0)
-        self._ok(conn, req.id)
-
-    async def _client_publish(self, conn: _Connection, req: p.Publish) -> None:
-        topic = self._topics.get(req.topic)
-        if topic is None:
-            self._error(conn, f"unknown topic {req.topic!r}, known topics: {_names(self._topics)}", req.id)
-            return
-        if not topic.writable:
-            self._error(conn, f"topic {req.topic!r} is read-only", req.id)
-            return
-        try:
-            msg = topic.schema.check(req.msg, f"msg for {req.topic}") if topic.schema else req.msg
-            result = topic.handler(msg)
-            if inspect.isawaitable(result):
-                await result
-        except p.ProtocolError as exc:
-            self._error(conn, str(exc), req.id)
-            return
-        except Exception as exc:
-            log.exception("[%s] handler of topic %r failed", conn.cid, req.topic)
-            self._error(conn, f"handler of topic {req.topic!r} failed: {exc}", req.id)
-            return
-        self._ok(conn, req.id)
-
-    async def _call(self, conn: _Connection, req: p.CallService) -> None:
-        service = self._services.get(req.service)
-        if service is None:
-            self._error(conn, f"unknown service {req.service!r}, known services: {_names(self._services)}", req.id)
-            return
-        try:
-            args = service.args.check(req.args, f"args for {req.service}") if service.args else req.args
-        except p.ProtocolError as exc:
-            self._error(conn, str(exc), req.id)
-            return
-        if not service.is_async:
-            # A sync handler blocks the loop either way: running it inline saves a task per call.
-            await self._run_service(conn, service, args, req.id, inline=True)
-            return
-        await conn.in_flight.acquire()
-        task = asyncio.create_task(self._run_service(conn, service, args, req.id))
-        conn.tasks.add(task)
-        task.add_done_callback(conn.tasks.discard)
-
-    async def _run_service(
-        self, conn: _Connection, service: _Service, args: dict, request_id: Any, inline: bool = False
-    ) -> None:
-        try:
-            values = service.handler(args)
-            if inspect.isawaitable(values):
-                values = await values
-            frame = {"op": "service_response", "service": service.name, "result": True, "values": values}
-        except p.ProtocolError as exc:
-            self._error(conn, str(exc), request_id)
-            return
-        except ServiceError as exc:
-            frame = _failed(service.name, str(exc))
-        except Exception as exc:
-            log.exception("[%s] service %r failed", conn.cid, service.name)
-            frame = _failed(service.name, f"internal error: {type(exc).__name__}: {exc}")
-        finally:
-            if not inline:
-                conn.in_flight.release()
-        if request_id is not None:
-            frame["id"] = request_id
-        try:
-            data = p.encode(frame)
-        except p.UsageError as exc:
-            log.error("[%s] service %r returned an unsendable value: %s", conn.cid, service.name, exc)
-            data = p.encode({**_failed(service.name, f"internal error: {exc}"), "id": request_id})
-        await self._reply(conn, data)
-
-    # -- built-in services -------------------------------------------------------------------------
-
-    def _list(self, args: dict) -> dict[str, Any]:
-        topics = [
-            {"name": t.name, "type": t.type, "writable": t.writable, "description": t.description}
-            | ({"schema": t.schema.describe()} if t.schema else {})
-            for t in self._topics.values()
-        ]
-        services = [
-            {"name": s.name, "commanding": s.commanding, "description": s.description}
-            | ({"args": s.args.describe()} if s.args else {})
-            for s in self._services.values()
-        ]
-        return {"topics": topics, "services": services}
-
-    def _info(self, args: dict) -> dict[str, Any]:
-        return {
-            "robot_id": None,
-            **self.info,
-            "software_version": __version__,
-            "protocol_version": PROTOCOL_VERSION,
-            "auth_required": self.token is not None,
-            "public_read": self.public_read,
-            "max_size": self.max_size,
-        }
-
-    def _time(self, args: dict) -> dict[str, Any]:
-        return {"utime": time.time_ns() // 1000}
-
-
-def _failed(service: str, msg: str) -> dict[str, Any]:
-    return {"op": "service_response", "service": service, "result": False, "values": {"error": msg}}
-
-
-def _check_name(name: Any, what: str) -> None:
-    if not (isinstance(name, str) and 0 < len(name) <= p.MAX_NAME_LENGTH):
-        raise p.UsageError(f"{what} name must be a string of 1 to {p.MAX_NAME_LENGTH} characters, got {name!r}")
-
-
-def _names(table: dict[str, Any], limit: int = 12) -> str:
-    names = list(table)
-    shown = ", ".join(names[:limit])
-    return shown + (f", ... ({len(names)} in all)" if len(names) > limit else "") if names else "none"
+            while True:
+                conn.wake.clear()
+                if conn.sending:  # the reader is sending replies; it wakes us when done
+                    conn.writer_parked = True
+                    try:
+                        await conn.wake.wait()
+                    finally:
+                        conn.writer_parked = False
+                    continue
+                if not await self._flush(conn):
+                    return
+                if session.closing:
+                    return
+                due = session.next_wakeup()
+                if due is None:
+                    await conn.wake.wait()
+                else:
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(conn.wake.wait(), max(0.0, due - loop.time()))
+        except ConnectionClosed:
+            pass

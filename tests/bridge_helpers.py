@@ -24,7 +24,9 @@ async def send(ws: ClientConnection, frame: Any) -> None:
 
 
 async def recv(ws: ClientConnection, timeout: float = 20 * UNIT) -> dict[str, Any]:
-    return p.decode(await asyncio.wait_for(ws.recv(), timeout))
+    """The next frame, decoded with the codec of its kind (text frames are JSON, binary ones msgpack)."""
+    data = await asyncio.wait_for(ws.recv(), timeout)
+    return p.codec_of(data).decode(data)
 
 
 async def rpc(ws: ClientConnection, frame: Any, timeout: float = 20 * UNIT) -> dict[str, Any]:

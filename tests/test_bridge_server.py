@@ -411,7 +411,7 @@ async def test_fuzz_thousands_of_frames_server_still_answers():
 
         async def reader():
             async for data in ws:
-                frame = p.decode(data)
+                frame = p.codec_of(data).decode(data)  # text frames are answered in JSON
                 replies.append(frame)
                 if frame.get("id") == "final":
                     done.set()

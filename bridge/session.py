@@ -1,0 +1,419 @@
+"""One client connection of a bridge server, without I/O: auth, subscriptions, queues, throttle, requests in flight.
+
+A `Session` is fed every frame the client sends (`receive(data, now)`), hands out what should go on the wire
+(`frames_to_send(now)`) and says when a throttled subscription becomes ready (`next_wakeup()`). It never touches
+a socket, an event loop or a clock (`now` is passed in, in whatever unit of seconds the caller's clock has), so
+the server's policy is tested without sockets; `bridge.server` is the asyncio pump around it.
+
+Binary frames are msgpack, text frames rosbridge v2 JSON: the session picks the codec per frame, answers in the
+codec of the request and delivers a subscription in the codec it was made in. Both codecs share one op table:
+each entry of `protocol.OPS` (the fields and the parser) is handled here by the method `op_<name>`.
+
+Handlers registered on the server are called from here. A handler that returns an awaitable (an async function)
+is handed back from `receive` as `Pending` work: the I/O layer awaits `pending.awaitable` and reports the outcome
+with `finish(pending, result, exc)`, which queues the reply. This module must not import asyncio or websockets."""
+
+from __future__ import annotations
+
+import hmac
+import inspect
+import logging
+from collections import deque
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+from bridge import protocol as p
+from bridge.errors import ProtocolError, ServiceError, UsageError
+
+log = logging.getLogger("bridge.server")
+
+Handler = Callable[[Any], Any | Awaitable[Any]]
+
+# Reading from a client pauses while this many replies wait to be sent, or while this many of its handler calls
+# run: that bounds what a client that sends requests but never reads replies can make the server hold.
+CONTROL_LIMIT = 32
+MAX_IN_FLIGHT = 16
+
+# rosbridge's set_level: statuses below the level are not sent. A JSON client starts at "error" like rosbridge
+# (roslibpy has no handler for status frames), a msgpack one at "info" (acknowledgements of requests with an id).
+_RANK = {"info": 0, "warning": 1, "error": 2, "none": 3}
+_DEFAULT_RANK = {"msgpack": 0, "json": 2}
+
+
+@dataclass
+class Topic:
+    name: str
+    type: str
+    writable: bool
+    handler: Handler | None
+    schema: p.Schema | None
+    description: str
+
+
+@dataclass
+class Service:
+    name: str
+    handler: Handler
+    commanding: bool
+    args: p.Schema | None
+    description: str
+    type: str
+
+
+class Endpoint:
+    """What a server offers, shared by all its sessions: topics, services, the token and the read policy.
+
+    Names are looked up without a leading `/`, so `/belief` and `belief` are the same topic."""
+
+    def __init__(self, token: str | None = None, public_read: bool = False) -> None:
+        self.token, self.public_read = token, public_read
+        self.topics: dict[str, Topic] = {}
+        self.services: dict[str, Service] = {}
+
+    def add_topic(self, topic: Topic) -> None:
+        _check_name(topic.name, "topic")
+        if topic.name in self.topics:
+            raise UsageError(f"topic {topic.name!r} is already registered")
+        if topic.writable and topic.handler is None:
+            raise UsageError(f"writable topic {topic.name!r} needs a handler")
+        if not topic.writable and topic.handler is not None:
+            raise UsageError(f"topic {topic.name!r} has a handler but is not writable")
+        self.topics[topic.name] = topic
+
+    def add_service(self, service: Service) -> None:
+        _check_name(service.name, "service")
+        if service.name in self.services:
+            raise UsageError(f"service {service.name!r} is already registered")
+        if not callable(service.handler):
+            raise UsageError(f"handler of service {service.name!r} is not callable")
+        self.services[service.name] = service
+
+    def topic(self, name: str) -> Topic | None:
+        return self.topics.get(name[1:] if name[:1] == "/" else name)
+
+    def service(self, name: str) -> Service | None:
+        return self.services.get(name[1:] if name[:1] == "/" else name)
+
+    def token_ok(self, token: str) -> bool:
+        """Whether `token` is the server's (compared in constant time); always true without a token."""
+        return self.token is None or hmac.compare_digest(token.encode(), self.token.encode())
+
+
+@dataclass
+class Subscription:
+    name: str  # as the client spelled it (`/belief` or `belief`): deliveries carry this spelling
+    codec: p.Codec
+    queue: deque[bytes | str]  # encoded frames, newest kept
+    throttle_s: float
+    next_send: float = 0.0
+    sent: int = 0
+    dropped: int = 0
+
+
+class Close(NamedTuple):
+    """In `frames_to_send`: close the connection with this code (nothing follows it)."""
+
+    code: int
+    reason: str
+
+
+@dataclass(eq=False)
+class Pending:
+    """A handler's awaitable for the I/O layer to run; report its outcome with `Session.finish`."""
+
+    awaitable: Awaitable[Any]
+    kind: str  # "call_service" or "publish"
+    name: str  # service or topic, as the request spelled it
+    request_id: int | str | None
+    codec: p.Codec
+
+
+@dataclass
+class Session:
+    """The protocol state of one connection (see the module docstring)."""
+
+    endpoint: Endpoint
+    cid: str = "c?"
+    authed: bool = False
+    subs: dict[str, Subscription] = field(default_factory=dict)  # by bare topic name
+    control: deque[bytes | str | Close] = field(default_factory=deque)  # replies, sent before any subscription
+    advertised: set[str] = field(default_factory=set)
+    in_flight: int = 0
+    closing: bool = False  # auth failed: a Close is queued, nothing more is read or sent
+    level: str | None = None  # set_level; None: the codec's default
+
+    def __post_init__(self) -> None:
+        self.authed = self.authed or self.endpoint.token is None
+
+    # -- the pump's interface ----------------------------------------------------------------------
+
+    def receive(self, data: bytes | str, now: float) -> list[Pending]:
+        """Handle one frame from the client; returns handler work to run (usually none)."""
+        if self.closing:
+            return []
+        codec = p.JSON if type(data) is str else p.MSGPACK
+        try:
+            try:
+                frame = codec.decode(data)
+                rid = p.frame_id(frame)
+                name = p.op_name(frame, rid)
+                req = p.OPS[name].parse(frame, rid)
+            except ProtocolError as exc:
+                self._refuse(codec, str(exc), exc.request_id)
+                return []
+            return _HANDLERS[name](self, req, codec, now)
+        except Exception as exc:  # a bug here must cost one reply, never the connection
+            log.exception("[%s] internal error handling a frame", self.cid)
+            self._status(codec, f"internal error: {type(exc).__name__}: {exc}", None, "error")
+            return []
+
+    def frames_to_send(self, now: float) -> list[bytes | str | Close]:
+        """Replies first, then the oldest frame of each subscription that is due (none past a `Close`)."""
+        out: list[bytes | str | Close] = list(self.control)
+        self.control.clear()
+        if self.closing:
+            return out
+        for sub in self.subs.values():
+            if sub.queue and sub.next_send <= now:
+                out.append(sub.queue.popleft())
+                sub.next_send = now + sub.throttle_s
+                sub.sent += 1
+        return out
+
+    def next_wakeup(self) -> float | None:
+        """The earliest time a queued subscription frame becomes due (replies are due at once), or None."""
+        times = [sub.next_send for sub in self.subs.values() if sub.queue]
+        return min(times) if times else None
+
+    @property
+    def paused(self) -> bool:
+        """Whether the pump should stop reading from this client until replies drain or handlers finish."""
+        return len(self.control) >= CONTROL_LIMIT or self.in_flight >= MAX_IN_FLIGHT
+
+    def offer(self, topic: str, msg: Any, cache: dict[tuple[str, str], bytes | str]) -> bool:
+        """Queue `msg` of `topic` if subscribed, dropping the oldest; `cache` shares the encodings between sessions.
+
+        A message JSON cannot hold (NaN, inf) reaches a JSON subscriber as a status warning in its place; one
+        msgpack cannot hold raises UsageError to the publisher, as it always did."""
+        sub = self.subs.get(topic)
+        if sub is None:
+            return False
+        key = (sub.codec.name, sub.name)
+        frame = cache.get(key)
+        if frame is None:
+            try:
+                frame = sub.codec.encode({"op": "publish", "topic": sub.name, "msg": msg})
+            except UsageError as exc:
+                if sub.codec is p.MSGPACK:
+                    raise
+                frame = p.status_frame(f"message on {sub.name} not sent: {exc}", "warning", None, sub.codec)
+            cache[key] = frame
+        if len(sub.queue) == sub.queue.maxlen:
+            sub.dropped += 1
+        sub.queue.append(frame)
+        return True
+
+    def finish(self, pending: Pending, result: Any = None, exc: BaseException | None = None) -> None:
+        """Queue the reply to a handler that the I/O layer awaited (`exc`: what it raised)."""
+        self.in_flight -= 1
+        if pending.kind == "publish":
+            self._published(pending.name, pending.request_id, pending.codec, exc)
+        else:
+            self._respond(pending.name, pending.request_id, pending.codec, result, exc)
+
+    def queued_bytes(self) -> int:
+        subs = sum(len(f) for s in self.subs.values() for f in s.queue)
+        return subs + sum(len(f) for f in self.control if not isinstance(f, Close))
+
+    # -- replies -----------------------------------------------------------------------------------
+
+    def _status(self, codec: p.Codec, msg: str, rid: Any, level: str) -> None:
+        rank = _RANK[self.level] if self.level is not None else _DEFAULT_RANK[codec.name]
+        if _RANK[level] >= rank:
+            self.control.append(p.status_frame(msg, level, rid, codec))
+
+    def _ok(self, codec: p.Codec, rid: Any) -> None:
+        if rid is not None:
+            self._status(codec, "ok", rid, "info")
+
+    def _refuse(self, codec: p.Codec, msg: str, rid: Any, service: str | None = None) -> None:
+        """A `status` error; for a JSON service call also a failed `service_response`, which is what rosbridge
+        clients wait for (roslibpy's blocking call would otherwise wait out its timeout)."""
+        log.debug("[%s] error: %s", self.cid, msg)
+        self._status(codec, msg, rid, "error")
+        if service is not None and codec is p.JSON and rid is not None:
+            self.control.append(codec.encode(_failed(service, msg, rid)))
+
+    def _respond(self, service: str, rid: Any, codec: p.Codec, values: Any, exc: BaseException | None) -> None:
+        if exc is None:
+            frame = {"op": "service_response", "service": service, "result": True, "values": values}
+            if rid is not None:
+                frame["id"] = rid
+        elif isinstance(exc, ProtocolError):
+            self._refuse(codec, str(exc), rid, service)
+            return
+        elif isinstance(exc, ServiceError):
+            frame = _failed(service, str(exc), rid)
+        else:
+            log.error("[%s] service %r failed", self.cid, service, exc_info=exc)
+            frame = _failed(service, f"internal error: {type(exc).__name__}: {exc}", rid)
+        try:
+            data = codec.encode(frame)
+        except UsageError as err:
+            log.error("[%s] service %r returned an unsendable value: %s", self.cid, service, err)
+            data = codec.encode(_failed(service, f"internal error: {err}", rid))
+        self.control.append(data)
+
+    def _published(self, topic: str, rid: Any, codec: p.Codec, exc: BaseException | None) -> None:
+        if exc is None:
+            self._ok(codec, rid)
+        elif isinstance(exc, ProtocolError):
+            self._refuse(codec, str(exc), rid)
+        else:
+            log.error("[%s] handler of topic %r failed", self.cid, topic, exc_info=exc)
+            self._refuse(codec, f"handler of topic {topic!r} failed: {exc}", rid)
+
+    def _denied(self, op: str, name: str, commanding: bool) -> str | None:
+        """Why this request needs auth first, or None."""
+        if self.authed or not (commanding or not self.endpoint.public_read):
+            return None
+        return f"not authenticated: send auth with the token before {op} {name!r}"
+
+    def _unknown_topic(self, name: str) -> str:
+        return f"unknown topic {name!r}, known topics: {_names(self.endpoint.topics)}"
+
+    # -- the ops (one method per entry of protocol.OPS) --------------------------------------------
+
+    def op_auth(self, req: p.Auth, codec: p.Codec, now: float) -> list[Pending]:
+        if self.endpoint.token_ok(req.token):
+            self.authed = True
+            self._ok(codec, req.id)
+            return []
+        log.warning("[%s] auth failed", self.cid)
+        self._refuse(codec, "auth failed: wrong token", req.id)
+        self.control.append(Close(p.CLOSE_AUTH_FAILED, "auth failed"))
+        self.closing = True
+        return []
+
+    def op_subscribe(self, req: p.Subscribe, codec: p.Codec, now: float) -> list[Pending]:
+        denied = self._denied("subscribe", req.topic, False)
+        topic = self.endpoint.topic(req.topic)
+        if denied or topic is None:
+            self._refuse(codec, denied or self._unknown_topic(req.topic), req.id)
+        elif req.type is not None and req.type != topic.type:
+            self._refuse(codec, f"subscribe: topic {req.topic!r} has type {topic.type}, got type {req.type!r}", req.id)
+        else:
+            old = self.subs.get(topic.name)  # subscribing again replaces the parameters, keeping queued frames
+            keep = old.queue if old is not None and old.codec is codec and old.name == req.topic else ()
+            queue = deque(keep, maxlen=req.queue_length)
+            self.subs[topic.name] = Subscription(req.topic, codec, queue, req.throttle_rate / 1000.0)
+            self._ok(codec, req.id)
+        return []
+
+    def op_unsubscribe(self, req: p.Unsubscribe, codec: p.Codec, now: float) -> list[Pending]:
+        denied = self._denied("unsubscribe", req.topic, False)
+        if denied:
+            self._refuse(codec, denied, req.id)
+        elif self.subs.pop(p.bare_name(req.topic), None) is None:
+            self._status(codec, f"not subscribed to {req.topic!r}", req.id, "warning")
+        else:
+            self._ok(codec, req.id)
+        return []
+
+    def op_advertise(self, req: p.Advertise, codec: p.Codec, now: float) -> list[Pending]:
+        """rosbridge's announcement of a publisher: accepted for writable topics of the same type."""
+        topic = self.endpoint.topic(req.topic)
+        denied = self._denied("advertise", req.topic, True)
+        if denied or topic is None:
+            self._refuse(codec, denied or self._unknown_topic(req.topic), req.id)
+        elif not topic.writable:
+            self._refuse(codec, f"topic {req.topic!r} is read-only", req.id)
+        elif req.type != topic.type:
+            self._refuse(codec, f"advertise: topic {req.topic!r} has type {topic.type}, got type {req.type!r}", req.id)
+        else:
+            self.advertised.add(topic.name)
+            self._ok(codec, req.id)
+        return []
+
+    def op_unadvertise(self, req: p.Unadvertise, codec: p.Codec, now: float) -> list[Pending]:
+        try:
+            self.advertised.remove(p.bare_name(req.topic))
+        except KeyError:
+            self._status(codec, f"not advertised: {req.topic!r}", req.id, "warning")
+        else:
+            self._ok(codec, req.id)
+        return []
+
+    def op_publish(self, req: p.Publish, codec: p.Codec, now: float) -> list[Pending]:
+        denied = self._denied("publish", req.topic, True)
+        topic = self.endpoint.topic(req.topic)
+        if denied or topic is None:
+            self._refuse(codec, denied or self._unknown_topic(req.topic), req.id)
+            return []
+        if not topic.writable:
+            self._refuse(codec, f"topic {req.topic!r} is read-only", req.id)
+            return []
+        try:
+            msg = req.msg
+            if topic.schema is not None:
+                msg = topic.schema.check(msg, f"msg for {topic.name}", from_json=codec is p.JSON)
+            result = topic.handler(msg)
+        except Exception as exc:
+            self._published(req.topic, req.id, codec, exc)
+            return []
+        if inspect.isawaitable(result):
+            self.in_flight += 1
+            return [Pending(result, "publish", req.topic, req.id, codec)]
+        self._ok(codec, req.id)
+        return []
+
+    def op_call_service(self, req: p.CallService, codec: p.Codec, now: float) -> list[Pending]:
+        service = self.endpoint.service(req.service)
+        denied = self._denied("call_service", req.service, service is not None and service.commanding)
+        if denied or service is None:
+            msg = denied or f"unknown service {req.service!r}, known services: {_names(self.endpoint.services)}"
+            self._refuse(codec, msg, req.id, req.service)
+            return []
+        try:
+            args = req.args
+            if service.args is not None:
+                args = service.args.check(args, f"args for {service.name}", from_json=codec is p.JSON)
+            values = service.handler(args)
+        except Exception as exc:
+            self._respond(req.service, req.id, codec, None, exc)
+            return []
+        if inspect.isawaitable(values):
+            self.in_flight += 1
+            return [Pending(values, "call_service", req.service, req.id, codec)]
+        self._respond(req.service, req.id, codec, values, None)
+        return []
+
+    def op_set_level(self, req: p.SetLevel, codec: p.Codec, now: float) -> list[Pending]:
+        self.level = req.level
+        self._ok(codec, req.id)
+        return []
+
+
+# Every op of the wire table has its handler here; a missing one fails at import, not at the first request.
+_HANDLERS: dict[str, Callable[[Session, Any, p.Codec, float], list[Pending]]] = {
+    name: getattr(Session, f"op_{name}") for name in p.OPS
+}
+
+
+def _failed(service: str, msg: str, rid: Any = None) -> dict[str, Any]:
+    frame = {"op": "service_response", "service": service, "result": False, "values": {"error": msg}}
+    if rid is not None:  # a frame without an id leaves the key out; `"id": None` is no valid id
+        frame["id"] = rid
+    return frame
+
+
+def _check_name(name: Any, what: str) -> None:
+    if not (isinstance(name, str) and 0 < len(name) <= p.MAX_NAME_LENGTH):
+        raise UsageError(f"{what} name must be a string of 1 to {p.MAX_NAME_LENGTH} characters, got {name!r}")
+
+
+def _names(table: dict[str, Any], limit: int = 12) -> str:
+    names = list(table)
+    shown = ", ".join(names[:limit])
+    return shown + (f", ... ({len(names)} in all)" if len(names) > limit else "") if names else "none"
