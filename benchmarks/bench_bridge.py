@@ -6,7 +6,10 @@
    float32), through BridgeServer/BridgeClient, against two raw websockets baselines in the same run and
    process: (a) echo of the response's bytes, (b) a small request answered with those bytes.
    Goal: <= 1.5x raw.
-2. A 100 Hz topic carrying the same belief to 10 BridgeClient subscribers: delivered rate and latency.
+2. rosbridge JSON on text frames: `call_service` of `time` (small reply) as JSON against the same call as
+   msgpack, both from a raw websockets client that encodes its request and decodes the reply (goal: JSON
+   within 2x of msgpack), and the belief summary's JSON size and encode time (a viewer's path, not a robot's).
+3. A 100 Hz topic carrying the same belief to 10 BridgeClient subscribers: delivered rate and latency.
 Results are written into docs/bridge.md by hand; the script prints a table.
 """
 
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import statistics
 import time
 
@@ -97,6 +101,64 @@ async def bench_rtt(calls: int) -> dict[str, float]:
     return results
 
 
+def summary_msg() -> dict:
+    """A belief summary as the agent publishes it (agent/summary.py encode): 50 particles, T = 10, 2 neighbours."""
+    rng = np.random.default_rng(1)
+    return {
+        "robot_id": 3,
+        "seq": 1234,
+        "t0": 1765870000.125,
+        "dt": 0.1,
+        "positions": rng.standard_normal((50, 11, 2)).astype(np.float32),  # M T+1 2
+        "log_unary": rng.standard_normal(50).astype(np.float32),  # M
+        "log_in": rng.standard_normal((2, 50)).astype(np.float32),  # neighbours M
+        "neighbour_ids": np.array([1, 4], np.int64),
+    }
+
+
+async def bench_json(calls: int) -> dict[str, float]:
+    server = BridgeServer("127.0.0.1", 0)
+    json_request = json.dumps({"op": "call_service", "service": "time", "args": {}, "id": 1})
+    msgpack_request = p.encode({"op": "call_service", "service": "time", "args": {}, "id": 1})
+    samples: dict[str, list[float]] = {"json": [], "msgpack": []}
+    async with server, connect(server.url, compression=None) as ws:
+        for i in range(calls + 200):
+            t0 = time.perf_counter()
+            await ws.send(json_request)
+            reply = json.loads(await ws.recv())
+            t1 = time.perf_counter()
+            await ws.send(msgpack_request)
+            reply2 = p.decode(await ws.recv())
+            t2 = time.perf_counter()
+            if i >= 200:
+                samples["json"].append(t1 - t0)
+                samples["msgpack"].append(t2 - t1)
+        assert reply["result"] is True and reply2["result"] is True
+    print(f"call_service 'time' (small reply) from a raw websockets client, {calls} calls each, interleaved:")
+    results = {}
+    for name, s in samples.items():
+        print(f"  {name:11s} {summary(s)}")
+        results[name] = statistics.median(s)
+    print(f"  ratio JSON / msgpack (median): {results['json'] / results['msgpack']:.2f}x")
+
+    msg = summary_msg()
+    frame = {"op": "publish", "topic": "belief", "msg": msg}
+    text, packed = p.encode_json(frame), p.encode(frame)
+    times = {"json": [], "msgpack": []}
+    for _ in range(2000):
+        t0 = time.perf_counter()
+        p.encode_json(frame)
+        t1 = time.perf_counter()
+        p.encode(frame)
+        t2 = time.perf_counter()
+        times["json"].append(t1 - t0)
+        times["msgpack"].append(t2 - t1)
+    print("belief summary publish frame (50 x 11 x 2 positions, 50 log_unary, 2 x 50 log_in, 2 ids):")
+    print(f"  JSON    {len(text.encode()):6d} bytes, encode {summary(times['json'])}")
+    print(f"  msgpack {len(packed):6d} bytes, encode {summary(times['msgpack'])}")
+    return results
+
+
 async def bench_fanout(duration: float, subscribers: int = 10, rate: float = 100.0) -> None:
     server = BridgeServer("127.0.0.1", 0)
     server.add_topic("belief", "steinswarm/Belief")
@@ -132,10 +194,12 @@ async def bench_fanout(duration: float, subscribers: int = 10, rate: float = 100
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=2000, help="service calls per variant (default 2000)")
-    parser.add_argument("--duration", type=float, default=5.0, help="seconds of 100 Hz fan-out (default 5)")
+    parser.add_argument("--duration", type=float, default=5.0, help="seconds of 100 Hz fan-out (default 5; 0 skips it)")
     args = parser.parse_args()
     asyncio.run(bench_rtt(args.calls))
-    asyncio.run(bench_fanout(args.duration))
+    asyncio.run(bench_json(args.calls))
+    if args.duration > 0:
+        asyncio.run(bench_fanout(args.duration))
 
 
 if __name__ == "__main__":

@@ -231,13 +231,30 @@ _json_encoder = json.JSONEncoder(default=_json_default, allow_nan=False, separat
 
 
 def encode_json(frame: Mapping[str, Any]) -> str:
-    """Text of one frame as rosbridge JSON; UsageError for values JSON cannot hold (NaN, inf, complex, ...)."""
+    """Text of one frame as rosbridge JSON; UsageError for values JSON cannot hold (complex arrays, objects).
+
+    NaN and infinity have no JSON form: outgoing ones become `null` (a status with `pose_age_s: inf` before the
+    first pose stays readable), so the text is always valid JSON. Incoming ones are refused by `decode_json`."""
     try:
-        return _json_encoder.encode(frame)
-    except ValueError as exc:  # what allow_nan=False raises
-        raise UsageError(f"cannot encode frame as JSON: {exc} (NaN and infinity have no JSON form)") from exc
-    except (TypeError, OverflowError, RecursionError) as exc:
+        try:
+            return _json_encoder.encode(frame)
+        except ValueError:  # what allow_nan=False raises: take the slow path that writes null for them
+            return _json_encoder.encode(_nulls(frame))
+    except (ValueError, TypeError, OverflowError, RecursionError) as exc:
         raise UsageError(f"cannot encode frame as JSON: {exc}") from exc
+
+
+def _nulls(obj: Any) -> Any:
+    """`obj` with every non-finite float replaced by None (arrays and numpy scalars turned into lists first)."""
+    if isinstance(obj, np.ndarray | np.generic) or type(obj).__name__ == "Tensor":
+        obj = _json_default(obj)
+    if type(obj) is float:
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _nulls(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_nulls(v) for v in obj]
+    return obj
 
 
 def _refuse_constant(name: str) -> Any:
