@@ -226,8 +226,10 @@ def _json_default(obj: Any) -> Any:
     raise UsageError(f"cannot send a value of type {type(obj).__name__}")
 
 
-# allow_nan=False: NaN and infinity are not JSON, so a frame holding one is refused instead of sent invalid.
-_json_encoder = json.JSONEncoder(default=_json_default, allow_nan=False, separators=(",", ":"), ensure_ascii=False)
+# allow_nan=False: NaN and infinity are not JSON (encode_json writes null for them). ensure_ascii (the default)
+# escapes every non-ASCII character, so a lone surrogate a client sent (valid in JSON text as \\ud800) and that an
+# error message echoes still encodes as UTF-8 (found by the fuzz test: it made websockets' send fail).
+_json_encoder = json.JSONEncoder(default=_json_default, allow_nan=False, separators=(",", ":"))
 
 
 def encode_json(frame: Mapping[str, Any]) -> str:

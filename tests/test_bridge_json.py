@@ -1,0 +1,367 @@
+"""rosbridge v2 JSON on text frames, spoken with a raw websocket and the json module: every op, rosapi, auth,
+bad input, limits, both encodings on one server at once, and 10,000 fuzzed JSON frames against a live agent."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import random
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect as sync_connect
+
+from agent.config import AgentConfig
+from bridge import protocol as p
+from bridge.client import BridgeClient
+from tests.bridge_helpers import UNIT, assert_alive, raw_connect, recv, send
+from tests.test_agent_live import _run_agent
+from tests.test_bridge_server import make_server
+
+pytestmark = pytest.mark.timeout(120)
+
+
+async def jrecv(ws, timeout: float = 20 * UNIT) -> dict:
+    """The next frame, which must be a text frame holding a JSON object."""
+    data = await asyncio.wait_for(ws.recv(), timeout)
+    assert isinstance(data, str), f"expected a text frame, got {data!r}"
+    return json.loads(data)
+
+
+async def jrpc(ws, frame: dict | str, want_id=None) -> dict:
+    """Send a JSON frame; return the next reply that is not a publish (with `want_id`: the one with that id)."""
+    await ws.send(frame if isinstance(frame, str) else json.dumps(frame))
+    while True:
+        reply = await jrecv(ws)
+        if reply["op"] != "publish" and (want_id is None or reply.get("id") == want_id):
+            return reply
+
+
+async def jalive(ws) -> None:
+    """The connection still answers a valid JSON request (skipping whatever came before)."""
+    reply = await jrpc(ws, {"op": "call_service", "service": "/time", "id": "alive"}, want_id="alive")
+    assert reply["op"] == "service_response" and reply["result"] is True
+
+
+@pytest.fixture
+async def served():
+    server, received = make_server(token="s3cret", public_read=True)
+    await server.start()
+    yield server, received
+    await server.stop()
+
+
+async def test_rosapi_services_list_names_with_slash_and_our_types(served):
+    """/rosapi/topics, services, topic_type, service_type, get_time and nodes answer as rosapi does."""
+    server, _ = served
+    async with await raw_connect(server.url) as ws:
+        topics = await jrpc(ws, {"op": "call_service", "service": "/rosapi/topics", "args": {}, "id": "t"})
+        assert topics["id"] == "t" and topics["result"] is True and topics["service"] == "/rosapi/topics"
+        assert topics["values"] == {"topics": ["/belief", "/cmd"], "types": ["steinswarm/Belief", "twist"]}
+        services = (await jrpc(ws, {"op": "call_service", "service": "/rosapi/services", "id": 1}))["values"]
+        assert {"/goal", "/echo", "/list", "/info", "/time", "/rosapi/topic_type"} <= set(services["services"])
+        kind = await jrpc(ws, {"op": "call_service", "service": "/rosapi/topic_type", "args": {"topic": "/cmd"}})
+        assert kind["values"] == {"type": "twist"}
+        kind = await jrpc(ws, {"op": "call_service", "service": "rosapi/service_type", "args": {"service": "/goal"}})
+        assert kind["values"] == {"type": "steinswarm/Goal"}
+        missing = await jrpc(ws, {"op": "call_service", "service": "/rosapi/topic_type", "args": {"topic": "/x"}})
+        assert missing["result"] is False and missing["values"] == {"error": "unknown topic '/x'"}
+        before = time.time()
+        stamp = (await jrpc(ws, {"op": "call_service", "service": "/rosapi/get_time"}))["values"]["time"]
+        assert before - 1 < stamp["secs"] + stamp["nsecs"] / 1e9 < time.time() + 1
+        nodes = await jrpc(ws, {"op": "call_service", "service": "/rosapi/nodes"})
+        assert nodes["values"] == {"nodes": ["/steinswarm_robot_7"]}
+        listing = (await jrpc(ws, {"op": "call_service", "service": "list"}))["values"]
+        assert {s["name"]: s["type"] for s in listing["services"]}["rosapi/topics"] == "rosapi/Topics"
+
+
+async def test_json_and_msgpack_subscribers_on_one_server_at_once(served):
+    """One publish reaches a JSON subscriber as nested lists and base64 (text frame, its spelling of the topic)
+    and a msgpack subscriber as arrays (binary frame), and one connection can hold both encodings."""
+    server, _ = served
+    async with await raw_connect(server.url) as j, await raw_connect(server.url) as m:
+        assert (await jrpc(j, {"op": "set_level", "level": "info", "id": 0}))["msg"] == "ok"
+        ack = await jrpc(j, {"op": "subscribe", "topic": "/belief", "type": "steinswarm/Belief", "id": "s"})
+        assert ack == {"op": "status", "level": "info", "msg": "ok", "id": "s"}
+        await send(m, {"op": "subscribe", "topic": "belief", "id": 1})
+        assert (await recv(m))["msg"] == "ok"
+        positions = np.arange(12, dtype=np.float32).reshape(3, 2, 2)
+        image = np.array([0, 7, 255, 128], np.uint8)
+        assert server.publish("belief", {"seq": 1, "positions": positions, "image": image, "t": 0.5}) == 2
+        got = await jrecv(j)
+        assert got == {
+            "op": "publish",
+            "topic": "/belief",
+            "msg": {"seq": 1, "positions": positions.tolist(), "image": base64.b64encode(image).decode(), "t": 0.5},
+        }
+        binary = await m.recv()
+        assert isinstance(binary, bytes)
+        np.testing.assert_array_equal(p.decode(binary)["msg"]["positions"], positions)
+        # The msgpack connection asks a question in JSON: the answer comes back as text, the feed stays binary.
+        reply = await jrpc(m, {"op": "call_service", "service": "echo", "args": {"a": [1, 2]}, "id": "mixed"})
+        assert reply["values"] == {"echo": {"a": [1, 2]}}
+        server.publish("belief", {"seq": 2})
+        assert p.decode(await m.recv())["msg"] == {"seq": 2}
+        assert (await jrecv(j))["msg"] == {"seq": 2}
+
+
+async def test_json_publish_with_token_reaches_handler_and_is_refused_without(served):
+    """A JSON publish to a writable topic needs auth (token op in JSON); with it the handler gets the message."""
+    server, received = served
+    async with await raw_connect(server.url) as ws:
+        refused = await jrpc(ws, {"op": "publish", "topic": "/cmd", "msg": {"vx": 0.2, "wz": 0}, "id": "p1"})
+        assert refused["msg"] == "not authenticated: send auth with the token before publish '/cmd'"
+        await ws.send(json.dumps({"op": "auth", "token": "s3cret"}))
+        await ws.send(json.dumps({"op": "advertise", "topic": "/cmd", "type": "twist"}))
+        await ws.send(json.dumps({"op": "publish", "topic": "/cmd", "msg": {"vx": 0.2, "wz": 0}}))
+        goal = await jrpc(ws, {"op": "call_service", "service": "/goal", "args": {"x": 1, "y": 2}, "id": "g"})
+        assert goal["result"] is True and goal["service"] == "/goal" and goal["id"] == "g"
+        assert goal["values"] == {"accepted": {"x": 1.0, "y": 2.0}}
+    assert received == [{"vx": 0.2, "wz": 0.0}]
+
+
+async def test_json_goal_without_token_gets_status_and_failed_response(served):
+    """A commanding call without auth: a status error and a service_response result false, same text."""
+    server, _ = served
+    async with await raw_connect(server.url) as ws:
+        await ws.send(json.dumps({"op": "call_service", "service": "/goal", "args": {"x": 1, "y": 2}, "id": "g"}))
+        status, response = await jrecv(ws), await jrecv(ws)
+        text = "not authenticated: send auth with the token before call_service '/goal'"
+        assert status == {"op": "status", "level": "error", "msg": text, "id": "g"}
+        assert response["result"] is False and response["values"] == {"error": text} and response["id"] == "g"
+
+
+async def test_json_wrong_token_closes_4001_and_rosauth_mac_is_refused(served):
+    """A rosauth MAC is refused with a status naming token auth (connection open); a wrong token closes 4001."""
+    server, _ = served
+    async with await raw_connect(server.url) as ws:
+        mac = {"op": "auth", "mac": "0f" * 32, "client": "1.2.3.4", "dest": "5.6.7.8", "rand": "r", "t": 0}
+        reply = await jrpc(ws, {**mac, "level": "admin", "end": 0, "id": "m"})
+        assert reply["level"] == "error" and reply["id"] == "m"
+        assert "only token auth is supported" in reply["msg"] and '{"op": "auth", "token": ...}' in reply["msg"]
+        await jalive(ws)
+        reply = await jrpc(ws, {"op": "auth", "token": "guess", "id": "a"})
+        assert reply == {"op": "status", "level": "error", "msg": "auth failed: wrong token", "id": "a"}
+        with pytest.raises(ConnectionClosed):
+            await jrecv(ws)
+        assert ws.close_code == p.CLOSE_AUTH_FAILED
+
+
+async def test_text_frame_over_max_size_closes_1009():
+    """The frame size limit counts text frames: one over max_size closes that client with 1009 only."""
+    server, _ = make_server(max_size=4096)
+    async with server, await raw_connect(server.url) as bystander, await raw_connect(server.url) as ws:
+        await ws.send(json.dumps({"op": "call_service", "service": "echo", "args": {"blob": "x" * 5000}}))
+        with pytest.raises(ConnectionClosed):
+            await ws.recv()
+        assert ws.close_code == 1009
+        await jalive(bystander)
+
+
+DEEP = '{"op": "publish", "topic": "cmd", "id": 3, "msg": ' + "[" * 40 + "]" * 40 + "}"
+BAD_JSON = [
+    ("not json", None, "got invalid JSON (Expecting value"),
+    ('{"op": "subscribe", "topic": ', None, "got invalid JSON"),
+    ("[1, 2]", None, "frame must be a JSON object, got array"),
+    ('"op"', None, "frame must be a JSON object, got string"),
+    ("null", None, "frame must be a JSON object, got null"),
+    ('{"op": "subscribe", "topic": "belief", "throttle_rate": NaN, "id": 1}', None, "NaN is not a JSON number"),
+    (
+        '{"op": "call_service", "service": "goal", "args": {"x": Infinity, "y": 0}, "id": 2}',
+        None,
+        "Infinity is not a JSON number: NaN and infinity are refused, expected finite numbers",
+    ),
+    ('{"op": "publish", "topic": "cmd", "msg": {"vx": 1e999, "wz": 0}}', None, "number 1e999 is out of range"),
+    ('{"op": "publish", "topic": "cmd", "msg": {"vx": -1e400, "wz": 0}}', None, "number -1e400 is out of range"),
+    ('{"op": "publish", "topic": "cmd", "msg": {"vx": 1' + "0" * 30 + ', "wz": 0}}', None, "is out of range"),
+    ('{"op": "publish", "topic": "cmd", "msg": ' + "[" * 100_000 + "]" * 100_000 + "}", None, "nested deeper"),
+    (DEEP, 3, "frame: nested deeper than 32 levels"),
+    ({"op": "teleport", "id": 4}, 4, "unknown op 'teleport' from a client, expected one of auth, subscribe"),
+    ({"op": 5, "id": 4}, 4, "field 'op' must be a string, got int"),
+    ({"topic": "belief", "id": 4}, 4, "missing field 'op'"),
+    ({"op": "subscribe", "topic": 3, "id": 5}, 5, "subscribe: field 'topic' must be a string, got int"),
+    ({"op": "subscribe", "topic": "/nope", "id": 6}, 6, "unknown topic '/nope', known topics: belief, cmd"),
+    ({"op": "subscribe", "topic": "/belief", "fragment_size": 100, "id": 7}, 7, "fragment_size is not supported"),
+    (
+        {"op": "subscribe", "topic": "/belief", "compression": "png", "id": 8},
+        8,
+        "subscribe: compression 'png' is not supported, expected 'none'",
+    ),
+    (
+        {"op": "subscribe", "topic": "/belief", "type": "std_msgs/String", "id": 9},
+        9,
+        "subscribe: topic '/belief' has type steinswarm/Belief, got type 'std_msgs/String'",
+    ),
+    ({"op": "subscribe", "topic": "belief", "queue_length": 1000, "id": 10}, 10, "queue_length must be 1 to 100"),
+    ({"op": "subscribe", "topic": "belief", "throttle_rate": "x", "id": 11}, 11, "throttle_rate' must be an int or"),
+    (
+        {"op": "publish", "topic": "/belief", "msg": {}, "id": 12},
+        12,
+        "not authenticated: send auth with the token before publish '/belief'",
+    ),
+    ({"op": "publish", "topic": "/cmd", "id": 13}, 13, "publish: missing field 'msg'"),
+    ({"op": "advertise", "topic": "/cmd", "id": 14}, 14, "advertise: missing field 'type'"),
+    ({"op": "call_service", "service": "/nope", "id": 15}, 15, "unknown service '/nope', known services: list"),
+    ({"op": "call_service", "service": "echo", "args": [1], "id": 16}, 16, "field 'args' must be a map, got list"),
+    ({"op": "set_level", "level": "debug", "id": 17}, 17, "level must be one of info, warning, error, none"),
+    ({"op": "auth", "token": "s3cret", "id": True}, None, "field 'id' must be an int or a string, got bool"),
+]
+
+
+@pytest.mark.parametrize(("frame", "request_id", "message"), BAD_JSON)
+async def test_bad_json_gets_status_error_and_connection_stays_open(served, frame, request_id, message):
+    """Each kind of bad JSON input gets a JSON status error naming it (with the id); nobody is disconnected."""
+    server, received = served
+    async with await raw_connect(server.url) as bystander, await raw_connect(server.url) as ws:
+        reply = await jrpc(ws, frame)
+        assert reply["op"] == "status" and reply["level"] == "error", reply
+        assert message in reply["msg"], reply["msg"]
+        assert reply.get("id") == request_id
+        await jalive(ws)
+        await assert_alive(bystander)
+    assert received == []
+
+
+async def test_json_args_are_checked_like_msgpack_ones(served):
+    """Wrong JSON argument types get the same error text as in msgpack."""
+    server, _ = served
+    frame = {"op": "call_service", "service": "goal", "args": {"x": "1", "y": 0}, "id": 1}
+    async with await raw_connect(server.url) as ws:
+        await send(ws, {"op": "auth", "token": "s3cret"})
+        await send(ws, frame)
+        msgpack_reply = await recv(ws)
+        json_reply = await jrpc(ws, frame)
+    assert msgpack_reply["msg"] == json_reply["msg"] == "args for goal.x must be a number, got str"
+
+
+async def test_reply_without_request_id_leaves_the_id_out(served):
+    """A failed reply to a request without id has no `id` key (not `"id": None`), so clients can parse it."""
+    server, _ = served
+    async with await raw_connect(server.url) as ws:
+        await send(ws, {"op": "call_service", "service": "bad_return"})
+        frame = await recv(ws)
+        assert "id" not in frame
+        reply = p.parse_reply(frame)
+        assert reply.result is False and "cannot send a value of type object" in reply.values["error"]
+        await ws.send(json.dumps({"op": "call_service", "service": "bad_return"}))
+        assert "id" not in await jrecv(ws)
+
+
+# -- fuzzing -------------------------------------------------------------------------------------------------
+
+OPS = ["subscribe", "unsubscribe", "publish", "call_service", "advertise", "unadvertise", "set_level", "nope"]
+KEYS = ["id", "topic", "service", "msg", "args", "type", "throttle_rate", "queue_length", "compression", "level"]
+NAMES = ["/belief", "belief", "status", "/goal", "plan", "/rosapi/topics", "/rosapi/topic_type", "nope"]
+ODD = ["NaN", "-Infinity", "1e999", "123456789012345678901234567890", "-0", "1e-400", "true", "null", '"\\ud800"']
+
+
+def json_text(rng: random.Random, depth: int = 0) -> str:
+    """A random JSON value as text, with tokens the json module never writes (NaN, 1e999, huge ints)."""
+    kind = rng.random()
+    if depth > 3 or kind < 0.35:
+        return rng.choice([*ODD, str(rng.randint(-(2**70), 2**70)), repr(rng.uniform(-1e9, 1e9)), '"x"', '""'])
+    if kind < 0.5:
+        return json.dumps("".join(rng.choice('ab/\\"é\u2603 ') for _ in range(rng.randrange(8))))
+    if kind < 0.75:
+        return "[" + ",".join(json_text(rng, depth + 1) for _ in range(rng.randrange(4))) + "]"
+    items = (f"{json.dumps(rng.choice([*KEYS, 'x', 'vx']))}:{json_text(rng, depth + 1)}" for _ in range(3))
+    return "{" + ",".join(items) + "}"
+
+
+def fuzz_frame(rng: random.Random) -> str:
+    """One text frame: garbage, a non-object, deep nesting, or a plausible op (never auth) with random fields."""
+    kind = rng.random()
+    if kind < 0.1:
+        return "".join(rng.choice('{}[]":,0aeE-+. \\') for _ in range(rng.randrange(1, 40)))
+    if kind < 0.2:
+        return json_text(rng)
+    if kind < 0.25:
+        n = rng.randrange(30, 3000)
+        return '{"op":"publish","topic":"/belief","msg":' + "[" * n + "]" * n + "}"
+    fields = [f'"op":{json.dumps(rng.choice(OPS))}']
+    for key in KEYS:
+        if rng.random() < 0.4:
+            fields.append(f"{json.dumps(key)}:{json_text(rng)}")
+    if rng.random() < 0.7:
+        fields.append(f'"{rng.choice(["topic", "service"])}":{json.dumps(rng.choice(NAMES))}')
+    text = "{" + ",".join(fields) + "}"
+    if rng.random() < 0.15:  # truncate or corrupt one character
+        cut = rng.randrange(len(text))
+        text = text[:cut] if rng.random() < 0.5 else text[:cut] + rng.choice('{"]\\') + text[cut + 1 :]
+    return text
+
+
+def fuzz_connection(url: str, frames: int, seed: int) -> dict:
+    """Send `frames` fuzzed text frames from a thread of its own, then a valid call; count what came back."""
+    rng = random.Random(seed)
+    counts = {"status_errors": 0, "frames": 0, "final": None, "non_json": 0}
+    with sync_connect(url, compression=None, max_size=1 << 22) as ws:
+        done = threading.Event()
+
+        def reader() -> None:
+            for data in ws:
+                counts["frames"] += 1
+                try:
+                    frame = json.loads(data)  # every reply is valid JSON (the standard module, strict)
+                except (TypeError, ValueError):
+                    counts["non_json"] += 1
+                    continue
+                if frame.get("op") == "status" and frame.get("level") == "error":
+                    counts["status_errors"] += 1
+                if frame.get("id") == "final" and frame.get("op") == "service_response":
+                    counts["final"] = frame
+                    done.set()
+                    return
+
+        thread = threading.Thread(target=reader)
+        thread.start()
+        for i in range(frames):
+            ws.send(fuzz_frame(rng))
+            if i % 200 == 199:
+                time.sleep(0.005)  # bounded rate: about 10,000 frames in a few seconds
+        ws.send(json.dumps({"op": "call_service", "service": "/status", "id": "final"}))
+        done.wait(90)
+        thread.join(5)
+    return counts
+
+
+@pytest.mark.slow
+async def test_10000_fuzzed_json_frames_against_a_live_agent():
+    """10,000 seeded random JSON frames at a driving agent: each bad one gets a status error, the connection
+    stays open, every reply is valid JSON, and the control loop misses no deadline while it runs."""
+    cfg = AgentConfig(robot_id=1, bridge_port=0, token="s3cret", goal=None, lcm_url="memq://x")
+    agent, sim, close = await _run_agent(cfg)
+    try:
+        async with BridgeClient(agent.server.url, token="s3cret") as op:
+            await op.call("goal", {"x": 5.0, "y": 0.0})
+            loop = asyncio.get_running_loop()
+            end = loop.time() + 30
+            while agent.steps < 3 and loop.time() < end:
+                await asyncio.sleep(0.05)
+            assert agent.steps >= 3, "agent never started stepping"
+            missed, steps = agent.missed_deadlines, agent.steps
+            started = time.perf_counter()
+            counts = await asyncio.to_thread(fuzz_connection, agent.server.url, 10_000, 99)
+            took = time.perf_counter() - started
+            status = await op.call("status")
+    finally:
+        await close()
+    assert counts["final"] is not None and counts["final"]["result"] is True, counts
+    assert counts["non_json"] == 0
+    assert counts["status_errors"] > 7000, counts  # nearly every fuzzed frame is invalid, and each was answered
+    loop_stats = status["loop"]
+    assert loop_stats["steps"] - steps >= int(took / loop_stats["dt"]) - 2, (loop_stats, steps, took)  # kept stepping
+    assert loop_stats["missed_deadlines"] == missed, (loop_stats, missed, took)
+    assert sim.true_pose[0] > 0.05  # and drove
+
+
+def test_msgpack_text_of_a_json_frame_is_still_refused_cleanly():
+    """A JSON object sent as a binary frame is not msgpack: an undecodable-frame error, not a crash."""
+    with pytest.raises(p.ProtocolError, match=r"undecodable frame|frame must be a msgpack map"):
+        p.decode(json.dumps({"op": "subscribe", "topic": "belief"}).encode())
+    assert p.decode(msgpack.packb({"op": "x"})) == {"op": "x"}
