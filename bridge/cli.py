@@ -19,7 +19,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "bridge",
         help="query, command or serve the websocket bridge",
         description=(
-            "Talk to a robot's bridge (msgpack over websockets, rosbridge-style ops): list its topics and "
+            "Talk to a robot's bridge (rosbridge v2 ops over websockets: msgpack on binary frames, which this "
+            "tool speaks, and rosbridge JSON on text frames for roslibpy/roslibjs): list its topics and "
             "services, print its info, echo a topic or measure its rate, call a service, publish a message. "
             "`serve` runs a standalone bridge that exposes an MBot's LCM channels as topics. "
             "The token comes from --token or $STEINSWARM_TOKEN."
@@ -166,7 +167,9 @@ async def _list(args: argparse.Namespace) -> int:
     for s in listing["services"]:
         mark = "commanding" if s["commanding"] else "read-only"
         args_text = f"  args {json.dumps(s['args'])}" if s.get("args") else ""
-        print(f"  {s['name']}  ({mark}){args_text}" + (f"  {s['description']}" if s.get("description") else ""))
+        kind = f"  [{s['type']}]" if s.get("type") else ""  # servers before the JSON codec sent no type
+        line = f"  {s['name']}  ({mark}){kind}{args_text}"
+        print(line + (f"  {s['description']}" if s.get("description") else ""))
     return 0
 
 

@@ -120,3 +120,13 @@ async def test_serve_runs_a_bridge_and_stops_on_sigterm():
         proc.send_signal(signal.SIGTERM)
         rc = await asyncio.wait_for(proc.wait(), 30)
     assert rc == 0
+
+
+async def test_list_shows_service_types_and_the_rosapi_services(server):
+    """list prints each service's type (what /rosapi/service_type reports), the rosapi services among them."""
+    rc, out, err = await steinswarm("bridge", "list", server.url)
+    assert rc == 0, err
+    assert "goal  (commanding)  [steinswarm/Goal]" in out
+    assert "rosapi/topics  (read-only)  [rosapi/Topics]" in out
+    rc, out, err = await steinswarm("bridge", "info", server.url)
+    assert rc == 0 and "rosbridge v2 JSON (text frames)" in out, err
