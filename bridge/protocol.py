@@ -570,13 +570,14 @@ OPS: dict[str, Op] = {
 CLIENT_OPS = tuple(OPS)
 
 
-def frame_id(frame: Mapping[str, Any]) -> int | str | None:
-    """The request id of a decoded frame (None when absent); ProtocolError when it is not an int or string."""
-    return _frame_id(frame)
+frame_id = _frame_id  # the request id of a decoded frame (None when absent); ProtocolError if not int or str
 
 
 def op_name(frame: Mapping[str, Any], rid: Any = None) -> str:
     """The client op a decoded frame names (a key of `OPS`); ProtocolError otherwise."""
+    op = frame.get("op")
+    if type(op) is str and op in OPS:
+        return op
     return _op(frame, CLIENT_OPS, rid, "client")
 
 

@@ -156,9 +156,9 @@ class Session:
         try:
             try:
                 frame = codec.decode(data)
-                rid = p.frame_id(frame)
-                name = p.op_name(frame, rid)
-                req = p.OPS[name].parse(frame, rid)
+                rid = _frame_id(frame)
+                name = _op_name(frame, rid)
+                req = _OPS[name].parse(frame, rid)
             except ProtocolError as exc:
                 self._refuse(codec, str(exc), exc.request_id)
                 return []
@@ -370,7 +370,9 @@ class Session:
 
     def op_call_service(self, req: p.CallService, codec: p.Codec, now: float) -> list[Pending]:
         service = self.endpoint.service(req.service)
-        denied = self._denied("call_service", req.service, service is not None and service.commanding)
+        denied = (
+            None if self.authed else self._denied("call_service", req.service, bool(service and service.commanding))
+        )
         if denied or service is None:
             msg = denied or f"unknown service {req.service!r}, known services: {_names(self.endpoint.services)}"
             self._refuse(codec, msg, req.id, req.service)
@@ -383,7 +385,7 @@ class Session:
         except Exception as exc:
             self._respond(req.service, req.id, codec, None, exc)
             return []
-        if inspect.isawaitable(values):
+        if type(values) not in _PLAIN and inspect.isawaitable(values):  # the type test saves an ABC check per call
             self.in_flight += 1
             return [Pending(values, "call_service", req.service, req.id, codec)]
         self._respond(req.service, req.id, codec, values, None)
@@ -394,6 +396,9 @@ class Session:
         self._ok(codec, req.id)
         return []
 
+
+_frame_id, _op_name, _OPS = p.frame_id, p.op_name, p.OPS
+_PLAIN = frozenset([dict, list, str, int, float, bool, type(None)])  # handler results that are never awaitable
 
 # Every op of the wire table has its handler here; a missing one fails at import, not at the first request.
 _HANDLERS: dict[str, Callable[[Session, Any, p.Codec, float], list[Pending]]] = {
