@@ -178,10 +178,12 @@ async def _info(args: argparse.Namespace) -> int:
 
     async with _client(args) as client:
         info = await client.call("info")
+        listing = await client.call("list")
         t0 = time.time_ns() // 1000
         clock = await client.call("time")
         t1 = time.time_ns() // 1000
     print(format_value(info))
+    print("topic types: " + ", ".join(f"{t['name']} [{t['type']}]" for t in listing["topics"]))
     offset = clock["utime"] - (t0 + t1) / 2
     print(f"clock offset: {offset / 1000:+.3f} ms (round trip {(t1 - t0) / 1000:.3f} ms)")
     return 0

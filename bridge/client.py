@@ -6,7 +6,8 @@
         async for msg in sub:
             ...
 
-It only moves bytes; frames are built and checked by `bridge.protocol`. When a connection drops, pending
+It only moves bytes: the pure `bridge.session.ClientSession` numbers requests, tracks their deadlines and
+classifies what arrives; frames are built and checked by `bridge.protocol`. When a connection drops, pending
 requests fail with `ConnectionLost`, and a background task reconnects with jittered exponential backoff
 (never a tight loop, also after an established connection closes), authenticates again, re-subscribes every
 live subscription and calls `on_reconnect`. A wrong token stops reconnecting: it would never succeed."""
@@ -33,6 +34,7 @@ from bridge.errors import ConnectionLost as ConnectionLost
 from bridge.errors import RequestRefused as RequestRefused
 from bridge.errors import RequestTimeout as RequestTimeout
 from bridge.errors import ServiceFailed as ServiceFailed
+from bridge.session import ClientSession
 
 log = logging.getLogger("bridge.client")
 
@@ -158,7 +160,8 @@ class BridgeClient:
             "open_timeout": open_timeout,
         }
         self._ws: ClientConnection | None = None
-        self._table = p.RequestTable()
+        self._proto = ClientSession()  # request ids, deadlines, what each frame is: no I/O
+        self._table = self._proto.requests  # the outstanding requests (len() of it is what tests look at)
         self._timer: asyncio.TimerHandle | None = None  # the one timer behind every request's timeout
         self._timer_at = math.inf
         self._blocked: dict[int, asyncio.Task] = {}  # requests whose task is inside send or recv, by id
@@ -333,7 +336,7 @@ class BridgeClient:
         self._connected.clear()
         self._ws = None
         self.close_code = ws.close_code
-        for waiter in self._table.drain():
+        for waiter in self._proto.lost():
             if not waiter.done():
                 waiter.set_exception(ConnectionLost(f"connection to {self.url} lost ({ws.close_code})"))
         if self.close_code == p.CLOSE_AUTH_FAILED:
@@ -344,7 +347,7 @@ class BridgeClient:
         return bool(
             self._subs
             or self._link_down
-            or len(self._table)
+            or self._proto.outstanding
             or (self._strays_until and asyncio.get_running_loop().time() < self._strays_until)
         )
 
@@ -388,17 +391,16 @@ class BridgeClient:
 
     def _dispatch(self, data: bytes | str) -> None:
         try:
-            reply = p.parse_reply(p.decode(data))
+            kind, reply, waiter = self._proto.receive(data)
         except p.ProtocolError as exc:
             log.warning("invalid frame from %s: %s", self.url, exc)
             return
-        if isinstance(reply, p.Publish):
+        if kind == "publish":
             sub = self._subs.get(reply.topic)
             if sub is not None:
                 sub._deliver(reply.msg)
             return
-        waiter = self._table.match(reply)
-        if waiter is not None:
+        if kind == "reply":
             if not waiter.done():
                 waiter.set_result(reply)
             return
@@ -424,13 +426,11 @@ class BridgeClient:
         future = loop.create_future()
         timeout = self.request_timeout if timeout is None else timeout
         deadline = math.inf if timeout is None else loop.time() + timeout
-        rid = self._table.open(frame["op"], future, deadline)
-        frame["id"] = rid
+        rid, data = self._proto.request(frame, future, deadline)
         if deadline < self._timer_at:
             self._arm(loop, deadline)
         ws = self._ws
         try:
-            data = p.encode(frame)
             task = asyncio.current_task()
             self._blocked[rid] = task
             try:
@@ -449,7 +449,7 @@ class BridgeClient:
                 self._blocked.pop(rid, None)
             reply = await future
         finally:
-            self._table.cancel(rid)
+            self._proto.cancel(rid)
             if self._reader is None and self._reading_needed():
                 self._wake_reader.set()
         if reply is _TIMED_OUT:
@@ -469,14 +469,14 @@ class BridgeClient:
         """Fail every overdue request, then re-arm for the next deadline (if any request is still pending)."""
         self._timer, self._timer_at = None, math.inf
         now = max(loop.time(), deadline)
-        for rid, _, waiter in self._table.expire(now):
+        for rid, _, waiter in self._proto.expire(now):
             if not waiter.done():
                 waiter.set_result(_TIMED_OUT)
             task = self._blocked.pop(rid, None)
             if task is not None:
                 task.cancel()
             self._expect_strays(now)  # its late reply may still come
-        deadline = self._table.next_deadline()
+        deadline = self._proto.next_deadline()
         if deadline is not None:
             self._arm(loop, deadline)
 

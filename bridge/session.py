@@ -1,4 +1,6 @@
-"""One client connection of a bridge server, without I/O: auth, subscriptions, queues, throttle, requests in flight.
+"""Both ends of a bridge connection without I/O: the server's `Session` and the client's `ClientSession`.
+
+The server side holds auth, subscriptions, queues, throttle and requests in flight for one client connection.
 
 A `Session` is fed every frame the client sends (`receive(data, now)`), hands out what should go on the wire
 (`frames_to_send(now)`) and says when a throttled subscription becomes ready (`next_wakeup()`). It never touches
@@ -422,3 +424,51 @@ def _names(table: dict[str, Any], limit: int = 12) -> str:
     names = list(table)
     shown = ", ".join(names[:limit])
     return shown + (f", ... ({len(names)} in all)" if len(names) > limit else "") if names else "none"
+
+
+class ClientSession:
+    """The client end of a connection, without I/O: request ids and deadlines, and what each received frame is.
+
+    `BridgeClient` is the asyncio pump around it: `request` gives the bytes to send for a request frame,
+    `receive` classifies every frame that arrives, `expire(now)` / `next_deadline()` drive the one request timer,
+    `lost()` hands back every waiter when the connection drops. Waiters are opaque (the client stores futures)."""
+
+    def __init__(self, codec: p.Codec = p.MSGPACK) -> None:
+        self.codec = codec
+        self.requests = p.RequestTable()
+
+    def request(self, frame: dict[str, Any], waiter: Any, deadline: float) -> tuple[int, bytes | str]:
+        """Give `frame` a fresh id answered by `deadline`; returns the id and the encoded frame."""
+        rid = self.requests.open(frame["op"], waiter, deadline)
+        frame["id"] = rid
+        try:
+            return rid, self.codec.encode(frame)
+        except UsageError:
+            self.requests.cancel(rid)
+            raise
+
+    def receive(self, data: bytes | str) -> tuple[str, p.Reply, Any]:
+        """`("publish", reply, None)`, `("reply", reply, waiter)` for an answer to an open request, or
+        `("unsolicited", reply, None)` (a status without a matching id, a late reply); ProtocolError if invalid."""
+        reply = p.parse_reply(p.codec_of(data).decode(data))
+        if isinstance(reply, p.Publish):
+            return "publish", reply, None
+        waiter = self.requests.match(reply)
+        return ("unsolicited", reply, None) if waiter is None else ("reply", reply, waiter)
+
+    def cancel(self, rid: int | str) -> None:
+        self.requests.cancel(rid)
+
+    def expire(self, now: float) -> list[tuple[int | str, str, Any]]:
+        return self.requests.expire(now)
+
+    def next_deadline(self) -> float | None:
+        return self.requests.next_deadline()
+
+    def lost(self) -> list[Any]:
+        """Every waiter still outstanding (the connection dropped), forgetting them."""
+        return self.requests.drain()
+
+    @property
+    def outstanding(self) -> int:
+        return len(self.requests)

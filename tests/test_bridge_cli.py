@@ -130,3 +130,4 @@ async def test_list_shows_service_types_and_the_rosapi_services(server):
     assert "rosapi/topics  (read-only)  [rosapi/Topics]" in out
     rc, out, err = await steinswarm("bridge", "info", server.url)
     assert rc == 0 and "rosbridge v2 JSON (text frames)" in out, err
+    assert "topic types: belief [steinswarm/Belief], cmd [twist]" in out

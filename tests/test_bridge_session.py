@@ -209,3 +209,56 @@ def test_every_wire_op_has_a_handler():
     }
     for name in p.OPS:
         assert callable(getattr(Session, f"op_{name}"))
+
+
+def test_session_and_errors_import_no_asyncio_websockets_or_torch():
+    """The per-connection protocol and the error module are pure: no asyncio, websockets or torch."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "import sys, bridge.session, bridge.errors, bridge.services; "
+        "print(sorted(m for m in ('torch', 'asyncio', 'websockets') if m in sys.modules))"
+    )
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_every_bridge_error_derives_from_one_root():
+    """All bridge errors live in bridge.errors under BridgeError (a SteinswarmError); the old names re-export."""
+    from bridge import client, errors, server
+    from steinswarm.errors import SteinswarmError
+
+    names = ["ProtocolError", "UsageError", "ServiceError", "ConnectionLost", "RequestTimeout", "RequestRefused"]
+    for name in [*names, "ServiceFailed"]:
+        cls = getattr(errors, name)
+        assert issubclass(cls, errors.BridgeError) and issubclass(cls, SteinswarmError)
+    assert p.BridgeError is errors.BridgeError and p.ProtocolError is errors.ProtocolError
+    assert server.ServiceError is errors.ServiceError and client.ConnectionLost is errors.ConnectionLost
+
+
+def test_client_session_numbers_requests_and_classifies_frames():
+    """The client end: fresh ids, replies matched to their waiter once, publishes and strays told apart,
+    deadlines expiring, and every waiter handed back when the connection is lost."""
+    from bridge.session import ClientSession
+
+    c = ClientSession()
+    rid, data = c.request({"op": "call_service", "service": "time", "args": {}}, "w1", deadline=5.0)
+    assert p.decode(data) == {"op": "call_service", "service": "time", "args": {}, "id": rid}
+    rid2, _ = c.request({"op": "subscribe", "topic": "belief"}, "w2", deadline=3.0)
+    assert rid2 != rid and c.outstanding == 2 and c.next_deadline() == 3.0
+    reply = p.encode({"op": "service_response", "service": "time", "result": True, "values": 1, "id": rid})
+    assert c.receive(reply)[0::2] == ("reply", "w1")
+    assert c.receive(reply)[0] == "unsolicited"  # a second answer to the same id matches nothing
+    assert c.receive(p.encode({"op": "publish", "topic": "belief", "msg": 2}))[0] == "publish"
+    assert c.receive(json.dumps({"op": "status", "level": "error", "msg": "x"}))[0] == "unsolicited"
+    with pytest.raises(ProtocolError, match="unknown op 'auth' from a server"):
+        c.receive(p.encode({"op": "auth", "token": "k"}))
+    assert c.expire(2.9) == [] and c.expire(3.0) == [(rid2, "subscribe", "w2")]
+    c.request({"op": "call_service", "service": "x"}, "w3", deadline=9.0)
+    assert c.lost() == ["w3"] and c.outstanding == 0
+    with pytest.raises(p.UsageError):
+        c.request({"op": "publish", "topic": "t", "msg": object()}, "w4", deadline=1.0)
+    assert c.outstanding == 0  # a frame that cannot be encoded leaves no request behind
