@@ -269,9 +269,7 @@ class BridgeServer:
         """Await a handler's awaitable and hand the outcome to the session."""
         try:
             result, exc = await pending.awaitable, None
-        except asyncio.CancelledError:
-            raise
-        except Exception as err:
+        except Exception as err:  # CancelledError is not one: a closing connection drops the work
             result, exc = None, err
         conn.session.finish(pending, result, exc)
         conn.space.set()
