@@ -252,6 +252,88 @@ async def test_reply_without_request_id_leaves_the_id_out(served):
         assert "id" not in await jrecv(ws)
 
 
+async def test_raw_json_client_against_a_live_agent():
+    """The roslibpy checks from a raw text websocket: rosapi listing, status readable, goal/stop/resume refused
+    without the token and working with it, belief summaries arriving as nested lists."""
+    cfg = AgentConfig(robot_id=4, bridge_port=0, token="s3cret", goal=None, lcm_url="memq://x")
+    agent, _sim, close = await _run_agent(cfg)
+    try:
+        async with await raw_connect(agent.server.url) as ws:
+            topics = (await jrpc(ws, {"op": "call_service", "service": "/rosapi/topics", "id": 1}))["values"]
+            assert topics == {"topics": ["/belief"], "types": ["steinswarm/BeliefSummary"]}
+            kind = await jrpc(ws, {"op": "call_service", "service": "/rosapi/topic_type", "args": {"topic": "/belief"}})
+            assert kind["values"] == {"type": "steinswarm/BeliefSummary"}
+            status = await jrpc(ws, {"op": "call_service", "service": "/status", "id": "s"})
+            assert status["values"]["robot_id"] == 4 and status["values"]["mode"] == "no goal"
+            for service, args in [("/goal", {"x": 0.5, "y": 0.0}), ("/stop", {}), ("/resume", {})]:
+                frame = {"op": "call_service", "service": service, "args": args, "id": service}
+                refused = await jrpc(ws, frame, want_id=service)
+                assert refused["op"] == "status" and refused["msg"].startswith("not authenticated"), refused
+                response = await jrecv(ws)
+                assert response["op"] == "service_response" and response["result"] is False
+            assert agent.goal is None
+            await ws.send(json.dumps({"op": "auth", "token": "s3cret"}))
+            goal = await jrpc(ws, {"op": "call_service", "service": "/goal", "args": {"x": 0.5, "y": 0.0}, "id": "g"})
+            assert goal["values"] == {"goal": [0.5, 0.0]}
+            await ws.send(json.dumps({"op": "subscribe", "topic": "/belief", "type": "steinswarm/BeliefSummary"}))
+            for _ in range(2):
+                belief = await jrecv(ws, timeout=200 * UNIT)
+                while belief["op"] != "publish":
+                    belief = await jrecv(ws, timeout=200 * UNIT)
+                assert belief["topic"] == "/belief" and belief["msg"]["robot_id"] == 4
+                positions = np.array(belief["msg"]["positions"])
+                assert positions.shape == (50, 11, 2) and np.isfinite(positions).all()
+            stop = await jrpc(ws, {"op": "call_service", "service": "/stop", "id": "stop"}, want_id="stop")
+            assert stop["values"]["mode"] == "stopped"
+            resume = await jrpc(ws, {"op": "call_service", "service": "/resume", "id": "r"}, want_id="r")
+            assert resume["result"] is True
+    finally:
+        await close()
+
+
+async def test_raw_json_client_against_lcm_topics():
+    """The LCM channels as a raw JSON client sees them: types in rosapi, poses as JSON, MBOT_VEL_CMD refused
+    without the token and reaching LCM with it (what `bridge serve --lcm` runs, over in-process memq://)."""
+    import lcm
+
+    from bridge.lcm_topics import LcmTopics
+    from bridge.server import BridgeServer
+    from hw.mbot_lcm_msgs import pose2D_t, twist2D_t
+
+    lc = lcm.LCM("memq://")
+    commands: list = []
+    lc.subscribe("MBOT_VEL_CMD", lambda ch, data: commands.append(twist2D_t.decode(data)))
+    server = BridgeServer("127.0.0.1", 0, token="k", public_read=True)
+    topics = LcmTopics(server, lc, cmd_timeout=100 * UNIT)
+    topics.attach()
+    try:
+        async with server, await raw_connect(server.url) as ws:
+            listed = (await jrpc(ws, {"op": "call_service", "service": "/rosapi/topics"}))["values"]
+            types = dict(zip(listed["topics"], listed["types"], strict=True))
+            assert types["/MBOT_ODOMETRY"] == "mbot_lcm_msgs/pose2D_t"
+            assert types["/MBOT_VEL_CMD"] == "mbot_lcm_msgs/twist2D_t"
+            assert (await jrpc(ws, {"op": "set_level", "level": "info", "id": 0}))["msg"] == "ok"
+            ack = await jrpc(ws, {"op": "subscribe", "topic": "/MBOT_ODOMETRY", "queue_length": 0, "id": 1})
+            assert ack["msg"] == "ok"
+            pose = pose2D_t()
+            pose.utime, pose.x, pose.y, pose.theta = 42, 1.5, -0.5, 0.25
+            lc.publish("MBOT_ODOMETRY", pose.encode())
+            got = await jrecv(ws)
+            assert got["op"] == "publish" and got["topic"] == "/MBOT_ODOMETRY"
+            assert got["msg"] == {"utime": 42, "x": 1.5, "y": -0.5, "theta": 0.25}
+            cmd = {"op": "publish", "topic": "/MBOT_VEL_CMD", "msg": {"vx": 0.2, "vy": 0.0, "wz": 0.0}, "id": "c"}
+            refused = await jrpc(ws, cmd)
+            assert refused["msg"] == "not authenticated: send auth with the token before publish '/MBOT_VEL_CMD'"
+            assert (await jrpc(ws, {"op": "auth", "token": "k", "id": 2}))["msg"] == "ok"
+            assert (await jrpc(ws, cmd))["msg"] == "ok"
+            too_fast = await jrpc(ws, {**cmd, "msg": {"vx": 3.0, "vy": 0.0, "wz": 0.0}})
+            assert too_fast["msg"] == "msg for MBOT_VEL_CMD: vx is 3.0 m/s, limit is 1.0 m/s"
+            await asyncio.sleep(UNIT)
+        assert [(c.vx, c.vy, c.wz) for c in commands[:1]] == [(pytest.approx(0.2), 0.0, 0.0)]
+    finally:
+        topics.close()
+
+
 # -- fuzzing -------------------------------------------------------------------------------------------------
 
 OPS = ["subscribe", "unsubscribe", "publish", "call_service", "advertise", "unadvertise", "set_level", "nope"]
