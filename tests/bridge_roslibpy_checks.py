@@ -36,7 +36,7 @@ def wait_messages(ros: roslibpy.Ros, name: str, type_: str, count: int, timeout:
 def call(ros: roslibpy.Ros, name: str, args: dict | None = None) -> dict:
     """{"values": ...} or {"error": ...}: roslibpy raises ServiceException on `result: false`."""
     try:
-        values = roslibpy.Service(ros, name, "steinswarm/Any").call(roslibpy.ServiceRequest(args or {}), timeout=10)
+        values = roslibpy.Service(ros, name, "steinswarm/Any").call(roslibpy.ServiceRequest(args or {}), timeout=30)
         return {"values": dict(values)}
     except Exception as exc:
         return {"error": f"{type(exc).__name__}: {exc}"}

@@ -32,15 +32,15 @@ async def roslibpy_checks(mode: str, port: int, token: str) -> dict:
 
 
 def check_listing(out: dict, topics: dict[str, str]) -> None:
-    assert out["connected"] is True
+    assert out["connected"] is True, out
     listed = dict(zip(out["topics"], out["types"], strict=True))  # get_topics(), and the types of /rosapi/topics
     for name, kind in topics.items():
         assert listed.get(name) == kind, listed
-    assert all(name.startswith("/") for name in out["topics"])
-    assert {"/info", "/list", "/rosapi/topics", "/rosapi/get_time", "/rosapi/nodes"} <= set(out["services"])
+    assert all(name.startswith("/") for name in out["topics"]), out
+    assert {"/info", "/list", "/rosapi/topics", "/rosapi/get_time", "/rosapi/nodes"} <= set(out["services"]), out
     secs, nsecs = out["time"]
-    assert secs > 1_700_000_000 and 0 <= nsecs < 1_000_000_000
-    assert len(out["nodes"]) == 1 and out["nodes"][0].startswith("/steinswarm")
+    assert secs > 1_700_000_000 and 0 <= nsecs < 1_000_000_000, out
+    assert len(out["nodes"]) == 1 and out["nodes"][0].startswith("/steinswarm"), out
 
 
 async def test_roslibpy_against_a_live_agent():
@@ -53,20 +53,20 @@ async def test_roslibpy_against_a_live_agent():
     finally:
         await close()
     check_listing(out, {"/belief": "steinswarm/BeliefSummary"})
-    assert out["belief_type"] == "steinswarm/BeliefSummary"
-    assert out["nodes"] == ["/steinswarm_robot_2"]
-    assert out["status"]["values"]["robot_id"] == 2 and out["status"]["values"]["mode"] == "no goal"
-    assert "not authenticated" in out["goal_without_token"]["error"]
-    assert out["goal_with_token"] == {"values": {"goal": [0.5, 0.0]}}
-    assert len(out["beliefs"]) == 3
+    assert out["belief_type"] == "steinswarm/BeliefSummary", out
+    assert out["nodes"] == ["/steinswarm_robot_2"], out
+    assert out["status"]["values"]["robot_id"] == 2 and out["status"]["values"]["mode"] == "no goal", out
+    assert "not authenticated" in out["goal_without_token"]["error"], out
+    assert out["goal_with_token"] == {"values": {"goal": [0.5, 0.0]}}, out
+    assert len(out["beliefs"]) == 3, out
     seqs = [b["seq"] for b in out["beliefs"]]
-    assert seqs == sorted(seqs) and len(set(seqs)) == 3
+    assert seqs == sorted(seqs) and len(set(seqs)) == 3, out
     for belief in out["beliefs"]:
-        assert belief["robot_id"] == 2
+        assert belief["robot_id"] == 2, out
         positions = belief["positions"]  # M T+1 2 as nested lists
-        assert (len(positions), len(positions[0]), len(positions[0][0])) == (50, 11, 2)
-        assert len(belief["log_unary"]) == 50
-    assert out["status_after"]["values"]["mode"] not in ("no goal", "stopped")
+        assert (len(positions), len(positions[0]), len(positions[0][0])) == (50, 11, 2), out
+        assert len(belief["log_unary"]) == 50, out
+    assert out["status_after"]["values"]["mode"] not in ("no goal", "stopped"), out
 
 
 _reason = netns_unavailable()
