@@ -5,6 +5,7 @@ tested here with a made-up clock; the socket tests (test_bridge_server.py, test_
 
 from __future__ import annotations
 
+import base64
 import json
 
 import numpy as np
@@ -262,3 +263,30 @@ def test_client_session_numbers_requests_and_classifies_frames():
     with pytest.raises(p.UsageError):
         c.request({"op": "publish", "topic": "t", "msg": object()}, "w4", deadline=1.0)
     assert c.outstanding == 0  # a frame that cannot be encoded leaves no request behind
+
+
+def test_json_lists_and_base64_fill_array_fields_of_a_schema():
+    """In JSON, an Array field takes nested lists (and base64 for uint8) and the handler gets numpy arrays;
+    ragged lists, wrong shapes and NaN-free checks give the usual errors; msgpack still needs real arrays."""
+    ep = Endpoint()
+    got: list = []
+    schema = p.Schema({"path": p.Array("<f4", (None, 2)), "mask": p.Array("|u1", (None,))})
+    ep.add_topic(Topic("path", "steinswarm/Path", True, got.append, schema, ""))
+    s = Session(ep)
+    send(s, {"op": "set_level", "level": "info"}, codec=p.JSON)
+    msg = {"path": [[0, 1], [2.5, 3]], "mask": base64.b64encode(bytes([1, 0, 255])).decode()}
+    assert send(s, {"op": "publish", "topic": "/path", "msg": msg, "id": 1}, codec=p.JSON)[0]["msg"] == "ok"
+    np.testing.assert_array_equal(got[0]["path"], np.array([[0, 1], [2.5, 3]], np.float32))
+    assert got[0]["path"].dtype == np.float32 and got[0]["mask"].tolist() == [1, 0, 255]
+    cases = [
+        ({**msg, "path": [[0, 1], [2]]}, "msg for path.path: expected nested lists of numbers of equal lengths"),
+        ({**msg, "path": [0, 1, 2]}, "msg for path.path has shape (3,), expected (*, 2)"),
+        ({**msg, "path": [["a", "b"]]}, "msg for path.path: expected nested lists of numbers"),
+        ({**msg, "mask": "not base64!"}, "msg for path.mask: not valid base64 for a uint8 array"),
+    ]
+    for value, message in cases:
+        (reply,) = send(s, {"op": "publish", "topic": "path", "msg": value, "id": 2}, codec=p.JSON)
+        assert reply["level"] == "error" and message in reply["msg"], reply
+    (reply,) = send(s, {"op": "publish", "topic": "path", "msg": msg, "id": 3})  # msgpack: lists are not arrays
+    assert reply["msg"] == "msg for path.path must be an array, got list"
+    assert len(got) == 1
