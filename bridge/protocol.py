@@ -15,6 +15,7 @@ import base64
 import itertools
 import json
 import math
+import re
 import sys
 import threading
 from collections.abc import Mapping
@@ -288,8 +289,26 @@ def _too_deep(obj: Any, depth: int) -> bool:
     return any(type(v) in (dict, list) and _too_deep(v, depth + 1) for v in values)
 
 
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
+_DEPTH_STEP = np.zeros(256, np.int8)
+_DEPTH_STEP[[ord("["), ord("{")]], _DEPTH_STEP[[ord("]"), ord("}")]] = 1, -1
+
+
+def _nested_too_deep(text: str) -> bool:
+    """Whether brackets outside strings nest deeper than MAX_DEPTH, found before json builds anything: a 3 KB
+    frame of 1500 nested lists costs the parser 1500 lists, and a flood of them made the garbage collector
+    stall an agent's control loop (found by the fuzz test). Few frames have more than MAX_DEPTH brackets at all."""
+    if text.count("[") + text.count("{") <= MAX_DEPTH + 1:
+        return False
+    outside = _JSON_STRING.sub("", text).encode("utf-8", "surrogatepass")
+    depth = np.cumsum(_DEPTH_STEP[np.frombuffer(outside, np.uint8)], dtype=np.int64)
+    return bool(depth.size) and int(depth.max()) > MAX_DEPTH + 1  # + 1: the frame's own object
+
+
 def decode_json(data: str) -> dict[str, Any]:
     """The object in one text frame; raises ProtocolError for invalid JSON, NaN/inf, huge numbers, non-objects."""
+    if _nested_too_deep(data):
+        raise ProtocolError(f"frame: nested deeper than {MAX_DEPTH} levels")
     try:
         obj = _json_decoder.decode(data)
     except ProtocolError:
@@ -303,7 +322,7 @@ def decode_json(data: str) -> dict[str, Any]:
         raise ProtocolError(f"frame: nested deeper than {MAX_DEPTH} levels") from None
     if type(obj) is not dict:
         raise ProtocolError(f"frame must be a JSON object, got {_JSON_TYPES.get(type(obj), 'null')}")
-    if _too_deep(obj, 1):
+    if _too_deep(obj, 0):  # like msgpack: the frame's values start at depth 1
         request_id = obj.get("id")
         raise ProtocolError(
             f"frame: nested deeper than {MAX_DEPTH} levels",

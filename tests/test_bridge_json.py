@@ -6,15 +6,14 @@ from __future__ import annotations
 import asyncio
 import base64
 import json
-import random
-import threading
+import sys
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
 from websockets.exceptions import ConnectionClosed
-from websockets.sync.client import connect as sync_connect
 
 from agent.config import AgentConfig
 from bridge import protocol as p
@@ -24,6 +23,7 @@ from tests.test_agent_live import _run_agent
 from tests.test_bridge_server import make_server
 
 pytestmark = pytest.mark.timeout(120)
+HERE = Path(__file__).resolve().parent
 
 
 async def jrecv(ws, timeout: float = 20 * UNIT) -> dict:
@@ -180,7 +180,7 @@ BAD_JSON = [
     ('{"op": "publish", "topic": "cmd", "msg": {"vx": -1e400, "wz": 0}}', None, "number -1e400 is out of range"),
     ('{"op": "publish", "topic": "cmd", "msg": {"vx": 1' + "0" * 30 + ', "wz": 0}}', None, "is out of range"),
     ('{"op": "publish", "topic": "cmd", "msg": ' + "[" * 100_000 + "]" * 100_000 + "}", None, "nested deeper"),
-    (DEEP, 3, "frame: nested deeper than 32 levels"),
+    (DEEP, None, "frame: nested deeper than 32 levels"),  # refused before parsing: no id to echo
     ({"op": "teleport", "id": 4}, 4, "unknown op 'teleport' from a client, expected one of auth, subscribe"),
     ({"op": 5, "id": 4}, 4, "field 'op' must be a string, got int"),
     ({"topic": "belief", "id": 4}, 4, "missing field 'op'"),
@@ -336,80 +336,17 @@ async def test_raw_json_client_against_lcm_topics():
 
 # -- fuzzing -------------------------------------------------------------------------------------------------
 
-OPS = ["subscribe", "unsubscribe", "publish", "call_service", "advertise", "unadvertise", "set_level", "nope"]
-KEYS = ["id", "topic", "service", "msg", "args", "type", "throttle_rate", "queue_length", "compression", "level"]
-NAMES = ["/belief", "belief", "status", "/goal", "plan", "/rosapi/topics", "/rosapi/topic_type", "nope"]
-ODD = ["NaN", "-Infinity", "1e999", "123456789012345678901234567890", "-0", "1e-400", "true", "null", '"\\ud800"']
 
-
-def json_text(rng: random.Random, depth: int = 0) -> str:
-    """A random JSON value as text, with tokens the json module never writes (NaN, 1e999, huge ints)."""
-    kind = rng.random()
-    if depth > 3 or kind < 0.35:
-        return rng.choice([*ODD, str(rng.randint(-(2**70), 2**70)), repr(rng.uniform(-1e9, 1e9)), '"x"', '""'])
-    if kind < 0.5:
-        return json.dumps("".join(rng.choice('ab/\\"é\u2603 ') for _ in range(rng.randrange(8))))
-    if kind < 0.75:
-        return "[" + ",".join(json_text(rng, depth + 1) for _ in range(rng.randrange(4))) + "]"
-    items = (f"{json.dumps(rng.choice([*KEYS, 'x', 'vx']))}:{json_text(rng, depth + 1)}" for _ in range(3))
-    return "{" + ",".join(items) + "}"
-
-
-def fuzz_frame(rng: random.Random) -> str:
-    """One text frame: garbage, a non-object, deep nesting, or a plausible op (never auth) with random fields."""
-    kind = rng.random()
-    if kind < 0.1:
-        return "".join(rng.choice('{}[]":,0aeE-+. \\') for _ in range(rng.randrange(1, 40)))
-    if kind < 0.2:
-        return json_text(rng)
-    if kind < 0.25:
-        n = rng.randrange(30, 3000)
-        return '{"op":"publish","topic":"/belief","msg":' + "[" * n + "]" * n + "}"
-    fields = [f'"op":{json.dumps(rng.choice(OPS))}']
-    for key in KEYS:
-        if rng.random() < 0.4:
-            fields.append(f"{json.dumps(key)}:{json_text(rng)}")
-    if rng.random() < 0.7:
-        fields.append(f'"{rng.choice(["topic", "service"])}":{json.dumps(rng.choice(NAMES))}')
-    text = "{" + ",".join(fields) + "}"
-    if rng.random() < 0.15:  # truncate or corrupt one character
-        cut = rng.randrange(len(text))
-        text = text[:cut] if rng.random() < 0.5 else text[:cut] + rng.choice('{"]\\') + text[cut + 1 :]
-    return text
-
-
-def fuzz_connection(url: str, frames: int, seed: int) -> dict:
-    """Send `frames` fuzzed text frames from a thread of its own, then a valid call; count what came back."""
-    rng = random.Random(seed)
-    counts = {"status_errors": 0, "frames": 0, "final": None, "non_json": 0}
-    with sync_connect(url, compression=None, max_size=1 << 22) as ws:
-        done = threading.Event()
-
-        def reader() -> None:
-            for data in ws:
-                counts["frames"] += 1
-                try:
-                    frame = json.loads(data)  # every reply is valid JSON (the standard module, strict)
-                except (TypeError, ValueError):
-                    counts["non_json"] += 1
-                    continue
-                if frame.get("op") == "status" and frame.get("level") == "error":
-                    counts["status_errors"] += 1
-                if frame.get("id") == "final" and frame.get("op") == "service_response":
-                    counts["final"] = frame
-                    done.set()
-                    return
-
-        thread = threading.Thread(target=reader)
-        thread.start()
-        for i in range(frames):
-            ws.send(fuzz_frame(rng))
-            if i % 200 == 199:
-                time.sleep(0.005)  # bounded rate: about 10,000 frames in a few seconds
-        ws.send(json.dumps({"op": "call_service", "service": "/status", "id": "final"}))
-        done.wait(90)
-        thread.join(5)
-    return counts
+async def fuzz_process(url: str, frames: int, seed: int) -> dict:
+    """Run the fuzzing client as a process of its own, as a real one would be (a thread here would compete with
+    the agent for the GIL and measure that instead of the bridge)."""
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, str(HERE / "bridge_json_fuzz.py"), url, str(frames), str(seed),
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+    )  # fmt: skip
+    out, err = await asyncio.wait_for(proc.communicate(), 100)
+    assert proc.returncode == 0, err.decode()[-3000:]
+    return json.loads(out.decode().strip().splitlines()[-1])
 
 
 @pytest.mark.slow
@@ -428,7 +365,7 @@ async def test_10000_fuzzed_json_frames_against_a_live_agent():
             assert agent.steps >= 3, "agent never started stepping"
             missed, steps = agent.missed_deadlines, agent.steps
             started = time.perf_counter()
-            counts = await asyncio.to_thread(fuzz_connection, agent.server.url, 10_000, 99)
+            counts = await fuzz_process(agent.server.url, 10_000, 99)
             took = time.perf_counter() - started
             status = await op.call("status")
     finally:
