@@ -1,9 +1,12 @@
-"""The bridge wire protocol without I/O: frames, arrays, validation, request/response matching.
+"""The bridge wire protocol without I/O: two codecs, arrays, the op table, validation, request/response matching.
 
-Every frame is one binary websocket message holding one msgpack map with a string `op` and an optional `id`
-(int or str) that every reply echoes. This module turns bytes into validated `Request`/`Reply` objects and
-back; it must not import asyncio or websockets (the server and client only move bytes) and must not import
-torch (tensors are recognised by duck typing when torch happens to be loaded already).
+Every frame is one websocket message holding one map with a string `op` and an optional `id` (int or str) that
+every reply echoes: a binary message holds msgpack (`encode`/`decode`, arrays as dtype + shape + bytes), a text
+message rosbridge v2 JSON (`encode_json`/`decode_json`, arrays as nested lists, uint8 as base64); `MSGPACK` and
+`JSON` bundle them as `Codec`s. `OPS` is the table of client ops (fields and parser), shared by both codecs. This
+module turns frames into validated `Request`/`Reply` objects and back; it must not import asyncio or
+websockets (the server and client only move bytes) and must not import torch (tensors are recognised by duck
+typing when torch happens to be loaded already).
 
 Errors come in two kinds, after h11: `ProtocolError` means the peer sent something invalid (the text is
 sent back to it in a `status` frame), `UsageError` means the local program misused this API. Both live in
