@@ -360,10 +360,10 @@ async def test_10000_fuzzed_json_frames_against_a_live_agent():
             await op.call("goal", {"x": 5.0, "y": 0.0})
             loop = asyncio.get_running_loop()
             end = loop.time() + 30
-            while agent.steps < 3 and loop.time() < end:
+            while agent.core.steps < 3 and loop.time() < end:
                 await asyncio.sleep(0.05)
-            assert agent.steps >= 3, "agent never started stepping"
-            missed, steps = agent.missed_deadlines, agent.steps
+            assert agent.core.steps >= 3, "agent never started stepping"
+            missed, steps = agent.core.missed_deadlines, agent.core.steps
             started = time.perf_counter()
             counts = await fuzz_process(agent.server.url, 10_000, 99)
             took = time.perf_counter() - started
