@@ -11,25 +11,16 @@ from __future__ import annotations
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from tests.netns_lcm_scenarios import finish, steinswarm
+
 URL = "udpm://239.255.76.67:7667?ttl=0"
 TOKEN = "k3y"
 HERE = Path(__file__).resolve().parent
-
-
-def steinswarm(*args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "steinswarm", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env=dict(os.environ),
-    )
 
 
 def wait_line(proc: subprocess.Popen[str], pattern: str, timeout: float) -> re.Match:
@@ -44,13 +35,6 @@ def wait_line(proc: subprocess.Popen[str], pattern: str, timeout: float) -> re.M
         if match:
             return match
     raise RuntimeError(f"no line matching {pattern!r} from {proc.args}: {''.join(seen)[-2000:]}")
-
-
-def finish(proc: subprocess.Popen[str]) -> str:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    out, _ = proc.communicate(timeout=20)
-    return out
 
 
 def main() -> None:
@@ -71,8 +55,8 @@ def main() -> None:
         result = json.loads(lines[-1]) if checks.returncode == 0 and lines else None
         out = {"rc": checks.returncode, "roslibpy": result, "stderr": checks.stderr[-3000:]}
     finally:
-        out_serve = finish(serve) if serve is not None else ""
-        out_sim = finish(sim)
+        out_serve = finish(serve, 20) if serve is not None else ""
+        out_sim = finish(sim, 20)
     out.update(serve=out_serve[-3000:], sim=out_sim[-1000:])
     print(json.dumps(out))
 

@@ -45,10 +45,11 @@ def wait_line(proc: subprocess.Popen[str], prefix: str, timeout: float) -> str:
     raise RuntimeError(f"no line starting with {prefix!r} from {proc.args}")
 
 
-def finish(proc: subprocess.Popen[str]) -> str:
+def finish(proc: subprocess.Popen[str], timeout: float = 10) -> str:
+    """SIGTERM the process if it still runs; its whole output."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
-    out, _ = proc.communicate(timeout=10)
+    out, _ = proc.communicate(timeout=timeout)
     return out
 
 
