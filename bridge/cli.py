@@ -85,20 +85,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(coro_fn):
+    """Run an async handler. Bridge errors (refused, timed out, connection lost) and bad JSON arguments propagate as
+    `SteinswarmError`s, which `steinswarm`'s main prints as one line and exits 2 on."""
+
     def handler(args: argparse.Namespace) -> int:
         import asyncio
 
-        from bridge.client import ConnectionLost, RequestRefused, RequestTimeout, ServiceFailed
-        from bridge.protocol import BridgeError
+        from steinswarm.errors import CommandLineError
 
         try:
             return asyncio.run(coro_fn(args))
-        except (ConnectionLost, RequestRefused, RequestTimeout, ServiceFailed, BridgeError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 1
         except json.JSONDecodeError as exc:
-            print(f"error: invalid JSON: {exc}", file=sys.stderr)
-            return 2
+            raise CommandLineError(f"invalid JSON: {exc}") from exc
 
     return handler
 
@@ -239,8 +237,9 @@ async def _hz(args: argparse.Namespace) -> int:
 async def _call(args: argparse.Namespace) -> int:
     call_args = json.loads(args.args)
     if not isinstance(call_args, dict):
-        print(f"error: ARGS_JSON must be a JSON object, got {type(call_args).__name__}", file=sys.stderr)
-        return 2
+        from steinswarm.errors import CommandLineError
+
+        raise CommandLineError(f"ARGS_JSON must be a JSON object, got {type(call_args).__name__}")
     async with _client(args) as client:
         values = await client.call(args.service, call_args)
     print(json.dumps(_to_json(values), indent=2) if args.json else format_value(values))

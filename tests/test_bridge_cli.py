@@ -62,20 +62,20 @@ async def test_list_info_call(server):
     assert rc == 0, err
     assert json.loads(out) == {"ok": 2.0}
     rc, out, err = await steinswarm("bridge", "call", server.url, "goal", '{"x": 2}')
-    assert rc == 1 and "error: not authenticated" in err
+    assert rc == 2 and "error: not authenticated" in err
     rc, out, err = await steinswarm("bridge", "call", server.url, "nope")
-    assert rc == 1 and "unknown service 'nope'" in err
+    assert rc == 2 and "unknown service 'nope'" in err
     rc, out, err = await steinswarm("bridge", "call", server.url, "goal", "{x")
     assert rc == 2 and "invalid JSON" in err
 
 
 async def test_pub_reaches_handler_and_needs_token(server):
-    """pub publishes a JSON message with the token; without it the error is printed and the exit code is 1."""
+    """pub publishes a JSON message with the token; without it the error is printed and the exit code is 2."""
     rc, out, err = await steinswarm("bridge", "pub", server.url, "cmd", '{"vx": 0.3}', "--token", "k")
     assert rc == 0 and "published to cmd" in out, err
     assert server.commands == [{"vx": 0.3}]
     rc, _, err = await steinswarm("bridge", "pub", server.url, "cmd", '{"vx": 0.3}')
-    assert rc == 1 and "not authenticated" in err
+    assert rc == 2 and "not authenticated" in err
     assert len(server.commands) == 1
 
 
