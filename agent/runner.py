@@ -77,8 +77,10 @@ async def run_agent(
         try:
 
             def started(a: Agent) -> None:
-                if ready_file:
-                    Path(ready_file).write_text(f"{a.server.port}\n")
+                if ready_file:  # written whole, then renamed: a watcher never reads a half-written port
+                    tmp = Path(f"{ready_file}.tmp")
+                    tmp.write_text(f"{a.server.port}\n")
+                    tmp.replace(ready_file)
                 log.info("agent %d on %s", config.robot_id, a.server.url)
 
             await agent.run(started)
