@@ -30,7 +30,7 @@ def wait_messages(ros: roslibpy.Ros, name: str, type_: str, count: int, timeout:
     topic.subscribe(on_msg)
     done.wait(timeout)
     topic.unsubscribe()
-    return got
+    return got[:count]  # more may have come in before the unsubscribe took effect
 
 
 def call(ros: roslibpy.Ros, name: str, args: dict | None = None) -> dict:
