@@ -196,8 +196,8 @@ class Session:
     def offer(self, topic: str, msg: Any, cache: dict[tuple[str, str], bytes | str]) -> bool:
         """Queue `msg` of `topic` if subscribed, dropping the oldest; `cache` shares the encodings between sessions.
 
-        A message JSON cannot hold (NaN, inf) reaches a JSON subscriber as a status warning in its place; one
-        msgpack cannot hold raises UsageError to the publisher, as it always did."""
+        In JSON, NaN and inf go out as null; a message the JSON codec cannot encode at all reaches a JSON
+        subscriber as a status warning in its place. One msgpack cannot encode raises UsageError to the publisher."""
         sub = self.subs.get(topic)
         if sub is None:
             return False
@@ -282,8 +282,22 @@ class Session:
             return None
         return f"not authenticated: send auth with the token before {op} {name!r}"
 
-    def _unknown_topic(self, name: str) -> str:
-        return f"unknown topic {name!r}, known topics: {_names(self.endpoint.topics)}"
+    def _topic(self, op: str, req: Any, codec: p.Codec, write: bool, type_: str | None = None) -> Any:
+        """The topic `req.topic` names, or None after refusing the request: not authenticated, unknown, read-only
+        (for `write`), or another type than `type_` (when given)."""
+        topic = self.endpoint.topic(req.topic)
+        denied = self._denied(op, req.topic, write)
+        if denied or topic is None:
+            self._refuse(
+                codec, denied or f"unknown topic {req.topic!r}, known topics: {_names(self.endpoint.topics)}", req.id
+            )
+        elif write and not topic.writable:
+            self._refuse(codec, f"topic {req.topic!r} is read-only", req.id)
+        elif type_ is not None and type_ != topic.type:
+            self._refuse(codec, f"{op}: topic {req.topic!r} has type {topic.type}, got type {type_!r}", req.id)
+        else:
+            return topic
+        return None
 
     # -- the ops (one method per entry of protocol.OPS) --------------------------------------------
 
@@ -299,13 +313,8 @@ class Session:
         return []
 
     def op_subscribe(self, req: p.Subscribe, codec: p.Codec, now: float) -> list[Pending]:
-        denied = self._denied("subscribe", req.topic, False)
-        topic = self.endpoint.topic(req.topic)
-        if denied or topic is None:
-            self._refuse(codec, denied or self._unknown_topic(req.topic), req.id)
-        elif req.type is not None and req.type != topic.type:
-            self._refuse(codec, f"subscribe: topic {req.topic!r} has type {topic.type}, got type {req.type!r}", req.id)
-        else:
+        topic = self._topic("subscribe", req, codec, write=False, type_=req.type)
+        if topic is not None:
             old = self.subs.get(topic.name)  # subscribing again replaces the parameters, keeping queued frames
             keep = old.queue if old is not None and old.codec is codec and old.name == req.topic else ()
             queue = deque(keep, maxlen=req.queue_length)
@@ -325,15 +334,8 @@ class Session:
 
     def op_advertise(self, req: p.Advertise, codec: p.Codec, now: float) -> list[Pending]:
         """rosbridge's announcement of a publisher: accepted for writable topics of the same type."""
-        topic = self.endpoint.topic(req.topic)
-        denied = self._denied("advertise", req.topic, True)
-        if denied or topic is None:
-            self._refuse(codec, denied or self._unknown_topic(req.topic), req.id)
-        elif not topic.writable:
-            self._refuse(codec, f"topic {req.topic!r} is read-only", req.id)
-        elif req.type != topic.type:
-            self._refuse(codec, f"advertise: topic {req.topic!r} has type {topic.type}, got type {req.type!r}", req.id)
-        else:
+        topic = self._topic("advertise", req, codec, write=True, type_=req.type)
+        if topic is not None:
             self.advertised.add(topic.name)
             self._ok(codec, req.id)
         return []
@@ -348,13 +350,8 @@ class Session:
         return []
 
     def op_publish(self, req: p.Publish, codec: p.Codec, now: float) -> list[Pending]:
-        denied = self._denied("publish", req.topic, True)
-        topic = self.endpoint.topic(req.topic)
-        if denied or topic is None:
-            self._refuse(codec, denied or self._unknown_topic(req.topic), req.id)
-            return []
-        if not topic.writable:
-            self._refuse(codec, f"topic {req.topic!r} is read-only", req.id)
+        topic = self._topic("publish", req, codec, write=True)
+        if topic is None:
             return []
         try:
             msg = req.msg

@@ -28,16 +28,18 @@ def version_report() -> tuple[str, list[str]]:
     import importlib.metadata
     import platform
 
-    parts, problems = [], []
+    parts, missing = [], []
     for name in RUNTIME_PACKAGES:
         try:
             parts.append(f"{name} {importlib.metadata.version(name)}")
         except importlib.metadata.PackageNotFoundError:
-            problems.append(f"{name} is not installed")
-    from hw.lcm_support import lcm_problem
+            missing.append(name)
+    problems = [f"{name} is not installed" for name in missing]
+    if "lcm" not in missing:  # installed, but can it load (its system libraries)?
+        from hw.lcm_support import lcm_problem
 
-    if (problem := lcm_problem()) is not None and "not installed" not in problem:
-        problems.append(problem)
+        if (problem := lcm_problem()) is not None:
+            problems.append(problem)
     line = (
         f"steinswarm {__version__} (bridge protocol {PROTOCOL_VERSION}; python {platform.python_version()} on "
         f"{platform.machine()}; {', '.join(parts)})"

@@ -14,14 +14,6 @@ from agent.errors import AgentError
 N, T, DT = 8, 5, 0.25
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def make_core(**comm) -> AgentCore:
     cfg = AgentConfig(
         robot_id=0,

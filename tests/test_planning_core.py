@@ -15,15 +15,6 @@ from runtime.reference import DoubleIntegrator, SingleIntegrator, collision_log_
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """The planner is sized for one thread; on a busy 2-core machine more threads only spin."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_double_integrator_matches_closed_form():
     """Constant acceleration from (p0, v0): p(t) = p0 + v0 t + a t^2 / 2, v(t) = v0 + a t, in both views."""
     dyn = DoubleIntegrator(0.1)
