@@ -32,7 +32,6 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-import torch
 
 from agent import summary as sm
 from agent.config import AgentConfig
@@ -271,8 +270,12 @@ class Agent:
 
     async def start(self) -> None:
         """Start the bridge server and the background tasks (the robot interface must be started)."""
-        torch.set_num_threads(1)
-        took = warm_up(self.planner.dtype)  # before any deadline: compiles on the first run, then loads the cache
+        if self.planner.backend == "torch":  # one thread: the swarm's agents share the cores
+            import torch
+
+            torch.set_num_threads(1)
+        # before any deadline: compiles on the first run, then loads the cache
+        took = warm_up(self.planner.dtype) if self.planner.backend == "numba" else 0.0
         if took > 0.0:  # first agent in this process: say whether numba compiled or loaded, and where its cache is
             report = cache_report()
             (log.info if report.compiled == 0 else log.warning)("%s", report.describe(took))

@@ -44,6 +44,7 @@ from agent.errors import ConfigError
 
 DEFAULT_LCM_URL = "udpm://239.255.76.67:7667?ttl=0"
 STALE_POLICIES = ("absent", "predict")
+PLANNER_BACKENDS = ("numba", "torch")  # = runtime.mpc.BACKENDS (not imported: the config loads without numba)
 OBSTACLE_SHAPES = ("rectangle", "circle")
 
 Check = Callable[[Any, str], Any]  # (value, key) -> the checked value, or raises ConfigError naming the key
@@ -175,6 +176,7 @@ class PlannerSettings:
     lr: float = field(default=0.05, metadata=checked(_positive()))
     init_std: float = field(default=0.3, metadata=checked(_positive()))
     seed: int = field(default=0, metadata=checked(_int_in(0)))
+    backend: str = field(default="numba", metadata=checked(_one_of(PLANNER_BACKENDS)))  # or "torch" (readable)
     collision_radius: float = field(
         default=0.5, metadata=checked(_positive())
     )  # r of the collision factor (paper: 0.5 m)

@@ -20,14 +20,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 
 from agent import summary as sm
 from agent.config import AgentConfig
 from agent.controller import Tracker
 from agent.errors import AgentError, SummaryError
-from runtime.costs import CostWeights, Obstacles
-from runtime.mpc import MPCConfig, NeighbourData, Planner, PlanState
+from runtime.mpc import MPCConfig, NeighbourData, PlanState, make_planner
+from runtime.problem import CostWeights, Obstacles
 
 Point = tuple[float, float]
 
@@ -84,13 +83,13 @@ class Link:
 
 
 class AgentCore:
-    """One robot's planning and decisions. Pure apart from the torch generator it owns."""
+    """One robot's planning and decisions. Pure apart from the random generator it owns."""
 
     def __init__(self, config: AgentConfig) -> None:
         self.config = config
         self.mpc_config = mpc_config(config)
-        self.planner = Planner(self.mpc_config, Obstacles.from_specs(config.obstacles))
-        self.gen = torch.Generator().manual_seed(config.planner.seed * 1000 + config.robot_id)
+        self.planner = make_planner(self.mpc_config, Obstacles.from_specs(config.obstacles), config.planner.backend)
+        self.rng = np.random.default_rng(config.planner.seed * 1000 + config.robot_id)
         self.tracker = Tracker(
             gain=config.tracker.gain, max_speed=config.max_speed, goal_tolerance=config.tracker.goal_tolerance
         )
@@ -195,15 +194,15 @@ class AgentCore:
 
     # ------------------------------------------------------------------ planning
 
-    def _tensor(self, point: Point) -> torch.Tensor:
-        return torch.tensor([point], dtype=self.planner.dtype)
+    def _row(self, point: Point) -> np.ndarray:
+        return np.array([point], dtype=self.planner.dtype)
 
     def initialize(self, now: float, position: Point) -> None:
         """Fresh particles from `position` towards the goal (the shell then runs `init_iterations` iterations)."""
         if self.goal is None:
             raise AgentError("cannot initialize the planner without a goal")
         self.t0 = now
-        self.state = self.planner.init(self._tensor(position), self._tensor(self.goal), self.gen, neighbour_slots=0)
+        self.state = self.planner.init(self._row(position), self._row(self.goal), self.rng, neighbour_slots=0)
         self.state_ids = []
 
     def iterate(self, now: float, position: Point | None) -> sm.BeliefSummary:
@@ -222,9 +221,9 @@ class AgentCore:
             self.seq,
             self.t0,
             self.mpc_config.dt,
-            summ.positions.numpy().astype(np.float32),
-            summ.log_unary.numpy().astype(np.float32),
-            summ.log_in.reshape(len(self.state_ids), self.mpc_config.particles).numpy().astype(np.float32),
+            summ.positions.astype(np.float32),
+            summ.log_unary.astype(np.float32),
+            summ.log_in.reshape(len(self.state_ids), self.mpc_config.particles).astype(np.float32),
             np.array(self.state_ids, dtype=np.int64),
         )
         return self.summary
@@ -234,15 +233,15 @@ class AgentCore:
         the horizon), re-roll from `position` (and towards a new goal); returns the steps shifted."""
         c = self.mpc_config
         steps = min(max(round((now - self.t0) / c.dt), 0), c.horizon)
-        goal = self._tensor(self.goal) if self._goal_changed else None
+        goal = self._row(self.goal) if self._goal_changed else None
         self._goal_changed = False
-        self.state = self.planner.shift(self.state, self._tensor(position), goal, steps=steps)
+        self.state = self.planner.shift(self.state, self._row(position), goal, steps=steps)
         self.t0 = now
         return steps
 
     def update_plan(self) -> None:
         """Track the highest-weight particle's trajectory from now on."""
-        self.plan = (self.planner.best_trajectory(self.state)[0].numpy().copy(), self.t0)
+        self.plan = (self.planner.best_trajectory(self.state)[0].copy(), self.t0)
 
     def finish_step(self, ms: float, now: float, position: Point) -> None:
         """After a control step that took `ms`: new plan, timing counts, arrival (within the goal tolerance;

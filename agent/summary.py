@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
 from agent.errors import SummaryError
 from runtime.mpc import NeighbourData
@@ -191,7 +190,7 @@ def neighbour_data(
     horizon: int,
     offsets: list[float] | None = None,
     predict: list[bool] | None = None,
-    dtype: torch.dtype = torch.float32,
+    dtype=np.float32,
 ) -> NeighbourData:
     """The planner's view of K neighbours' summaries on the receiver's grid `t0 + k dt`, k = 0..horizon.
 
@@ -202,9 +201,9 @@ def neighbour_data(
     k = len(summaries)
     if k == 0:
         return NeighbourData(
-            torch.zeros(0, 0, horizon + 1, 2, dtype=dtype),
-            torch.zeros(0, 0, dtype=dtype),
-            torch.zeros(0, 0, dtype=dtype),
+            np.zeros((0, 0, horizon + 1, 2), dtype),
+            np.zeros((0, 0), dtype),
+            np.zeros((0, 0), dtype),
         )
     shapes = {s.positions.shape for s in summaries}
     if len(shapes) != 1:
@@ -223,6 +222,4 @@ def neighbour_data(
         rows = np.nonzero(ids[i] == receiver)[0]
         if rows.size:
             mine[i] = s.log_in[rows[0]]
-    return NeighbourData(
-        torch.from_numpy(pos).to(dtype), torch.from_numpy(total).to(dtype), torch.from_numpy(mine).to(dtype)
-    )
+    return NeighbourData(pos.astype(dtype, copy=False), total.astype(dtype, copy=False), mine.astype(dtype, copy=False))

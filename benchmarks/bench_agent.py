@@ -1,11 +1,13 @@
-"""One robot's control step, as the agent runs it: 2 neighbours, 50 particles, horizon 10, one torch thread.
+"""One robot's control step, as the agent runs it: 2 neighbours, 50 particles, horizon 10, one thread.
 
 A control step = warm-start shift + `iterations` x (time-align the neighbours' decoded summaries, build
 NeighbourData with the divide-out, `Planner.robot_step`, build and encode the robot's own summary), as
 `agent.core.AgentCore` does it. The robots
 sit in a crossing configuration so that the collision factor is active (the expensive case).
 
-    PYTHONPATH=. python benchmarks/bench_agent.py [--iterations 3] [--steps 400] [--particles 50]
+    PYTHONPATH=. python benchmarks/bench_agent.py [--iterations 3] [--steps 400] [--particles 50] [--backend numba]
+
+`--backend torch` times the readable torch planner (`runtime.mpc_torch`) on the same problem.
 """
 
 from __future__ import annotations
@@ -16,13 +18,12 @@ import platform
 import time
 
 import numpy as np
-import torch
 
 from agent import summary as sm
 from agent.config import AgentConfig, PlannerSettings
 from agent.core import mpc_config
 from bridge import protocol as bp
-from runtime.mpc import Planner, warm_up
+from runtime.mpc import BACKENDS, make_planner, warm_up
 
 
 def main() -> None:
@@ -31,18 +32,22 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--particles", type=int, default=50)
     ap.add_argument("--neighbours", type=int, default=2)
+    ap.add_argument("--backend", choices=BACKENDS, default="numba")
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    if args.backend == "torch":
+        import torch
+
+        torch.set_num_threads(1)
     warm_up()  # compile or load the fused kernels before timing
     cfg = AgentConfig(robot_id=0, planner=PlannerSettings(particles=args.particles, iterations=args.iterations))
     mc = mpc_config(cfg)
-    planner = Planner(mc)
+    planner = make_planner(mc, backend=args.backend)
     k = args.neighbours
     r = 0.6  # robots close together: every pair within the collision radius at some step
     ang = [math.pi / 2 + 2 * math.pi * i / (k + 1) for i in range(k + 1)]
-    starts = torch.tensor([[r * math.cos(a), r * math.sin(a)] for a in ang])
+    starts = np.array([[r * math.cos(a), r * math.sin(a)] for a in ang])
     goals = -starts
-    gen = torch.Generator().manual_seed(0)
+    gen = np.random.default_rng(0)
     swarm = planner.init(starts, goals, gen)  # the neighbours' beliefs come from a centralized state
     for _ in range(15):
         swarm, _ = planner.swarm_step(swarm)
@@ -55,9 +60,9 @@ def main() -> None:
             1,
             0.0,
             mc.dt,
-            swarm.pos[t].view(n, -1, 2).numpy(),
-            swarm.log_phi[t].numpy(),
-            swarm.log_in[t, others].numpy(),
+            swarm.pos[t].reshape(n, -1, 2),
+            swarm.log_phi[t],
+            swarm.log_in[t, others],
             np.array(others),
         )
         msgs.append(bp.decode(bp.encode({"op": "publish", "topic": "belief", "msg": sm.encode(s)}))["msg"])
@@ -78,9 +83,9 @@ def main() -> None:
                 step,
                 t_now,
                 mc.dt,
-                summ.positions.numpy(),
-                summ.log_unary.numpy(),
-                summ.log_in[0:k].numpy(),
+                summ.positions,
+                summ.log_unary,
+                summ.log_in[0:k],
                 np.arange(1, k + 1),
             )
             bp.encode({"op": "publish", "topic": "belief", "msg": sm.encode(own)})
@@ -89,7 +94,7 @@ def main() -> None:
         if step % 50 == 0:
             t_now = 0.0
     t = np.array(times)
-    print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, 1 thread")
+    print(f"machine: {platform.processor() or platform.machine()}, planner backend {args.backend}, 1 thread")
     print(
         f"control step ({args.iterations} iterations, {k} neighbours, {n} particles, horizon {mc.horizon}): "
         f"median {np.median(t):.2f} ms, p90 {np.percentile(t, 90):.2f} ms, p99 {np.percentile(t, 99):.2f} ms "

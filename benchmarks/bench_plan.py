@@ -17,33 +17,32 @@ import statistics
 import time
 
 import numpy as np
-import torch
 
 
 def circle_swap(r: int):
-    ang = torch.arange(r, dtype=torch.float64) * 2 * math.pi / r
-    starts = torch.stack([5 + 4 * ang.cos(), 5 + 4 * ang.sin(), 0 * ang, 0 * ang], -1).float()
-    goals = torch.stack([5 - 4 * ang.cos(), 5 - 4 * ang.sin()], -1).float()
+    ang = np.arange(r) * 2 * math.pi / r
+    starts = np.stack([5 + 4 * np.cos(ang), 5 + 4 * np.sin(ang), 0 * ang, 0 * ang], -1)
+    goals = np.stack([5 - 4 * np.cos(ang), 5 - 4 * np.sin(ang)], -1)
     return starts, goals
 
 
 def bench_swarm(r: int, steps: int, particles: int, iterations: int) -> dict:
     from experiments.planning.sim import step_double_integrator
-    from runtime.costs import Obstacles
     from runtime.mpc import SVBPMPC, MPCConfig
+    from runtime.problem import Obstacles
 
     obs = Obstacles.make([((5.0, 7.5), (1.0, 1.0))], [((2.5, 5.0), 0.4)])
     mpc = SVBPMPC(MPCConfig(particles=particles, iterations=iterations), obs, seed=0)
     starts, goals = circle_swap(r)
     mpc.reset(starts, goals)
-    x = starts.double().numpy()
+    x = starts.copy()
     times, slabs = [], []
     for _ in range(steps):
         t0 = time.perf_counter()
-        u = mpc(torch.as_tensor(x, dtype=torch.float32))
+        u = mpc(x)
         times.append((time.perf_counter() - t0) * 1e3)
         slabs.append(mpc.last_info["slabs"] / iterations)
-        x = step_double_integrator(x, u.double().numpy(), 0.1)
+        x = step_double_integrator(x, u.astype(np.float64), 0.1)
     return {
         "robots": r,
         "median_ms": statistics.median(times),
@@ -57,9 +56,9 @@ def bench_robot(particles: int, horizon: int, iterations: int, reps: int = 20) -
     from runtime.mpc import MPCConfig, Planner
 
     planner = Planner(MPCConfig(particles=particles, horizon=horizon, dynamics="single", dt=0.25))
-    starts = torch.tensor([[0.0, 0.0], [0.5, 0.2], [0.2, 0.6]])
-    goals = torch.tensor([[2.0, 2.0], [-1.0, 0.0], [0.0, -2.0]])
-    swarm = planner.init(starts, goals, torch.Generator().manual_seed(0))
+    starts = np.array([[0.0, 0.0], [0.5, 0.2], [0.2, 0.6]])
+    goals = np.array([[2.0, 2.0], [-1.0, 0.0], [0.0, -2.0]])
+    swarm = planner.init(starts, goals, np.random.default_rng(0))
     for _ in range(3):
         swarm, _ = planner.swarm_step(swarm)
     nb = planner.neighbour_data(swarm, 0, [1, 2])
@@ -91,11 +90,10 @@ def main() -> None:
     ap.add_argument("--particles", type=int, default=50)
     ap.add_argument("--iterations", type=int, default=30)
     args = ap.parse_args()
-    torch.set_num_threads(1)
     from runtime.mpc import warm_up
 
     print(f"kernels ready in {warm_up():.1f} s (numba: compiled on the first run, then loaded from its cache)")
-    print(f"torch {torch.__version__}, 1 thread, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"numba planner, 1 thread, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     for r in args.robots:
         res = bench_swarm(r, args.steps, args.particles, args.iterations)
         print(

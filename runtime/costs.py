@@ -14,126 +14,23 @@ each in two forms.
 Conventions: `signed_distance` is positive outside an obstacle and negative inside. The obstacle cost is
 w_k max(0, margin - sd)^power, i.e. the paper experiments' max(0, sd_in + 0.5)^1.3 with sd_in = -sd positive
 inside.
-Obstacles are rounded boxes (center, half size, rounding radius): a rectangle has radius 0, a circle half size 0,
-so one code path serves both. No I/O.
+Obstacles are rounded boxes (`runtime.problem.Obstacles`, numpy arrays, converted here with `torch.as_tensor`).
+No I/O.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
+import numpy as np
 import torch
 
-from runtime.errors import GraphError
-from runtime.fused import UnaryConsts, as_args, collision_kernel, unary_kernel
+from runtime.fused import UnaryConsts, as_args, collision_kernel, prepare_unary, unary_kernel
+from runtime.problem import CostWeights, Obstacles, Schedule, schedule
 
-
-@dataclass(frozen=True)
-class CostWeights:
-    """The paper's planning cost settings (section VI, as its experiments ran them; docs/design.md)."""
-
-    goal_running: float = 0.1  # ||p_k - goal||^2, k = 1..T-1
-    goal_terminal: float = 6.0  # ||p_T - goal||^2
-    velocity: float = 0.35  # ||v_k||^2
-    control: float = 0.5  # ||u_k||^2
-    max_speed: float = 2.0  # soft bound |v| <= max_speed
-    max_control: float = 3.0  # soft bound |u| <= max_control
-    bound_weight: float = 100.0  # w max(0, |v| - v_max)^2 (same for |u|)
-    obstacle_weight: tuple[float, float] = (15000.0, 12500.0)  # w_k, linearly from first to last step
-    obstacle_margin: float = 0.5
-    obstacle_power: float = 1.3
-    collision_alpha: tuple[float, float] = (500.0, 50.0)  # alpha_k, linearly from first to last step
-    collision_beta: float = 0.3
-    collision_radius: float = 0.7  # r; the paper states 0.5, its code used 0.7 (2 x 0.2 robot radius + 0.3)
-
-    def __post_init__(self) -> None:
-        if not (0 < self.collision_beta <= 1):
-            raise GraphError(f"collision_beta must be in (0, 1], got {self.collision_beta!r}")
-        if not self.collision_radius > 0:
-            raise GraphError(f"collision_radius must be > 0, got {self.collision_radius!r}")
-        if not self.obstacle_power >= 1:
-            raise GraphError(f"obstacle_power must be >= 1, got {self.obstacle_power!r}")
-
-
-class Schedule(NamedTuple):
-    """Per-coordinate weight vectors over the flattened horizon (see `runtime.dynamics` for the layout)."""
-
-    goal: torch.Tensor  # 2(T+1): 2 w_k for the goal terms (k = 0 has weight 0)
-    vel: torch.Tensor  # 2Tv
-    ctrl: torch.Tensor  # 2T
-    obstacle: torch.Tensor  # T: w_k for k = 1..T
-    alpha: torch.Tensor  # T: alpha_k for k = 1..T
-
-
-def schedule(w: CostWeights, horizon: int, vel_steps: int, dtype: torch.dtype = torch.float32) -> Schedule:
-    t = horizon
-    g = torch.full((t + 1,), w.goal_running, dtype=torch.float64)
-    g[0] = 0.0
-    g[t] = w.goal_terminal
-    rep = lambda v: (2.0 * v).repeat_interleave(2).to(dtype)  # noqa: E731  (x and y share a weight)
-    return Schedule(
-        goal=rep(g),
-        vel=rep(torch.full((vel_steps,), w.velocity, dtype=torch.float64)),
-        ctrl=rep(torch.full((t,), w.control, dtype=torch.float64)),
-        obstacle=torch.linspace(*w.obstacle_weight, t, dtype=torch.float64).to(dtype),
-        alpha=torch.linspace(*w.collision_alpha, t, dtype=torch.float64).to(dtype),
-    )
-
-
-class Obstacles(NamedTuple):
-    """Rounded boxes: rectangle = (center, half size, 0), circle = (center, 0, radius)."""
-
-    center: torch.Tensor  # O 2
-    half: torch.Tensor  # O 2
-    radius: torch.Tensor  # O
-
-    @staticmethod
-    def make(
-        rectangles: Sequence[tuple[Sequence[float], Sequence[float]]] = (),
-        circles: Sequence[tuple[Sequence[float], float]] = (),
-        dtype: torch.dtype = torch.float32,
-    ) -> Obstacles:
-        """`rectangles`: (center, size = (width, height)); `circles`: (center, radius)."""
-        c, h, r = [], [], []
-        for center, size in rectangles:
-            if len(center) != 2 or len(size) != 2 or min(size) <= 0:
-                raise GraphError(f"rectangle needs a 2-D center and a positive 2-D size, got {center}, {size}")
-            c.append(list(center))
-            h.append([size[0] / 2, size[1] / 2])
-            r.append(0.0)
-        for center, radius in circles:
-            if len(center) != 2 or not radius > 0:
-                raise GraphError(f"circle needs a 2-D center and a positive radius, got {center}, {radius}")
-            c.append(list(center))
-            h.append([0.0, 0.0])
-            r.append(float(radius))
-        return Obstacles(
-            torch.tensor(c, dtype=dtype).reshape(-1, 2),
-            torch.tensor(h, dtype=dtype).reshape(-1, 2),
-            torch.tensor(r, dtype=dtype).reshape(-1),
-        )
-
-    @staticmethod
-    def from_specs(specs: Sequence[Any], dtype: torch.dtype = torch.float32) -> Obstacles:
-        """Obstacles from rectangle / circle specs: objects with `shape` ("rectangle" or "circle"), `center`, and
-        `size` (width, height) for a rectangle or `radius` for a circle, e.g. an agent config's `ObstacleSpec` or
-        a scene's `Obstacle`. Rectangles come first, then circles, each in the given order."""
-        for spec in specs:
-            if getattr(spec, "shape", None) not in ("rectangle", "circle"):
-                raise GraphError(
-                    f"obstacle shape must be 'rectangle' or 'circle', got {getattr(spec, 'shape', spec)!r}"
-                )
-        rects = [(s.center, s.size) for s in specs if s.shape == "rectangle"]
-        circles = [(s.center, s.radius) for s in specs if s.shape == "circle"]
-        return Obstacles.make(rects, circles, dtype)
-
-    def to(self, dtype: torch.dtype) -> Obstacles:
-        return Obstacles(self.center.to(dtype), self.half.to(dtype), self.radius.to(dtype))
-
-    def __len__(self) -> int:
-        return self.center.shape[0]
+# The problem's constants (numpy, torch-free) are defined in runtime.problem and read here too.
+__all__ = ["CostWeights", "Obstacles", "PairResult", "Schedule", "collision_log_psi", "collision_messages"]
+__all__ += ["schedule", "signed_distance", "unary_cost", "unary_value_and_grad"]
 
 
 # ----------------------------------------------------------------------------------------------- reference forms
@@ -141,11 +38,12 @@ class Obstacles(NamedTuple):
 
 def signed_distance(points: torch.Tensor, obs: Obstacles) -> torch.Tensor:
     """Signed distance of every point to every obstacle, positive outside: `(..., 2) -> (..., O)`."""
-    d = points[..., None, :] - obs.center  # ... O 2
-    q = d.abs() - obs.half  # ... O 2
+    center, half, radius = (torch.as_tensor(x, dtype=points.dtype) for x in obs)
+    d = points[..., None, :] - center  # ... O 2
+    q = d.abs() - half  # ... O 2
     outside = q.clamp_min(0.0).norm(dim=-1)  # ... O
     inside = q.amax(-1).clamp_max(0.0)  # ... O
-    return outside + inside - obs.radius
+    return outside + inside - radius
 
 
 def unary_cost(
@@ -189,16 +87,11 @@ def collision_log_psi(pa: torch.Tensor, pb: torch.Tensor, w: CostWeights) -> tor
 # ------------------------------------------------------------------------------------------------ fast forms
 
 
-def _np(x: torch.Tensor):
-    """A contiguous numpy view (no copy when already contiguous) for the fused kernels."""
-    return x.detach().contiguous().numpy()
-
-
-def prepare_unary(obs: Obstacles, w: CostWeights, sch: Schedule, dtype: torch.dtype) -> UnaryConsts:
-    """The constants of the fused unary kernel (schedule, obstacles, limits), converted once."""
-    arrays = (sch.goal, sch.vel, sch.ctrl, sch.obstacle, obs.center, obs.half, obs.radius)
-    floats = (w.max_speed, w.max_control, w.bound_weight, w.obstacle_margin, w.obstacle_power)
-    return UnaryConsts(*(_np(a.to(dtype)) for a in arrays), *(float(f) for f in floats))
+def _np(x, dtype=None):
+    """A contiguous numpy view (no copy when already contiguous and of `dtype`) for the fused kernels."""
+    if isinstance(x, torch.Tensor):
+        x = x.detach().numpy()
+    return np.ascontiguousarray(x, dtype=dtype)
 
 
 def unary_value_and_grad(
@@ -218,9 +111,9 @@ def unary_value_and_grad(
     only for robots whose particle bounding box comes within reach of them, and only at points within the margin.
     `prepared`: `prepare_unary(obs, w, sch, pos.dtype)`, for callers that evaluate the same problem many times.
     """
-    dt = pos.dtype
+    dt = _np(pos).dtype
     consts = prepare_unary(obs, w, sch, dt) if prepared is None else prepared
-    out = unary_kernel(_np(pos), _np(vel.to(dt)), _np(u.to(dt)), _np(goal.to(dt)), as_args(consts))
+    out = unary_kernel(_np(pos), _np(vel, dt), _np(u, dt), _np(goal, dt), as_args(consts))
     cost, g_pos, g_vel, g_u = (torch.from_numpy(x) for x in out)
     return cost, g_pos, g_vel, g_u
 
@@ -254,16 +147,16 @@ def collision_messages(
     log m_{a->b}(x_b^i) = logsumexp_j [c_ab^j + log psi(x_a^j, x_b^i)], and its gradient in x_b^i is
     sum_j softmax_j(.) grad log psi; both directions share one evaluation of log psi per pair.
     """
-    dt = pb.dtype
+    dt = _np(pb).dtype
     want_a = c_ba is not None
     log_m_b, grad_b, log_m_a, grad_a, slabs, near = collision_kernel(
-        _np(pa.to(dt)),
+        _np(pa, dt),
         _np(pb),
-        _np(ia.to(torch.int64)),
-        _np(ib.to(torch.int64)),
-        _np(c_ab.to(dt)),
-        _np((c_ba if want_a else c_ab).to(dt)),  # not read when only a -> b is wanted
-        _np(alpha.to(dt)),
+        _np(ia, np.int64),
+        _np(ib, np.int64),
+        _np(c_ab, dt),
+        _np(c_ba if want_a else c_ab, dt),  # not read when only a -> b is wanted
+        _np(alpha, dt),
         float(w.collision_radius**2),
         float(w.collision_beta),
         want_a,

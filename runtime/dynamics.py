@@ -7,8 +7,8 @@ exposes three views of the same map:
 - `maps(T)`: dense matrices such that, with controls flattened to `(..., 2T)` in time-major order (u_0x, u_0y,
   u_1x, ...), positions `(..., 2(T+1)) = x0 @ P0 + u @ PU` and velocities `(..., 2T) = x0 @ V0 + u @ VU`
   (O(T^2); the GaBP baseline and the tests use it);
-- `step_model()`: the one-step recurrence x' = A x + B u, which the fused planning kernels run forward and
-  backward in O(T) (`runtime.fused.rollout_unary`).
+- the one-step recurrence x' = A x + B u, which the fused planning kernels run forward and backward in O(T)
+  (`runtime.fused.rollout_unary`), is `runtime.problem.step_model` (numpy, for the torch-free planner).
 
 Velocities are what the velocity cost and bound see, T of them: the double integrator's v_1..v_T, the single
 integrator's commanded u_0..u_{T-1}. Pure torch, no state.
@@ -22,30 +22,7 @@ from typing import NamedTuple
 import torch
 
 from runtime.errors import GraphError
-
-
-class StepModel(NamedTuple):
-    """One step as a linear time-invariant system, x' = A x + B u, for the fused rollout (`runtime.fused`).
-
-    Positions are the state's first two components; the velocities the costs see are the state's components 2:4
-    after each step (`vel_is_state`, double integrator: v_1..v_T) or the controls themselves (single integrator).
-    """
-
-    a: torch.Tensor  # S S
-    b: torch.Tensor  # S 2
-    vel_is_state: bool
-
-
-def pad_step_model(model: StepModel) -> StepModel:
-    """The step model on 4 states (zeros beyond the model's own), for the fused kernels' fixed-size code."""
-    s = model.a.shape[0]
-    if s > 4:
-        raise GraphError(f"the fused rollout supports at most 4 states, got {s}")
-    a = torch.zeros(4, 4, dtype=model.a.dtype)
-    b = torch.zeros(4, 2, dtype=model.b.dtype)
-    a[:s, :s] = model.a
-    b[:s] = model.b
-    return StepModel(a, b, model.vel_is_state)
+from runtime.problem import dynamics_kind
 
 
 class LinearMaps(NamedTuple):
@@ -114,13 +91,6 @@ class DoubleIntegrator:
             v0[2 + c, c::2] = 1.0
         return LinearMaps(p0.to(dtype), pu.to(dtype), v0.to(dtype), vu.to(dtype), 1)
 
-    def step_model(self, dtype: torch.dtype = torch.float32) -> StepModel:
-        dt = self.dt
-        a = torch.eye(4, dtype=torch.float64)
-        a[0, 2] = a[1, 3] = dt
-        b = torch.tensor([[0.5 * dt**2, 0], [0, 0.5 * dt**2], [dt, 0], [0, dt]], dtype=torch.float64)
-        return StepModel(a.to(dtype), b.to(dtype), True)
-
 
 @dataclass(frozen=True)
 class SingleIntegrator:
@@ -160,17 +130,10 @@ class SingleIntegrator:
         v0 = torch.zeros(2, 2 * t, dtype=torch.float64)
         return LinearMaps(p0.to(dtype), pu.to(dtype), v0.to(dtype), vu.to(dtype), 0)
 
-    def step_model(self, dtype: torch.dtype = torch.float32) -> StepModel:
-        return StepModel(torch.eye(2, dtype=dtype), self.dt * torch.eye(2, dtype=dtype), False)
-
 
 Dynamics = DoubleIntegrator | SingleIntegrator
 
 
 def make_dynamics(name: str, dt: float) -> Dynamics:
     """`"double"` (acceleration control) or `"single"` (velocity control)."""
-    if name in ("double", "double_integrator"):
-        return DoubleIntegrator(dt)
-    if name in ("single", "single_integrator", "velocity"):
-        return SingleIntegrator(dt)
-    raise GraphError(f"dynamics must be 'double' or 'single', got {name!r}")
+    return DoubleIntegrator(dt) if dynamics_kind(name) == "double" else SingleIntegrator(dt)

@@ -54,7 +54,7 @@ def as_args(group: tuple) -> tuple:
 
 
 class UnaryConsts(NamedTuple):
-    """The constants of the unary cost (`runtime.costs.prepare_unary`): weights, obstacles, bounds."""
+    """The constants of the unary cost (`prepare_unary`): weights, obstacles, bounds."""
 
     w_goal: np.ndarray  # 2(T+1): weight of (p_k - goal), k = 0..T
     w_vel: np.ndarray  # 2Tv
@@ -70,10 +70,18 @@ class UnaryConsts(NamedTuple):
     power: float
 
 
+def prepare_unary(obs, w, sch, dtype) -> UnaryConsts:
+    """The unary kernel's constants from a problem's obstacles, `CostWeights` and `Schedule` (`runtime.problem`),
+    converted once to `dtype`."""
+    arrays = (sch.goal, sch.vel, sch.ctrl, sch.obstacle, obs.center, obs.half, obs.radius)
+    floats = (w.max_speed, w.max_control, w.bound_weight, w.obstacle_margin, w.obstacle_power)
+    return UnaryConsts(*(np.ascontiguousarray(a, dtype=dtype) for a in arrays), *(float(f) for f in floats))
+
+
 class Evaluation(NamedTuple):
     """What a rollout and unary evaluation needs besides the controls."""
 
-    A: np.ndarray  # 4 4: x' = A x + B u (`runtime.dynamics.pad_step_model`)
+    A: np.ndarray  # 4 4: x' = A x + B u (`runtime.problem.step_model`)
     B: np.ndarray  # 4 2
     vel_is_state: bool  # the velocity cost sees states 2:4 (double integrator), else the controls
     start: np.ndarray  # R 4
@@ -250,7 +258,7 @@ def unary_kernel(
 
 @njit(**_OPTS)
 def _adjoint(A, B, vel_is_state, g_pos, g_vel, g_u):
-    """Reverse pass through x_{k+1} = A x_k + B u_k (4 states, `pad_step_model`): adds d L / d u_k into g_u
+    """Reverse pass through x_{k+1} = A x_k + B u_k (4 states, `runtime.problem.step_model`): adds d L / d u_k into g_u
     `(2T,)` given the gradients in the positions g_pos `(2(T+1),)` (k = 0..T) and the velocities g_vel `(2T,)`
     (empty: none). Scalar code: these 4 x 4 products are too small for loops."""
     horizon = g_u.shape[0] // 2

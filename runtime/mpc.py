@@ -24,9 +24,12 @@ Two entry points compute the same update:
 `robot_step` on robot s with summaries built by `neighbour_data(state, s, ...)` from a swarm state gives exactly
 the robot-s part of `swarm_step` (tested).
 
-State tensors carry a leading robot dimension B (B = 1 for one robot). Shapes: N particles, T horizon, S state
-dimension, K neighbour slots. No I/O: torch holds the state and the numba kernels of `runtime.fused` do the
-arithmetic. The one module-level state is `_WARM`, the dtypes whose kernels `warm_up` has already loaded.
+State arrays carry a leading robot dimension B (B = 1 for one robot). Shapes: N particles, T horizon, S state
+dimension, K neighbour slots. No I/O and no torch: the state is numpy arrays (float32 by default), the numba
+kernels of `runtime.fused` do the arithmetic, and the problem's constants come from `runtime.problem`, so a robot
+runs its planner without importing torch. `runtime.mpc_torch.TorchPlanner` is the same planner in plain torch
+(the readable backend, with the same interface); `make_planner` picks one. The one module-level state is `_WARM`,
+the dtypes whose kernels `warm_up` has already loaded.
 """
 
 from __future__ import annotations
@@ -36,10 +39,8 @@ import time
 from dataclasses import dataclass, field
 from typing import ClassVar, NamedTuple
 
-import torch
+import numpy as np
 
-from runtime.costs import CostWeights, Obstacles, prepare_unary, schedule
-from runtime.dynamics import make_dynamics, pad_step_model
 from runtime.errors import GraphError
 from runtime.fused import (
     Collision,
@@ -50,15 +51,16 @@ from runtime.fused import (
     SteinStep,
     as_args,
     move_evaluate,
+    prepare_unary,
     robot_iteration,
     rollout_unary,
     swarm_iterations,
 )
-from runtime.optim import AdamState
 from runtime.options import SteinOptions
-from runtime.reference import coefficients as reference_coefficients
+from runtime.problem import CostWeights, Obstacles, dynamics_kind, schedule, step_model
 
 WEIGHTINGS = ("uniform", "belief")  # = MPCConfig.WEIGHTINGS
+BACKENDS = ("numba", "torch")  # make_planner's backends
 
 
 @dataclass(frozen=True)
@@ -100,135 +102,141 @@ class MPCConfig(SteinOptions):
                 raise GraphError(f"{name} must be a finite number > 0, got {v!r}")
         if self.shift_fill not in ("zero", "last"):
             raise GraphError(f"shift_fill must be 'zero' or 'last', got {self.shift_fill!r}")
-        make_dynamics(self.dynamics, self.dt)
+        dynamics_kind(self.dynamics)
+
+
+class Adam(NamedTuple):
+    """Adam's moments of the controls and its step count (what a warm start shifts along with the controls)."""
+
+    m: np.ndarray  # B N 2T
+    v: np.ndarray  # B N 2T
+    t: int
 
 
 class PlanState(NamedTuple):
-    controls: torch.Tensor  # B N 2T (time-major: u_0x, u_0y, u_1x, ...)
-    start: torch.Tensor  # B S
-    goal: torch.Tensor  # B 2
-    pos: torch.Tensor  # B N 2(T+1): rollout positions, k = 0..T
-    vel: torch.Tensor  # B N 2Tv
-    log_phi: torch.Tensor  # B N
-    score_phi: torch.Tensor  # B N 2T: grad_U log phi
-    log_in: torch.Tensor  # B K N: log m_{t->s} at s's particles, from the last iteration
-    opt: AdamState | None
+    controls: np.ndarray  # B N 2T (time-major: u_0x, u_0y, u_1x, ...)
+    start: np.ndarray  # B S
+    goal: np.ndarray  # B 2
+    pos: np.ndarray  # B N 2(T+1): rollout positions, k = 0..T
+    vel: np.ndarray  # B N 2Tv
+    log_phi: np.ndarray  # B N
+    score_phi: np.ndarray  # B N 2T: grad_U log phi
+    log_in: np.ndarray  # B K N: log m_{t->s} at s's particles, from the last iteration
+    opt: Adam | None
 
 
 class NeighbourData(NamedTuple):
     """What robot s needs from each of its K neighbours t (a stack of their belief summaries)."""
 
-    positions: torch.Tensor  # K M T+1 2: t's particle trajectories
-    log_total: torch.Tensor  # K M: log phi_t + sum_u log m_{u->t} at t's particles
-    log_from_receiver: torch.Tensor  # K M: log m_{s->t} at t's particles (as t computed it)
+    positions: np.ndarray  # K M T+1 2: t's particle trajectories
+    log_total: np.ndarray  # K M: log phi_t + sum_u log m_{u->t} at t's particles
+    log_from_receiver: np.ndarray  # K M: log m_{s->t} at t's particles (as t computed it)
 
 
 class Summary(NamedTuple):
     """One robot's belief summary (docs/design.md, "What robots exchange"), without the time stamp and ids."""
 
-    positions: torch.Tensor  # N T+1 2
-    log_unary: torch.Tensor  # N
-    log_in: torch.Tensor  # K N: one row per neighbour, in the order given to robot_step
+    positions: np.ndarray  # N T+1 2
+    log_unary: np.ndarray  # N
+    log_in: np.ndarray  # K N: one row per neighbour, in the order given to robot_step
 
     @property
-    def log_total(self) -> torch.Tensor:
+    def log_total(self) -> np.ndarray:
         return self.log_unary + self.log_in.sum(0)
 
 
-class Planner:
-    """Holds the fixed parts of the problem (dynamics maps, cost schedule, obstacles) and the pure steps."""
+def _array(x, dtype) -> np.ndarray:
+    """A C-contiguous array of `dtype` (no copy when it already is one): what the fused kernels take."""
+    return np.ascontiguousarray(x, dtype=dtype)
 
-    def __init__(self, config: MPCConfig, obstacles: Obstacles | None = None, dtype: torch.dtype = torch.float32):
+
+def log_softmax(x: np.ndarray) -> np.ndarray:
+    """log_softmax over the last axis: `(..., M) -> (..., M)`."""
+    top = x.max(-1, keepdims=True)
+    top = np.where(np.isfinite(top), top, 0.0)
+    return x - top - np.log(np.exp(x - top).sum(-1, keepdims=True))
+
+
+class Planner:
+    """Holds the fixed parts of the problem (step model, cost schedule, obstacles) and the pure steps.
+
+    `dtype`: the numpy dtype of the state and the kernels' specialization (float32, or float64 for tests)."""
+
+    backend: ClassVar[str] = "numba"
+
+    def __init__(self, config: MPCConfig, obstacles: Obstacles | None = None, dtype=np.float32):
         self.config = config
-        self.dtype = dtype
-        self.dyn = make_dynamics(config.dynamics, config.dt)
+        self.dtype = np.dtype(dtype)
+        model = step_model(config.dynamics, config.dt, self.dtype)
+        self.state_dim = model.state_dim
         t = config.horizon
         # both models have T velocities in the cost: v_1..v_T (double integrator) or the controls (single)
-        self.sch = schedule(config.costs, t, t, dtype)
-        self.obstacles = (obstacles or Obstacles.make()).to(dtype)
+        self.sch = schedule(config.costs, t, t, self.dtype)
+        self.obstacles = (obstacles or Obstacles.make()).astype(self.dtype)
         self.bandwidth = config.fixed_bandwidth
-        # numpy views of the constants, for the fused kernels (runtime/fused.py)
-        np_ = lambda x: x.contiguous().numpy()  # noqa: E731
-        model = pad_step_model(self.dyn.step_model(dtype))
-        self._step_np = (np_(model.a), np_(model.b))  # A, B of x' = A x + B u
+        self._step = (model.a, model.b)  # A, B of x' = A x + B u, on 4 states
         self._vel_is_state = model.vel_is_state
-        self._unary_consts = prepare_unary(self.obstacles, config.costs, self.sch, dtype)
-        self._unary_args = as_args(self._unary_consts)
-        self._alpha_np = np_(self.sch.alpha)
+        self._unary_args = as_args(prepare_unary(self.obstacles, config.costs, self.sch, self.dtype))
         self._belief = config.weighting == "belief"
         self._start_cache: tuple = (None, None)
         self._pairs_cache: tuple = (None, None, None)
         w = config.costs
-        self._coll = Collision(self._belief, self._alpha_np, float(w.collision_radius**2), float(w.collision_beta))
+        self._coll = Collision(self._belief, self.sch.alpha, float(w.collision_radius**2), float(w.collision_beta))
         self._coll_args = as_args(self._coll)
         h = -1.0 if self.bandwidth is None else self.bandwidth  # <= 0: the kernels' median heuristic
-        self._stein = SteinStep(h, float(config.step_size), *config.betas, float(config.eps))
-        self._stein_args = as_args(self._stein)
+        self._stein_args = as_args(SteinStep(h, float(config.step_size), *config.betas, float(config.eps)))
 
     # ------------------------------------------------------------------ state handling
 
-    def _check_states(self, start: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        start = torch.as_tensor(start, dtype=self.dtype)
-        goal = torch.as_tensor(goal, dtype=self.dtype)
-        s = self.dyn.state_dim
-        if start.dim() != 2 or start.shape[1] != s:
+    def _check_states(self, start, goal) -> tuple[np.ndarray, np.ndarray]:
+        start = _array(start, self.dtype)
+        goal = _array(goal, self.dtype)
+        s = self.state_dim
+        if start.ndim != 2 or start.shape[1] != s:
             raise GraphError(f"start states must have shape (B, {s}), got {tuple(start.shape)}")
         if goal.shape != (start.shape[0], 2):
             raise GraphError(f"goals must have shape ({start.shape[0]}, 2), got {tuple(goal.shape)}")
-        if not (bool(torch.isfinite(start).all()) and bool(torch.isfinite(goal).all())):
+        if not (np.isfinite(start).all() and np.isfinite(goal).all()):
             raise GraphError("start states and goals must be finite")
         return start, goal
 
-    def _pad_start(self, start: torch.Tensor):
-        """start `(B, S)` as a `(B, 4)` numpy array (the fused rollout's fixed state size); cached per tensor, since
-        the start stays the same over the iterations of a control step."""
+    def _pad_start(self, start: np.ndarray) -> np.ndarray:
+        """start `(B, S)` as `(B, 4)` (the fused rollout's fixed state size); cached per array, since the start
+        stays the same over the iterations of a control step."""
         if self._start_cache[0] is start:
             return self._start_cache[1]
-        x = start.detach().to(self.dtype)
-        s = x.shape[1]
-        out = (x if s == 4 else torch.nn.functional.pad(x, (0, 4 - s))).contiguous().numpy()
+        out = np.zeros((start.shape[0], 4), self.dtype)
+        out[:, : start.shape[1]] = start
         self._start_cache = (start, out)
         return out
 
-    def _pairs(self, mask: torch.Tensor) -> tuple:
-        """The robot pairs a < b of a neighbour mask as numpy index arrays; cached per mask value (each control
-        step builds a new mask tensor, which is almost always equal to the last one)."""
+    def _pairs(self, mask: np.ndarray) -> tuple:
+        """The robot pairs a < b of a neighbour mask as index arrays; cached per mask value (each control step
+        builds a new mask, which is almost always equal to the last one)."""
         cached = self._pairs_cache[0]
-        if cached is None or cached.shape != mask.shape or not torch.equal(cached, mask):
-            pairs = torch.triu(mask, diagonal=1).nonzero()  # P 2
-            ia, ib = pairs[:, 0].contiguous().numpy(), pairs[:, 1].contiguous().numpy()
-            self._pairs_cache = (mask.clone(), ia, ib)
+        if cached is None or cached.shape != mask.shape or not np.array_equal(cached, mask):
+            ia, ib = np.nonzero(np.triu(mask, 1))  # P, P
+            self._pairs_cache = (mask.copy(), ia.astype(np.int64), ib.astype(np.int64))
         return self._pairs_cache[1:]
 
-    def evaluate(self, controls: torch.Tensor, start: torch.Tensor, goal: torch.Tensor):
+    def evaluate(self, controls, start: np.ndarray, goal: np.ndarray):
         """Rollout and unary at the particles: `(pos (B, N, 2(T+1)), vel (B, N, 2Tv), log_phi (B, N),
         score_phi = grad_U log phi (B, N, 2T))` (one fused kernel)."""
-        u = controls.detach().to(self.dtype).contiguous().numpy()
-        out = rollout_unary(u, self._ev(start, goal))
-        pos, vel, log_phi, score = (torch.from_numpy(x) for x in out)
-        return pos, vel, log_phi, score
+        return rollout_unary(_array(controls, self.dtype), self._ev(start, goal))
 
-    def init(
-        self,
-        start: torch.Tensor,
-        goal: torch.Tensor,
-        gen: torch.Generator,
-        neighbour_slots: int | None = None,
-    ) -> PlanState:
-        """Fresh particles (controls ~ N(0, init_std^2)) for B robots. `neighbour_slots`: K (default B)."""
+    def init(self, start, goal, rng: np.random.Generator, neighbour_slots: int | None = None) -> PlanState:
+        """Fresh particles (controls ~ N(0, init_std^2), drawn from `rng`) for B robots. `neighbour_slots`: K
+        (default B)."""
         start, goal = self._check_states(start, goal)
         c = self.config
         n_robots = start.shape[0]
-        u = torch.randn((n_robots, c.particles, 2 * c.horizon), generator=gen, dtype=torch.float64).to(self.dtype)
-        u = u * c.init_std
+        u = (rng.standard_normal((n_robots, c.particles, 2 * c.horizon)) * c.init_std).astype(self.dtype)
         n_slots = n_robots if neighbour_slots is None else neighbour_slots
         pos, vel, log_phi, score = self.evaluate(u, start, goal)
-        log_in = u.new_zeros((n_robots, n_slots, c.particles))
+        log_in = np.zeros((n_robots, n_slots, c.particles), self.dtype)
         return PlanState(u, start, goal, pos, vel, log_phi, score, log_in, None)
 
-    def shift(
-        self, state: PlanState, start: torch.Tensor, goal: torch.Tensor | None = None, steps: int = 1
-    ) -> PlanState:
+    def shift(self, state: PlanState, start, goal=None, steps: int = 1) -> PlanState:
         """Warm start: drop the executed control(s), append `steps` fill controls, re-roll from the new start
         states (`steps=0` only re-rolls, e.g. for a new goal)."""
         goal = state.goal if goal is None else goal
@@ -236,107 +244,101 @@ class Planner:
         if not (isinstance(steps, int) and 0 <= steps <= self.config.horizon):
             raise GraphError(f"steps must be an integer in [0, {self.config.horizon}], got {steps!r}")
 
-        def sh(x: torch.Tensor, last: bool) -> torch.Tensor:
+        def sh(x: np.ndarray, last: bool) -> np.ndarray:
             if steps == 0:
                 return x
-            tail = x[..., -2:].repeat(1, 1, steps) if last else torch.zeros_like(x[..., : 2 * steps])
-            return torch.cat([x[..., 2 * steps :], tail], -1)
+            tail = np.tile(x[..., -2:], steps) if last else np.zeros_like(x[..., : 2 * steps])
+            return np.concatenate([x[..., 2 * steps :], tail], -1)
 
         u = sh(state.controls, self.config.shift_fill == "last")
         opt = state.opt
         if opt is not None:
-            opt = AdamState([sh(x, False) for x in opt.m], [sh(x, False) for x in opt.v], opt.t)
+            opt = Adam(sh(opt.m, False), sh(opt.v, False), opt.t)
         pos, vel, log_phi, score = self.evaluate(u, start, goal)
         return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt)
 
     def _moving(self, state: PlanState) -> tuple:
         """What the fused Stein move changes: controls, score, Adam moments and the Adam step count of this move."""
-        x = state.controls.detach().contiguous()
+        x = _array(state.controls, self.dtype)
         opt = state.opt
-        m, v, t = (torch.zeros_like(x), torch.zeros_like(x), 0) if opt is None else (opt.m[0], opt.v[0], opt.t)
-        score = state.score_phi.contiguous().numpy()
-        return tuple(Particles(x.numpy(), score, m.contiguous().numpy(), v.contiguous().numpy(), t + 1))
+        m, v, t = (np.zeros_like(x), np.zeros_like(x), 0) if opt is None else (opt.m, opt.v, opt.t)
+        score = _array(state.score_phi, self.dtype)
+        return tuple(Particles(x, score, _array(m, self.dtype), _array(v, self.dtype), t + 1))
 
-    def _ev(self, start: torch.Tensor, goal: torch.Tensor) -> tuple:
+    def _ev(self, start: np.ndarray, goal: np.ndarray) -> tuple:
         """The evaluation constants of the fused kernels for these start states and goals (an `Evaluation`, as the
         plain tuple the entry points take)."""
-        goal_np = goal.detach().to(self.dtype).contiguous().numpy()
-        ev = Evaluation(*self._step_np, self._vel_is_state, self._pad_start(start), goal_np, self._unary_args)
+        ev = Evaluation(
+            *self._step, self._vel_is_state, self._pad_start(start), _array(goal, self.dtype), self._unary_args
+        )
         return tuple(ev)
 
-    def _state(self, state: PlanState, moved: Moved, log_in: torch.Tensor, steps: int = 1) -> PlanState:
+    def _state(self, state: PlanState, moved: Moved, log_in: np.ndarray, steps: int = 1) -> PlanState:
         """A new PlanState from the kernels' moved particles and evaluation (after `steps` Adam steps)."""
-        t = torch.from_numpy
-        opt = AdamState([t(moved.m)], [t(moved.v)], (0 if state.opt is None else state.opt.t) + steps)
+        opt = Adam(moved.m, moved.v, (0 if state.opt is None else state.opt.t) + steps)
         return PlanState(
-            t(moved.controls), state.start, state.goal, t(moved.pos), t(moved.vel), t(moved.log_phi),
-            t(moved.score_phi), log_in, opt,
-        )  # fmt: skip
+            moved.controls, state.start, state.goal, moved.pos, moved.vel, moved.log_phi, moved.score_phi, log_in, opt
+        )
 
     def _iterated(self, state: PlanState, out: Iterated, steps: int = 1) -> tuple[PlanState, dict]:
-        return self._state(state, out.moved, torch.from_numpy(out.log_in), steps), {
-            "slabs": out.slabs,
-            "near": out.near,
-        }
+        return self._state(state, out.moved, out.log_in, steps), {"slabs": out.slabs, "near": out.near}
 
-    def _move(self, state: PlanState, pos_grad: torch.Tensor, log_in: torch.Tensor) -> PlanState:
+    def _move(self, state: PlanState, pos_grad: np.ndarray, log_in: np.ndarray) -> PlanState:
         """Stein direction + Adam on the controls, then evaluation at the moved particles (one fused call).
 
         pos_grad `(B, N, T, 2)`: the gradient of the incoming log messages in the positions k = 1..T. The score
         is grad_U [log phi + sum_t log m_{t->s}] (the message part through the dynamics map); the Stein direction
         (paper Eq. 6) uses an RBF kernel on the control sequences, i.e. on what is optimized."""
-        grad = pos_grad.contiguous().numpy()
+        grad = _array(pos_grad, self.dtype)
         moved = move_evaluate(grad, self._moving(state), self._stein_args, self._ev(state.start, state.goal))
         return self._state(state, moved, log_in)
 
-    def trajectories(self, pos: torch.Tensor) -> torch.Tensor:
+    @staticmethod
+    def trajectories(pos: np.ndarray) -> np.ndarray:
         """`(B, N, 2(T+1))` flat positions -> `(B, N, T+1, 2)` (a view)."""
         n_robots, n_particles, _ = pos.shape
-        return pos.view(n_robots, n_particles, -1, 2)
+        return pos.reshape(n_robots, n_particles, -1, 2)
 
     # ------------------------------------------------------------------ the centralized step
 
-    def neighbour_mask(self, state: PlanState) -> torch.Tensor:
+    def neighbour_mask(self, state: PlanState) -> np.ndarray:
         """Robots within the communication radius of each other (start positions): `(B, B)` bool."""
-        p = self.dyn.position(state.start)  # B 2
-        d = torch.cdist(p.double(), p.double())
+        p = state.start[:, :2].astype(np.float64)  # B 2
+        d = np.sqrt(((p[:, None] - p[None]) ** 2).sum(-1))
         mask = d <= self.config.comm_radius
-        mask.fill_diagonal_(False)
+        np.fill_diagonal(mask, False)
         return mask
 
-    def coefficients(self, log_total: torch.Tensor, log_from_receiver: torch.Tensor) -> torch.Tensor:
-        """c^j of sender particles in a message to a receiver, readable form (`runtime.reference.coefficients` with
-        this planner's weighting; the fused kernels compute the same): `(..., M), (..., M) -> (..., M)`."""
-        return reference_coefficients(log_total, log_from_receiver, self.config.weighting)
+    def coefficients(self, log_total: np.ndarray, log_from_receiver: np.ndarray) -> np.ndarray:
+        """c^j of sender particles in a message to a receiver (the fused kernels compute the same; the readable
+        torch form is `runtime.reference.coefficients`): `(..., M), (..., M) -> (..., M)`."""
+        if self._belief:
+            return log_softmax(-log_from_receiver)
+        return log_softmax(log_total - log_from_receiver)
 
-    def swarm_step(self, state: PlanState, mask: torch.Tensor | None = None) -> tuple[PlanState, dict]:
+    def swarm_step(self, state: PlanState, mask: np.ndarray | None = None) -> tuple[PlanState, dict]:
         """One synchronous SVBP iteration of all B robots (neighbour slots K = B, slot t = sender t)."""
         return self.swarm_steps(state, 1, mask)
 
-    def swarm_steps(
-        self, state: PlanState, iterations: int, mask: torch.Tensor | None = None
-    ) -> tuple[PlanState, dict]:
+    def swarm_steps(self, state: PlanState, iterations: int, mask: np.ndarray | None = None) -> tuple[PlanState, dict]:
         """`iterations` synchronous SVBP iterations of all B robots in one fused call (the same as calling
         `swarm_step` that often; info sums slabs and near)."""
+        self._check_swarm(state, iterations)
         n_robots, n_particles, _ = state.controls.shape
-        if state.log_in.shape[1] != n_robots:
-            raise GraphError(f"swarm state needs {n_robots} neighbour slots, got {state.log_in.shape[1]}")
-        if not (isinstance(iterations, int) and iterations >= 1):
-            raise GraphError(f"iterations must be an integer >= 1, got {iterations!r}")
-        mask = self.neighbour_mask(state) if mask is None else mask
+        mask = self.neighbour_mask(state) if mask is None else np.asarray(mask, dtype=bool)
         ia, ib = self._pairs(mask)  # P, P: a < b
         if ia.shape[0] == 0:
+            no_grad = np.zeros((n_robots, n_particles, self.config.horizon, 2), self.dtype)
             for _ in range(iterations):
-                no_grad = state.pos.new_zeros(n_robots, n_particles, self.config.horizon, 2)
                 state = self._move(state, no_grad, state.log_in)
             return state, {"slabs": 0, "near": 0}
         # one fused call: per iteration the coefficients and both message directions of every pair, the Stein
         # move and the evaluation
         out = swarm_iterations(
             iterations,
-            self.trajectories(state.pos).numpy(),
-            state.log_phi.contiguous().numpy(),
-            state.log_in.contiguous().numpy(),
+            _array(self.trajectories(state.pos), self.dtype),
+            _array(state.log_phi, self.dtype),
+            _array(state.log_in, self.dtype),
             ia,
             ib,
             self._coll_args,
@@ -345,6 +347,14 @@ class Planner:
             self._ev(state.start, state.goal),
         )
         return self._iterated(state, out, steps=iterations)
+
+    @staticmethod
+    def _check_swarm(state: PlanState, iterations: int) -> None:
+        n_robots = state.controls.shape[0]
+        if state.log_in.shape[1] != n_robots:
+            raise GraphError(f"swarm state needs {n_robots} neighbour slots, got {state.log_in.shape[1]}")
+        if not (isinstance(iterations, int) and iterations >= 1):
+            raise GraphError(f"iterations must be an integer >= 1, got {iterations!r}")
 
     # ------------------------------------------------------------------ the per-robot (decentralized) step
 
@@ -357,20 +367,19 @@ class Planner:
         if state.controls.shape[0] != 1:
             raise GraphError(f"robot_step takes one robot's state (B = 1), got B = {state.controls.shape[0]}")
         n_neighbours = neighbours.positions.shape[0]
-        horizon = self.config.horizon
         n_particles = state.controls.shape[1]
         if n_neighbours == 0:
-            no_grad = state.pos.new_zeros(1, n_particles, horizon, 2)
-            moved = self._move(state, no_grad, state.pos.new_zeros(1, 0, n_particles))
+            no_grad = np.zeros((1, n_particles, self.config.horizon, 2), self.dtype)
+            moved = self._move(state, no_grad, np.zeros((1, 0, n_particles), self.dtype))
             return moved, {"slabs": 0, "near": 0}
         self.check_neighbours(neighbours)
-        np_ = lambda x: x.detach().to(self.dtype).contiguous().numpy()  # noqa: E731
+        a = lambda x: _array(x, self.dtype)  # noqa: E731
         # one fused call: coefficients (with the divide-out) and the messages into this robot, move, evaluation
         out = robot_iteration(
-            self.trajectories(state.pos).numpy(),
-            np_(neighbours.positions),
-            np_(neighbours.log_total),
-            np_(neighbours.log_from_receiver),
+            a(self.trajectories(state.pos)),
+            a(neighbours.positions),
+            a(neighbours.log_total),
+            a(neighbours.log_from_receiver),
             self._coll_args,
             self._moving(state),
             self._stein_args,
@@ -379,77 +388,96 @@ class Planner:
         return self._iterated(state, out)
 
     def check_neighbours(self, nb: NeighbourData) -> None:
-        t = self.config.horizon
-        k = nb.positions.shape[0]
-        if nb.positions.dim() != 4 or nb.positions.shape[2:] != (t + 1, 2):
-            raise GraphError(f"neighbour positions must have shape (K, M, {t + 1}, 2), got {tuple(nb.positions.shape)}")
-        m = nb.positions.shape[1]
-        for name in ("log_total", "log_from_receiver"):
-            v = getattr(nb, name)
-            if v.shape != (k, m):
-                raise GraphError(f"neighbour {name} must have shape ({k}, {m}), got {tuple(v.shape)}")
-        if not (bool(torch.isfinite(nb.positions).all()) and not bool(torch.isnan(nb.log_total).any())):
-            raise GraphError("neighbour positions must be finite and log_total must not be NaN")
+        check_neighbours(nb, self.config.horizon)
 
     def summary(self, state: PlanState, robot: int = 0) -> Summary:
         """The belief summary of robot `robot` of a state (what it publishes after an iteration)."""
         n = state.controls.shape[1]
-        return Summary(state.pos[robot].view(n, -1, 2), state.log_phi[robot], state.log_in[robot])
+        return Summary(state.pos[robot].reshape(n, -1, 2), state.log_phi[robot], state.log_in[robot])
 
     @staticmethod
     def neighbour_data(state: PlanState, receiver: int, senders: list[int]) -> NeighbourData:
         """Neighbour summaries for `receiver` taken from a swarm state (slot t = robot t): what the decentralized
         robot would receive from each sender."""
-        idx = torch.as_tensor(senders, dtype=torch.long).reshape(-1)
+        idx = np.asarray(senders, dtype=np.int64).reshape(-1)
         n = state.controls.shape[1]
         total = state.log_phi + state.log_in.sum(1)  # B N
         t1 = state.pos.shape[2] // 2  # T+1 (explicit: -1 is ambiguous for no senders)
-        return NeighbourData(state.pos[idx].view(len(senders), n, t1, 2), total[idx], state.log_in[idx, receiver])
+        return NeighbourData(state.pos[idx].reshape(len(idx), n, t1, 2), total[idx], state.log_in[idx, receiver])
 
     # ------------------------------------------------------------------ estimates
 
     @staticmethod
-    def log_weights(state: PlanState) -> torch.Tensor:
+    def log_weights(state: PlanState) -> np.ndarray:
         """log w = log phi + sum_t log m_{t->s} (unnormalized): `(B, N)`."""
         return state.log_phi + state.log_in.sum(1)
 
-    def best(self, state: PlanState) -> torch.Tensor:
+    def best(self, state: PlanState) -> np.ndarray:
         """Index of the highest-weight particle of each robot: `(B,)`."""
         return self.log_weights(state).argmax(-1)
 
-    def best_control(self, state: PlanState) -> torch.Tensor:
+    def best_control(self, state: PlanState) -> np.ndarray:
         """First control of each robot's highest-weight particle: `(B, 2)`."""
         i = self.best(state)
-        return state.controls[torch.arange(i.shape[0]), i, :2]
+        return state.controls[np.arange(i.shape[0]), i, :2]
 
-    def best_trajectory(self, state: PlanState) -> torch.Tensor:
+    def best_trajectory(self, state: PlanState) -> np.ndarray:
         """Positions of each robot's highest-weight particle: `(B, T+1, 2)`."""
         i = self.best(state)
         b = i.shape[0]
-        return state.pos[torch.arange(b), i].view(b, -1, 2)
+        return state.pos[np.arange(b), i].reshape(b, -1, 2)
+
+
+def check_neighbours(nb: NeighbourData, horizon: int) -> None:
+    """Neighbour summaries have the shapes `robot_step` needs and finite positions (both backends check this)."""
+    t = horizon
+    positions = np.asarray(nb.positions)
+    k = positions.shape[0]
+    if positions.ndim != 4 or positions.shape[2:] != (t + 1, 2):
+        raise GraphError(f"neighbour positions must have shape (K, M, {t + 1}, 2), got {tuple(positions.shape)}")
+    m = positions.shape[1]
+    for name in ("log_total", "log_from_receiver"):
+        v = getattr(nb, name)
+        if tuple(v.shape) != (k, m):
+            raise GraphError(f"neighbour {name} must have shape ({k}, {m}), got {tuple(v.shape)}")
+    if not (np.isfinite(positions).all() and not np.isnan(np.asarray(nb.log_total)).any()):
+        raise GraphError("neighbour positions must be finite and log_total must not be NaN")
+
+
+def make_planner(config: MPCConfig, obstacles: Obstacles | None = None, backend: str = "numba", dtype=np.float32):
+    """The planner of a backend: "numba" (`Planner`, the fused kernels: the fast path, and no torch) or "torch"
+    (`runtime.mpc_torch.TorchPlanner`: plain torch with autograd, readable, the same interface and results to
+    float rounding). Both take and return numpy arrays at their interface; the state is the backend's own."""
+    if backend == "numba":
+        return Planner(config, obstacles, dtype)
+    if backend == "torch":
+        from runtime.mpc_torch import TorchPlanner
+
+        return TorchPlanner(config, obstacles, dtype)
+    raise GraphError(f"planner backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
 
 
 class SVBPMPC:
     """Centralized SVBP-MPC for simulation: `reset(starts, goals)`, then `control = mpc(states)` each step."""
 
-    def __init__(self, config: MPCConfig, obstacles: Obstacles | None = None, seed: int = 0):
-        warm_up()  # compile or load the kernels now, so that the first control step's time is the planning's
-        self.planner = Planner(config, obstacles)
+    def __init__(self, config: MPCConfig, obstacles: Obstacles | None = None, seed: int = 0, backend: str = "numba"):
+        if backend == "numba":
+            warm_up()  # compile or load the kernels now, so that the first control step's time is the planning's
+        self.planner = make_planner(config, obstacles, backend)
         self.config = config
-        self.gen = torch.Generator().manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
         self.state: PlanState | None = None
         self.last_info: dict = {}
 
-    def reset(self, starts: torch.Tensor, goals: torch.Tensor) -> None:
-        self.state = self.planner.init(starts, goals, self.gen)
+    def reset(self, starts, goals) -> None:
+        self.state = self.planner.init(starts, goals, self.rng)
         self._first = True
 
-    def __call__(self, states: torch.Tensor) -> torch.Tensor:
+    def __call__(self, states) -> np.ndarray:
         if self.state is None:
             raise GraphError("call reset(starts, goals) before planning")
         p = self.planner
-        states = torch.as_tensor(states, dtype=p.dtype)
-        state = p.shift(self.state, states, steps=0 if self._first else 1)
+        state = p.shift(self.state, np.asarray(states), steps=0 if self._first else 1)
         iters = self.config.iterations + (self.config.init_iterations if self._first else 0)
         self._first = False
         if iters:
@@ -461,34 +489,25 @@ class SVBPMPC:
         return p.best_control(state)
 
 
-_WARM: set[torch.dtype] = set()
+_WARM: set[np.dtype] = set()
 
 
-def warm_up(dtype: torch.dtype = torch.float32) -> float:
+def warm_up(dtype=np.float32) -> float:
     """Compile (first run after an install or an edit, ~30 s) or load from numba's on-disk cache (well under a
-    second) every fused planning kernel for `dtype`, by one tiny centralized and one decentralized step. Returns
-    the seconds it took; a no-op after the first call per process and dtype. Call it before timing or before a
-    control loop with deadlines starts."""
+    second) every fused planning kernel the planner runs, for `dtype`, by one tiny centralized and one
+    decentralized step. Returns the seconds it took; a no-op after the first call per process and dtype. Call it
+    before timing or before a control loop with deadlines starts."""
+    dtype = np.dtype(dtype)
     if dtype in _WARM:
         return 0.0
     t0 = time.perf_counter()
-    from runtime.costs import collision_messages, unary_value_and_grad
-
     planner = Planner(
         MPCConfig(particles=4, horizon=3, dynamics="single", dt=0.25), Obstacles.make([((0.5, 0.5), (0.2, 0.2))]), dtype
     )
-    state = planner.init(torch.tensor([[0.0, 0.0], [0.3, 0.0]]), torch.ones(2, 2), torch.Generator().manual_seed(0))
+    state = planner.init([[0.0, 0.0], [0.3, 0.0]], np.ones((2, 2)), np.random.default_rng(0))
     state, _ = planner.swarm_step(state)
     one = PlanState(*(x[:1] for x in state[:7]), state.log_in[:1, 1:], None)
     planner.robot_step(one, planner.neighbour_data(state, 0, [1]))
     planner.robot_step(one, planner.neighbour_data(state, 0, []))  # no neighbours: the separate move kernels
-    pt = planner.trajectories(state.pos)
-    idx = torch.zeros(1, dtype=torch.long)
-    collision_messages(
-        pt, pt, idx, idx + 1, state.log_phi[:1], state.log_phi[:1], planner.config.costs, planner.sch.alpha
-    )
-    unary_value_and_grad(
-        state.pos, state.vel, state.controls, state.goal, planner.obstacles, planner.config.costs, planner.sch
-    )
     _WARM.add(dtype)
     return time.perf_counter() - t0

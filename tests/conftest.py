@@ -2,6 +2,7 @@
 fused planning kernels compiled once before any test (agents started as subprocesses then load them from numba's
 on-disk cache instead of each compiling them for ~30 s)."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -13,5 +14,5 @@ def _planning_kernels_compiled():
     """Compile (or load) the fused kernels for both dtypes the tests use."""
     from runtime.mpc import warm_up
 
-    warm_up(torch.float32)
-    warm_up(torch.float64)
+    warm_up(np.float32)
+    warm_up(np.float64)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from agent import summary as sm
 from agent.config import AgentConfig, CommSettings, Neighbour, PlannerSettings, TrackerSettings
@@ -101,10 +100,10 @@ def test_control_step_shifts_by_the_elapsed_steps():
     """The warm start shifts by round(elapsed / dt) steps, at most the horizon, and restarts the time grid."""
     core = make_core()
     core.initialize(100.0, (0.0, 0.0))
-    u = core.state.controls.clone()
+    u = core.state.controls.copy()
     assert core.control_step(100.6, (0.1, 0.0)) == 2  # 0.6 s = 2.4 dt
     assert core.t0 == 100.6
-    torch.testing.assert_close(core.state.controls[..., : 2 * (T - 2)], u[..., 4:])
+    np.testing.assert_array_equal(core.state.controls[..., : 2 * (T - 2)], u[..., 4:])
     assert core.state.start.tolist() == [[pytest.approx(0.1), 0.0]]
     assert core.control_step(110.0, (0.1, 0.0)) == T
     assert core.control_step(109.0, (0.1, 0.0)) == 0  # a clock step backwards shifts nothing
@@ -132,7 +131,7 @@ def test_finish_step_counts_missed_deadlines_and_updates_the_plan():
     core.finish_step(DT * 1000 + 1, 3.4, (0.0, 0.0))
     assert core.steps == 2 and core.missed_deadlines == 1 and list(core.step_ms) == [249.0, 251.0]
     plan, t0 = core.plan
-    np.testing.assert_array_equal(plan, core.planner.best_trajectory(core.state)[0].numpy())
+    np.testing.assert_array_equal(plan, core.planner.best_trajectory(core.state)[0])
     assert t0 == 3.0
     st = core.status(3.5, (0.0, 0.0))
     assert st["loop"]["missed_deadlines"] == 1 and st["distance_to_goal"] == 1.0 and st["initialized"]

@@ -6,15 +6,13 @@ import math
 
 import numpy as np
 import pytest
-import torch
 
 from agent import summary as sm
 from agent.config import AgentConfig
 from agent.core import mpc_config
 from agent.errors import SummaryError
 from bridge import protocol as bp
-from runtime.mpc import Planner, PlanState
-from runtime.optim import AdamState
+from runtime.mpc import Adam, PlanState, make_planner
 
 
 def _wire(s: sm.BeliefSummary) -> dict:
@@ -118,17 +116,17 @@ def test_divide_out_picks_my_row():
     a, b = _summary(seed=1), _summary(seed=2)
     b = sm.BeliefSummary(8, 1, a.t0, a.dt, b.positions, b.log_unary, b.log_in, np.array([5, 1]))
     nd = sm.neighbour_data(1, [a, b], a.t0, a.dt, 3)
-    np.testing.assert_allclose(nd.log_total[0].numpy(), a.log_unary + a.log_in.sum(0), rtol=1e-6)
-    np.testing.assert_array_equal(nd.log_from_receiver[0].numpy(), a.log_in[1])  # a's ids are [0, 1]
-    np.testing.assert_array_equal(nd.log_from_receiver[1].numpy(), b.log_in[1])  # b's ids are [5, 1]
+    np.testing.assert_allclose(nd.log_total[0], a.log_unary + a.log_in.sum(0), rtol=1e-6)
+    np.testing.assert_array_equal(nd.log_from_receiver[0], a.log_in[1])  # a's ids are [0, 1]
+    np.testing.assert_array_equal(nd.log_from_receiver[1], b.log_in[1])  # b's ids are [5, 1]
     nd = sm.neighbour_data(9, [a], a.t0, a.dt, 3)  # not heard from 9 yet: nothing to divide out
-    assert float(nd.log_from_receiver.abs().sum()) == 0.0
+    assert float(np.abs(nd.log_from_receiver).sum()) == 0.0
 
 
 def _slice(state: PlanState, s: int, others: list[int]) -> PlanState:
     opt = state.opt
     if opt is not None:
-        opt = AdamState([x[s : s + 1] for x in opt.m], [x[s : s + 1] for x in opt.v], opt.t)
+        opt = Adam(opt.m[s : s + 1], opt.v[s : s + 1], opt.t)
     return PlanState(
         state.controls[s : s + 1],
         state.start[s : s + 1],
@@ -142,16 +140,17 @@ def _slice(state: PlanState, s: int, others: list[int]) -> PlanState:
     )
 
 
-def test_decentralized_equals_centralized():
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_decentralized_equals_centralized(backend):
     """Each robot's robot_step on decoded wire summaries (with the divide-out) gives the same particles and
-    messages as the centralized swarm_step; without the divide-out it does not."""
+    messages as the centralized swarm_step, with either planner backend; without the divide-out it does not."""
     cfg = mpc_config(AgentConfig(robot_id=0))
-    planner = Planner(cfg)
+    planner = make_planner(cfg, backend=backend)
     r = 0.5  # close together: every pair interacts through the collision factor
     ang = [math.pi / 2 + 2 * math.pi * i / 3 for i in range(3)]
-    starts = torch.tensor([[r * math.cos(a), r * math.sin(a)] for a in ang])
-    state = planner.init(starts, -starts, torch.Generator().manual_seed(3))
-    mask = ~torch.eye(3, dtype=torch.bool)
+    starts = np.array([[r * math.cos(a), r * math.sin(a)] for a in ang])
+    state = planner.init(starts, -starts, np.random.default_rng(3))
+    mask = ~np.eye(3, dtype=bool)
     for _ in range(4):
         state, info = planner.swarm_step(state, mask)
     assert info["near"] != 0
@@ -164,15 +163,15 @@ def test_decentralized_equals_centralized():
         for t in others:
             t_nb = [u for u in range(3) if u != t]
             pub = sm.BeliefSummary(
-                t, 5, 100.0, cfg.dt, state.pos[t].view(n, -1, 2).numpy(), state.log_phi[t].numpy(),
-                state.log_in[t, t_nb].numpy(), np.array(t_nb),
+                t, 5, 100.0, cfg.dt, state.pos[t].reshape(n, -1, 2), state.log_phi[t],
+                state.log_in[t, t_nb], np.array(t_nb),
             )  # fmt: skip
             sums.append(sm.decode(_wire(pub), n))
         nd = sm.neighbour_data(s, sums, 100.0, cfg.dt, cfg.horizon)
         out, _ = planner.robot_step(_slice(state, s, others), nd)
-        torch.testing.assert_close(out.controls[0], new.controls[s], atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(out.log_in[0], new.log_in[s, others], atol=1e-4, rtol=1e-5)
-        no_div = nd._replace(log_from_receiver=torch.zeros_like(nd.log_from_receiver))
+        np.testing.assert_allclose(out.controls[0], new.controls[s], atol=1e-5, rtol=1e-5)
+        np.testing.assert_allclose(out.log_in[0], new.log_in[s, others], atol=1e-4, rtol=1e-5)
+        no_div = nd._replace(log_from_receiver=np.zeros_like(nd.log_from_receiver))
         wrong, _ = planner.robot_step(_slice(state, s, others), no_div)
-        differs |= not torch.allclose(wrong.controls[0], new.controls[s], atol=1e-5)
+        differs |= not np.allclose(wrong.controls[0], new.controls[s], atol=1e-5)
     assert differs

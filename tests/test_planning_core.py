@@ -4,15 +4,30 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from runtime.costs import CostWeights, Obstacles, collision_messages, schedule, unary_value_and_grad
 from runtime.errors import GraphError
-from runtime.mpc import SVBPMPC, MPCConfig, NeighbourData, Planner
-from runtime.reference import DoubleIntegrator, SingleIntegrator, collision_log_psi, signed_distance, unary_cost
+from runtime.mpc import SVBPMPC, Adam, MPCConfig, NeighbourData, Planner
+from runtime.reference import (
+    DoubleIntegrator,
+    SingleIntegrator,
+    collision_log_psi,
+    make_dynamics,
+    signed_distance,
+    unary_cost,
+)
+from runtime.reference import coefficients as reference_coefficients
 
-F64 = torch.float64
+F64 = torch.float64  # the torch reference forms
+NF64 = np.float64  # the planner (numpy state) and the problem's constants
+T = torch.from_numpy  # a planner array as a tensor, to compare with the torch references
+
+
+def rng(seed: int = 0) -> np.random.Generator:
+    return np.random.default_rng(seed)
 
 
 def test_double_integrator_matches_closed_form():
@@ -46,7 +61,7 @@ def test_single_integrator_matches_closed_form():
 
 def test_signed_distance_known_points():
     """Rectangle centre (5,5) size (1,2) and circle centre (0,0) radius 1: known distances, negative inside."""
-    obs = Obstacles.make([((5.0, 5.0), (1.0, 2.0))], [((0.0, 0.0), 1.0)], dtype=F64)
+    obs = Obstacles.make([((5.0, 5.0), (1.0, 2.0))], [((0.0, 0.0), 1.0)], dtype=NF64)
     pts = torch.tensor([[5.0, 5.0], [7.0, 5.0], [6.5, 7.0], [5.0, 6.5], [5.2, 5.0], [3.0, 4.0], [0.0, 0.5]], dtype=F64)
     sd = signed_distance(pts, obs)
     expected_rect = torch.tensor([-0.5, 1.5, math.hypot(1.0, 1.0), 0.5, -0.3, math.hypot(1.5, 0.0)], dtype=F64)
@@ -66,11 +81,11 @@ def _random_problem(seed: int, b: int = 2, n: int = 6, t: int = 8):
 def test_unary_analytic_gradient_matches_autograd():
     """The fast unary cost equals the readable one, and its analytic gradient equals autograd's (obstacles hit)."""
     w = CostWeights()
-    obs = Obstacles.make([((5.0, 5.0), (1.0, 2.0))], [((4.0, 4.5), 0.6)], dtype=F64)
+    obs = Obstacles.make([((5.0, 5.0), (1.0, 2.0))], [((4.0, 4.5), 0.6)], dtype=NF64)
     dyn, x0, u, goal = _random_problem(1)
     b, n, t, _ = u.shape
     m = dyn.maps(t, F64)
-    sch = schedule(w, t, t, F64)
+    sch = schedule(w, t, t, NF64)
     uf = u.reshape(b, n, -1).requires_grad_(True)
     pos = x0[:, None, :] @ m.p0 + uf @ m.pu  # B N 2(T+1)
     vel = x0[:, None, :] @ m.v0 + uf @ m.vu
@@ -87,11 +102,11 @@ def test_unary_analytic_gradient_matches_autograd():
 def test_unary_gradient_matches_finite_differences():
     """Central finite differences of the unary cost agree with the analytic gradient."""
     w = CostWeights()
-    obs = Obstacles.make([((5.0, 5.0), (1.0, 2.0))], [((4.0, 4.5), 0.6)], dtype=F64)
+    obs = Obstacles.make([((5.0, 5.0), (1.0, 2.0))], [((4.0, 4.5), 0.6)], dtype=NF64)
     dyn, x0, u, goal = _random_problem(2, b=1, n=1)
     t = u.shape[2]
     m = dyn.maps(t, F64)
-    sch = schedule(w, t, t, F64)
+    sch = schedule(w, t, t, NF64)
 
     def f(uf):
         pos = x0[:, None, :] @ m.p0 + uf @ m.pu
@@ -152,10 +167,10 @@ def test_robot_step_agrees_with_swarm_step(weighting):
     """The per-robot (decentralized) update from neighbour summaries equals the centralized batched update."""
     cfg = MPCConfig(particles=12, horizon=8, weighting=weighting)
     obs = Obstacles.make([((2.0, 1.0), (0.6, 0.6))])
-    planner = Planner(cfg, obs, dtype=F64)
-    starts = torch.tensor([[0.0, 0.0, 0, 0], [1.2, 0.3, 0, 0], [0.6, 1.0, 0, 0]], dtype=F64)
-    goals = torch.tensor([[2.0, 2.0], [0.0, 0.0], [0.5, -1.0]], dtype=F64)
-    state = planner.init(starts, goals, torch.Generator().manual_seed(0))
+    planner = Planner(cfg, obs, dtype=NF64)
+    starts = np.array([[0.0, 0.0, 0, 0], [1.2, 0.3, 0, 0], [0.6, 1.0, 0, 0]])
+    goals = np.array([[2.0, 2.0], [0.0, 0.0], [0.5, -1.0]])
+    state = planner.init(starts, goals, rng(0))
     for _ in range(4):  # a few iterations so messages and Adam moments are non-trivial
         state, _ = planner.swarm_step(state)
     new, info = planner.swarm_step(state)
@@ -173,14 +188,8 @@ def test_robot_step_agrees_with_swarm_step(weighting):
 
 def PlanStateSlice(state, s):
     """Robot s's part of a swarm state as a B = 1 state (its neighbour slots are not used by robot_step)."""
-    from runtime.optim import AdamState
-
     pick = lambda x: x[s : s + 1]  # noqa: E731
-    opt = (
-        None
-        if state.opt is None
-        else AdamState([pick(m) for m in state.opt.m], [pick(v) for v in state.opt.v], state.opt.t)
-    )
+    opt = None if state.opt is None else Adam(pick(state.opt.m), pick(state.opt.v), state.opt.t)
     return state._replace(
         controls=pick(state.controls),
         start=pick(state.start),
@@ -197,14 +206,14 @@ def PlanStateSlice(state, s):
 def test_kernel_repulsion_reaches_the_controls():
     """With a zero score, one Stein step spreads near-coinciding control particles apart (kernel on the controls)."""
     cfg = MPCConfig(particles=8, horizon=5, costs=CostWeights(goal_running=0, goal_terminal=0, velocity=0, control=0))
-    planner = Planner(cfg, None, dtype=F64)
-    start = torch.zeros(1, 4, dtype=F64)
-    state = planner.init(start, torch.zeros(1, 2, dtype=F64), torch.Generator().manual_seed(0))
+    planner = Planner(cfg, None, dtype=NF64)
+    start = np.zeros((1, 4))
+    state = planner.init(start, np.zeros((1, 2)), rng(0))
     state = state._replace(controls=state.controls * 1e-2)
     state = planner.shift(state, start, steps=0)
-    before = torch.pdist(state.controls[0]).min()
+    before = torch.pdist(T(state.controls[0])).min()
     new, _ = planner.swarm_step(state)
-    assert torch.pdist(new.controls[0]).min() > before
+    assert torch.pdist(T(new.controls[0])).min() > before
 
 
 def test_head_on_swap_without_collision():
@@ -213,15 +222,15 @@ def test_head_on_swap_without_collision():
 
     cfg = MPCConfig(particles=24, iterations=15)
     mpc = SVBPMPC(cfg, None, seed=0)
-    starts = torch.tensor([[0.0, 0.0, 0, 0], [4.0, 0.0, 0, 0]])
-    goals = torch.tensor([[4.0, 0.0], [0.0, 0.0]])
+    starts = np.array([[0.0, 0.0, 0, 0], [4.0, 0.0, 0, 0]])
+    goals = np.array([[4.0, 0.0], [0.0, 0.0]])
     mpc.reset(starts, goals)
-    x = starts.double().numpy()
+    x = starts.copy()
     dmin = float("inf")
     for _ in range(100):  # 10 s: both settle within 0.15 m by then (0.3 m is the reach threshold)
-        x = step_double_integrator(x, mpc(torch.as_tensor(x, dtype=torch.float32)).double().numpy(), 0.1)
+        x = step_double_integrator(x, mpc(x).astype(np.float64), 0.1)
         dmin = min(dmin, float(((x[0, :2] - x[1, :2]) ** 2).sum() ** 0.5))
-    final = ((x[:, :2] - goals.numpy()) ** 2).sum(1) ** 0.5
+    final = ((x[:, :2] - goals) ** 2).sum(1) ** 0.5
     assert dmin > 0.4
     assert (final < 0.3).all()
 
@@ -234,13 +243,13 @@ def test_bad_inputs_raise_clear_errors():
         MPCConfig(weighting="equal")
     planner = Planner(MPCConfig(particles=4, horizon=5))
     with pytest.raises(GraphError, match=r"shape \(B, 4\)"):
-        planner.init(torch.zeros(2, 3), torch.zeros(2, 2), torch.Generator())
-    state = planner.init(torch.zeros(1, 4), torch.ones(1, 2), torch.Generator())
-    bad = NeighbourData(torch.zeros(1, 4, 5, 2), torch.zeros(1, 4), torch.zeros(1, 4))
+        planner.init(np.zeros((2, 3)), np.zeros((2, 2)), rng())
+    state = planner.init(np.zeros((1, 4)), np.ones((1, 2)), rng())
+    bad = NeighbourData(np.zeros((1, 4, 5, 2)), np.zeros((1, 4)), np.zeros((1, 4)))
     with pytest.raises(GraphError, match=r"\(K, M, 6, 2\)"):
         planner.robot_step(state, bad)
     with pytest.raises(GraphError, match="finite"):
-        planner.shift(state, torch.full((1, 4), float("nan")))
+        planner.shift(state, np.full((1, 4), np.nan))
 
 
 @pytest.mark.parametrize("dynamics", ["double", "single"])
@@ -248,15 +257,15 @@ def test_fused_rollout_and_score_match_maps_and_autograd(dynamics):
     """The fused rollout (step recurrence) gives the linear maps' positions and velocities, the readable unary
     cost, and its gradient in the controls equal to autograd's (obstacles and speed bounds active)."""
     cfg = MPCConfig(particles=6, horizon=7, dynamics=dynamics, dt=0.3)
-    obs = Obstacles.make([((1.0, 0.5), (0.8, 0.6))], [((0.2, 1.1), 0.5)], dtype=F64)
-    planner = Planner(cfg, obs, dtype=F64)
+    obs = Obstacles.make([((1.0, 0.5), (0.8, 0.6))], [((0.2, 1.1), 0.5)], dtype=NF64)
+    planner = Planner(cfg, obs, dtype=NF64)
     g = torch.Generator().manual_seed(4)
-    s = planner.dyn.state_dim
+    s = planner.state_dim
     start = torch.rand(2, s, generator=g, dtype=F64)
     goal = torch.rand(2, 2, generator=g, dtype=F64) * 2
     u = (torch.randn(2, 6, 14, generator=g, dtype=F64) * 3).requires_grad_(True)  # large: bounds are active
-    pos, vel, log_phi, score = planner.evaluate(u.detach(), start, goal)
-    m = planner.dyn.maps(7, F64)
+    pos, vel, log_phi, score = (T(x) for x in planner.evaluate(u.detach().numpy(), start.numpy(), goal.numpy()))
+    m = make_dynamics(dynamics, 0.3).maps(7, F64)
     pos_ref = start[:, None, :] @ m.p0 + u @ m.pu  # B N 2(T+1)
     vel_ref = start[:, None, :] @ m.v0 + u @ m.vu
     torch.testing.assert_close(pos, pos_ref.detach())
@@ -276,18 +285,18 @@ def test_fused_stein_move_matches_reference_svgd_and_adam(bandwidth):
     from runtime.reference import ascent_step, svgd_direction
 
     cfg = MPCConfig(particles=9, horizon=5, bandwidth=bandwidth, step_size=0.05)
-    planner = Planner(cfg, dtype=F64)
+    planner = Planner(cfg, dtype=NF64)
     g = torch.Generator().manual_seed(5)
-    state = planner.init(torch.zeros(2, 4, dtype=F64), torch.ones(2, 2, dtype=F64), g)
+    state = planner.init(np.zeros((2, 4)), np.ones((2, 2)), rng(5))
     state, _ = planner.swarm_step(state)  # Adam moments are non-zero from here
     pos_grad = torch.randn(2, 9, 5, 2, generator=g, dtype=F64)
-    new = planner._move(state, pos_grad, state.log_in)
-    m = planner.dyn.maps(5, F64)
-    score = state.score_phi + pos_grad.reshape(2, 9, 10) @ m.pu[:, 2:].T
-    direction, _ = svgd_direction(state.controls, score, None if bandwidth == "median" else bandwidth)
-    (u,), opt = ascent_step([state.controls], [direction], state.opt, "adam", cfg.step_size)
-    torch.testing.assert_close(new.controls, u, rtol=1e-9, atol=1e-10)
-    torch.testing.assert_close(new.opt.v[0], opt.v[0], rtol=1e-9, atol=1e-12)
+    new = planner._move(state, pos_grad.numpy(), state.log_in)
+    m = make_dynamics(cfg.dynamics, cfg.dt).maps(5, F64)
+    score = T(state.score_phi) + pos_grad.reshape(2, 9, 10) @ m.pu[:, 2:].T
+    direction, _ = svgd_direction(T(state.controls), score, None if bandwidth == "median" else bandwidth)
+    (u,), opt = ascent_step([T(state.controls)], [direction], _adam(state.opt), "adam", cfg.step_size)
+    torch.testing.assert_close(T(new.controls), u, rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(T(new.opt.v), opt.v[0], rtol=1e-9, atol=1e-12)
     assert new.opt.t == opt.t == 2
 
 
@@ -296,28 +305,36 @@ def test_swarm_step_messages_match_reference_coefficients(weighting):
     """The fused centralized messages equal collision_messages with the reference coefficients
     (Planner.coefficients)."""
     cfg = MPCConfig(particles=10, horizon=6, weighting=weighting)
-    planner = Planner(cfg, dtype=F64)
-    starts = torch.tensor([[0.0, 0.0, 0, 0], [0.8, 0.2, 0, 0], [0.3, 0.9, 0, 0]], dtype=F64)
-    state = planner.init(starts, torch.tensor([[1.0, 1.0], [0.0, 0.0], [0.5, -1.0]], dtype=F64), torch.Generator())
+    planner = Planner(cfg, dtype=NF64)
+    starts = np.array([[0.0, 0.0, 0, 0], [0.8, 0.2, 0, 0], [0.3, 0.9, 0, 0]])
+    state = planner.init(starts, np.array([[1.0, 1.0], [0.0, 0.0], [0.5, -1.0]]), rng())
     for _ in range(3):
         state, _ = planner.swarm_step(state)
     new, info = planner.swarm_step(state)
-    ia, ib = torch.tensor([0, 0, 1]), torch.tensor([1, 2, 2])
+    ia, ib = np.array([0, 0, 1]), np.array([1, 2, 2])
     total = planner.log_weights(state)
     c_ab = planner.coefficients(total[ia], state.log_in[ia, ib])
     c_ba = planner.coefficients(total[ib], state.log_in[ib, ia])
+    for c, snd, rcv in ((c_ab, ia, ib), (c_ba, ib, ia)):  # the numpy coefficients are the reference's
+        ref = reference_coefficients(T(total[snd]), T(state.log_in[snd, rcv]), weighting)
+        torch.testing.assert_close(T(c), ref, rtol=1e-12, atol=1e-12)
     pt = planner.trajectories(state.pos)
     res = collision_messages(pt, pt, ia, ib, c_ab, c_ba, cfg.costs, planner.sch.alpha)
     assert info["near"] > 0 and info["near"] == res.near
-    torch.testing.assert_close(new.log_in[ib, ia], res.log_m_b)
-    torch.testing.assert_close(new.log_in[ia, ib], res.log_m_a)
+    torch.testing.assert_close(T(new.log_in[ib, ia]), res.log_m_b)
+    torch.testing.assert_close(T(new.log_in[ia, ib]), res.log_m_a)
+
+
+def _adam(opt: Adam | None):
+    """The planner's Adam moments as the reference optimizer's state."""
+    from runtime.optim import AdamState
+
+    return None if opt is None else AdamState([T(opt.m)], [T(opt.v)], opt.t)
 
 
 def test_fused_select_is_numpy_partition():
     """The kernel's quickselect (median heuristic) returns np.partition's k-th value, with ties, sorted input and
     constant input (where a naive partition goes quadratic)."""
-    import numpy as np
-
     from runtime.fused import _select
 
     rng = np.random.default_rng(0)
@@ -331,9 +348,9 @@ def test_fused_select_is_numpy_partition():
 
 def test_swarm_steps_equals_repeated_swarm_step():
     """Several iterations in one fused call give the same state as that many single iterations."""
-    planner = Planner(MPCConfig(particles=8, horizon=6), dtype=F64)
-    starts = torch.tensor([[0.0, 0.0, 0, 0], [0.7, 0.1, 0, 0], [0.2, 0.8, 0, 0]], dtype=F64)
-    state = planner.init(starts, torch.tensor([[1.0, 1.0], [0.0, 0.0], [0.5, -1.0]], dtype=F64), torch.Generator())
+    planner = Planner(MPCConfig(particles=8, horizon=6), dtype=NF64)
+    starts = np.array([[0.0, 0.0, 0, 0], [0.7, 0.1, 0, 0], [0.2, 0.8, 0, 0]])
+    state = planner.init(starts, np.array([[1.0, 1.0], [0.0, 0.0], [0.5, -1.0]]), rng())
     one = state
     for _ in range(4):
         one, _ = planner.swarm_step(one)
@@ -353,35 +370,33 @@ def test_bad_bandwidth_is_refused_not_median(bandwidth):
 
 def test_robot_step_without_neighbours_reports_near():
     """robot_step with no neighbours returns the same info keys as with neighbours (slabs and near, both 0)."""
-    planner = Planner(MPCConfig(particles=4, horizon=5), dtype=F64)
-    state = planner.init(torch.zeros(1, 4, dtype=F64), torch.ones(1, 2, dtype=F64), torch.Generator().manual_seed(0))
-    empty = NeighbourData(
-        torch.zeros(0, 4, 6, 2, dtype=F64), torch.zeros(0, 4, dtype=F64), torch.zeros(0, 4, dtype=F64)
-    )
+    planner = Planner(MPCConfig(particles=4, horizon=5), dtype=NF64)
+    state = planner.init(np.zeros((1, 4)), np.ones((1, 2)), rng(0))
+    empty = NeighbourData(np.zeros((0, 4, 6, 2)), np.zeros((0, 4)), np.zeros((0, 4)))
     new, info = planner.robot_step(state, empty)
     assert info == {"slabs": 0, "near": 0}
-    assert new.log_in.shape == (1, 0, 4) and not torch.equal(new.controls, state.controls)
+    assert new.log_in.shape == (1, 0, 4) and not np.array_equal(new.controls, state.controls)
 
 
 @pytest.mark.parametrize("dynamics", ["double", "single"])
 def test_velocity_schedule_has_the_maps_velocity_count(dynamics):
     """The planner's velocity cost schedule has one weight pair per velocity of the dynamics maps (T of them)."""
     cfg = MPCConfig(particles=4, horizon=7, dynamics=dynamics)
-    planner = Planner(cfg, dtype=F64)
-    assert planner.sch.vel.shape == (planner.dyn.maps(7, F64).vu.shape[1],)
+    planner = Planner(cfg, dtype=NF64)
+    assert planner.sch.vel.shape == (make_dynamics(dynamics, cfg.dt).maps(7, F64).vu.shape[1],)
 
 
 def test_pairs_cache_hits_for_an_equal_mask():
     """The robot pairs are reused when a new mask tensor equals the last one (SVBPMPC builds one per step)."""
     mpc = SVBPMPC(MPCConfig(particles=4, iterations=1, horizon=5), None, seed=0)
-    mpc.reset(torch.tensor([[0.0, 0, 0, 0], [1.0, 0, 0, 0], [0.0, 1, 0, 0]]), torch.ones(3, 2))
+    mpc.reset(np.array([[0.0, 0, 0, 0], [1.0, 0, 0, 0], [0.0, 1, 0, 0]]), np.ones((3, 2)))
     p = mpc.planner
     first = p._pairs(p.neighbour_mask(mpc.state))
-    mpc(torch.tensor([[0.0, 0, 0, 0], [1.0, 0, 0, 0], [0.0, 1, 0, 0]]))
+    mpc(np.array([[0.0, 0, 0, 0], [1.0, 0, 0, 0], [0.0, 1, 0, 0]]))
     again = p._pairs(p.neighbour_mask(mpc.state))
     assert again[0] is first[0] and again[1] is first[1]
     assert list(first[0]) == [0, 0, 1] and list(first[1]) == [1, 2, 2]
-    mask = torch.zeros(3, 3, dtype=torch.bool)
+    mask = np.zeros((3, 3), dtype=bool)
     mask[0, 2] = mask[2, 0] = True
     other = p._pairs(mask)
     assert list(other[0]) == [0] and list(other[1]) == [2]
@@ -397,10 +412,10 @@ def test_obstacles_from_specs_is_make_of_rectangles_then_circles():
         Obstacle("rectangle", (0.0, 0.0), size=(2.0, 1.0)),
         ObstacleSpec("rectangle", (3.0, 0.0), size=(0.4, 0.4)),
     ]
-    got = Obstacles.from_specs(specs, F64)
-    want = Obstacles.make([((0.0, 0.0), (2.0, 1.0)), ((3.0, 0.0), (0.4, 0.4))], [((1.0, 2.0), 0.5)], F64)
+    got = Obstacles.from_specs(specs, NF64)
+    want = Obstacles.make([((0.0, 0.0), (2.0, 1.0)), ((3.0, 0.0), (0.4, 0.4))], [((1.0, 2.0), 0.5)], NF64)
     for a, b in zip(got, want, strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+        np.testing.assert_array_equal(a, b)
     assert got.half[0].tolist() == [1.0, 0.5] and got.radius.tolist() == [0.0, 0.0, 0.5]
     with pytest.raises(GraphError, match="obstacle shape must be 'rectangle' or 'circle', got 'box'"):
         Obstacles.from_specs([Obstacle("box", (0.0, 0.0))])
@@ -427,16 +442,19 @@ def test_shared_stein_options_checked_once_and_used_by_the_kernels():
         MPCConfig(weighting="density")  # the planner implements uniform and belief only
 
     cfg = MPCConfig(particles=7, horizon=4, step_size=0.03, betas=(0.5, 0.9), eps=1e-3)
-    planner = Planner(cfg, dtype=F64)
+    planner = Planner(cfg, dtype=NF64)
     g = torch.Generator().manual_seed(2)
-    state = planner.init(torch.zeros(1, 4, dtype=F64), torch.ones(1, 2, dtype=F64), g)
+    state = planner.init(np.zeros((1, 4)), np.ones((1, 2)), rng(2))
     state, _ = planner.swarm_step(state)
     pos_grad = torch.randn(1, 7, 4, 2, generator=g, dtype=F64)
-    new = planner._move(state, pos_grad, state.log_in)
-    score = state.score_phi + pos_grad.reshape(1, 7, 8) @ planner.dyn.maps(4, F64).pu[:, 2:].T
-    direction, _ = svgd_direction(state.controls, score, None)
-    (u,), opt = ascent_step([state.controls], [direction], state.opt, "adam", 0.03, (0.5, 0.9), 1e-3)
-    torch.testing.assert_close(new.controls, u, rtol=1e-9, atol=1e-10)
-    torch.testing.assert_close(new.opt.v[0], opt.v[0], rtol=1e-9, atol=1e-12)
-    (u_default,), _ = ascent_step([state.controls], [direction], state.opt, "adam", 0.03)
-    assert not torch.allclose(new.controls, u_default, rtol=1e-6, atol=1e-8)  # the constants took effect
+    new = planner._move(state, pos_grad.numpy(), state.log_in)
+    score = (
+        T(state.score_phi) + pos_grad.reshape(1, 7, 8) @ make_dynamics(cfg.dynamics, cfg.dt).maps(4, F64).pu[:, 2:].T
+    )
+    x = T(state.controls)
+    direction, _ = svgd_direction(x, score, None)
+    (u,), opt = ascent_step([x], [direction], _adam(state.opt), "adam", 0.03, (0.5, 0.9), 1e-3)
+    torch.testing.assert_close(T(new.controls), u, rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(T(new.opt.v), opt.v[0], rtol=1e-9, atol=1e-12)
+    (u_default,), _ = ascent_step([x], [direction], _adam(state.opt), "adam", 0.03)
+    assert not torch.allclose(T(new.controls), u_default, rtol=1e-6, atol=1e-8)  # the constants took effect

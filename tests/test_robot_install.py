@@ -115,8 +115,9 @@ def test_missing_glib_is_named_in_one_line(tmp_path: Path) -> None:
 
 
 def test_robot_side_imports_no_desktop_packages() -> None:
-    """The agent, the watchdog, the simulated MBot and the bridge load without matplotlib, pyrvo or PIL (a robot
-    install has none of them), and of the experiments only the argparse registrations of their subcommands."""
+    """The agent, the watchdog, the simulated MBot and the bridge load without torch (the default planner backend
+    is numba on numpy), without matplotlib, pyrvo or PIL (a robot install has none of them), and of the experiments
+    only the argparse registrations of their subcommands."""
     code = (
         "import sys, agent.runner, agent.agent, agent.cli, hw.cli, hw.watchdog, hw.robot, sim_hw.mbot, sim_hw.world, "
         "bridge.cli, bridge.client, bridge.server, bridge.lcm_topics, runtime.mpc, steinswarm.cli\n"
@@ -126,7 +127,8 @@ def test_robot_side_imports_no_desktop_packages() -> None:
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV, timeout=120)
     assert proc.returncode == 0, proc.stderr
     loaded = set(proc.stdout.split())
-    assert {"agent.agent", "runtime.mpc", "torch", "numba", "lcm"} <= loaded
+    assert {"agent.agent", "runtime.mpc", "numba", "lcm"} <= loaded
+    assert "torch" not in loaded  # the numba planner and the agent run on numpy: torch is ~220 MB of a Pi's memory
     top = {m.split(".")[0] for m in loaded}
     assert not top & {"matplotlib", "pyrvo", "rvo2", "PIL"}, sorted(top)
     registrations = {"experiments", "experiments.planning", "experiments.perception"}

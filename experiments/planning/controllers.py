@@ -29,13 +29,11 @@ class SVBPController:
         self.options = options
 
     def reset(self, scene: Scene, starts: np.ndarray, goals: np.ndarray, seed: int) -> None:
-        import torch
-
-        from runtime.costs import CostWeights, Obstacles
         from runtime.mpc import SVBPMPC, MPCConfig
+        from runtime.problem import CostWeights, Obstacles
 
-        torch.set_num_threads(1)
         opts = dict(self.options)
+        backend = opts.pop("backend", "numba")
         costs = CostWeights(**opts.pop("costs", {}))
         if self.stein_only:
             opts["comm_radius"] = 1e-9  # no neighbours: independent Stein MPC per robot
@@ -47,16 +45,14 @@ class SVBPController:
             costs=costs,
             **opts,
         )
-        self.mpc = SVBPMPC(cfg, Obstacles.from_specs(scene.obstacles), seed=seed)
-        self.mpc.reset(torch.as_tensor(starts, dtype=torch.float32), torch.as_tensor(goals, dtype=torch.float32))
+        self.mpc = SVBPMPC(cfg, Obstacles.from_specs(scene.obstacles), seed=seed, backend=backend)
+        self.mpc.reset(starts, goals)
 
     def act(self, states: np.ndarray) -> np.ndarray:
-        import torch
-
-        return self.mpc(torch.as_tensor(states, dtype=torch.float32)).double().numpy()
+        return self.mpc(states).astype(np.float64)
 
     def plan(self) -> np.ndarray:
-        return self.mpc.planner.best_trajectory(self.mpc.state).double().numpy()
+        return self.mpc.planner.best_trajectory(self.mpc.state).astype(np.float64)
 
 
 class ORCAController:

@@ -63,7 +63,7 @@ class GaBPController:
         # quadratic part: Lambda_q = PU W_g PU^T + VU W_v VU^T + W_u (controls as row vectors)
         self.lam_q = (m.pu * self.wg) @ m.pu.T + (m.vu * self.wv) @ m.vu.T + torch.diag(self.wu)  # 2T 2T
         self.goals = torch.as_tensor(goals, dtype=torch.float64)
-        self.obs = Obstacles.from_specs(scene.obstacles).to(torch.float64)
+        self.obs = Obstacles.from_specs(scene.obstacles, np.float64)
         self.w_obs = torch.linspace(*w.obstacle_weight, t, dtype=torch.float64)
         self.alpha = torch.linspace(*w.collision_alpha, t, dtype=torch.float64)
         self.pu1 = m.pu[:, 2:].reshape(2 * t, t, 2)  # 2T T 2: d p_k / d U for k = 1..T

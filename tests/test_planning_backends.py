@@ -1,0 +1,118 @@
+"""The planner's two backends: the numba kernels (`runtime.mpc.Planner`) and plain torch with autograd
+(`runtime.mpc_torch.TorchPlanner`) give the same SVBP-MPC update on the same state, and an agent runs either."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agent.config import AgentConfig, ConfigError, PlannerSettings
+from agent.core import AgentCore
+from runtime.errors import GraphError
+from runtime.mpc import MPCConfig, PlanState, make_planner
+from runtime.problem import Obstacles
+
+FIELDS = ("controls", "pos", "vel", "log_phi", "score_phi", "log_in")
+
+
+def _pair(dynamics: str, weighting: str, bandwidth="median"):
+    cfg = MPCConfig(particles=12, horizon=6, dynamics=dynamics, dt=0.2, weighting=weighting, bandwidth=bandwidth)
+    obs = Obstacles.make([((1.0, 0.5), (0.4, 0.4))], [((0.3, 1.0), 0.3)], np.float64)
+    return make_planner(cfg, obs, "numba", np.float64), make_planner(cfg, obs, "torch", np.float64)
+
+
+def _start(planner, n: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """n robots close together (every pair interacts through the collision factor), swapping sides."""
+    ang = [2 * math.pi * i / n for i in range(n)]
+    start = np.zeros((n, planner.state_dim))
+    start[:, :2] = [[0.4 * math.cos(a), 0.4 * math.sin(a)] for a in ang]
+    return start, -2.0 * start[:, :2]
+
+
+def assert_states_close(a: PlanState, b: PlanState, tol: float = 1e-9) -> None:
+    for name in FIELDS:
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=tol, atol=tol, err_msg=name)
+    assert (a.opt is None) == (b.opt is None)
+    if a.opt is not None:
+        np.testing.assert_allclose(a.opt.m, b.opt.m, rtol=tol, atol=tol)
+        np.testing.assert_allclose(a.opt.v, b.opt.v, rtol=tol, atol=1e-15)
+        assert a.opt.t == b.opt.t
+
+
+@pytest.mark.parametrize("dynamics", ["double", "single"])
+@pytest.mark.parametrize("weighting", ["uniform", "belief"])
+def test_backends_agree_on_swarm_and_robot_steps(dynamics, weighting):
+    """From one state, both backends compute the same rollout, unary and score, the same 3 centralized
+    iterations (messages, Stein moves, Adam moments, culling counts) and the same decentralized iteration."""
+    fast, readable = _pair(dynamics, weighting)
+    start, goal = _start(fast)
+    state = fast.init(start, goal, np.random.default_rng(0))
+    assert_states_close(state, readable.init(start, goal, np.random.default_rng(0)))  # evaluate agrees
+
+    a, info_a = fast.swarm_steps(state, 3)
+    b, info_b = readable.swarm_steps(state, 3)
+    assert info_a == info_b and info_a["near"] > 0  # the collision factor is active
+    assert_states_close(a, b)
+
+    one = PlanState(*(x[:1] for x in a[:7]), a.log_in[:1, 1:], None)
+    nb = fast.neighbour_data(a, 0, [1, 2])
+    ra, ia = fast.robot_step(one, nb)
+    rb, ib = readable.robot_step(one, nb)
+    assert ia == ib and ia["near"] > 0
+    assert_states_close(ra, rb)
+
+
+def test_backends_agree_without_neighbours_and_with_a_fixed_bandwidth():
+    """The move without messages (no neighbour, or no pair within the radius) and a fixed RBF bandwidth."""
+    fast, readable = _pair("double", "uniform", bandwidth=0.7)
+    start, goal = _start(fast, 2)
+    state = fast.init(start, goal, np.random.default_rng(1))
+    mask = np.zeros((2, 2), bool)
+    assert_states_close(fast.swarm_steps(state, 2, mask)[0], readable.swarm_steps(state, 2, mask)[0])
+    one = PlanState(*(x[:1] for x in state[:7]), state.log_in[:1, :0], None)
+    nb = fast.neighbour_data(state, 0, [])
+    (ra, ia), (rb, ib) = fast.robot_step(one, nb), readable.robot_step(one, nb)
+    assert ia == ib == {"slabs": 0, "near": 0}
+    assert_states_close(ra, rb)
+
+
+def test_both_backends_check_their_input():
+    """Bad neighbour shapes, NaN positions and an unknown backend are refused with the expected shape named."""
+    fast, readable = _pair("single", "uniform")
+    start, goal = _start(fast, 1)
+    for planner in (fast, readable):
+        state = planner.init(start, goal, np.random.default_rng(0), neighbour_slots=0)
+        nb = planner.neighbour_data(planner.init(*_start(planner), np.random.default_rng(0)), 0, [1])
+        with pytest.raises(GraphError, match=r"\(K, M, 7, 2\)"):
+            planner.robot_step(state, nb._replace(positions=nb.positions[:, :, :3]))
+        with pytest.raises(GraphError, match="finite"):
+            planner.robot_step(state, nb._replace(positions=np.full_like(nb.positions, np.nan)))
+        with pytest.raises(GraphError, match="iterations must be an integer >= 1"):
+            planner.swarm_steps(planner.init(*_start(planner), np.random.default_rng(0)), 0)
+    with pytest.raises(GraphError, match="planner backend must be one of numba, torch, got 'cuda'"):
+        make_planner(MPCConfig(), backend="cuda")
+
+
+def test_an_agent_plans_the_same_with_either_backend():
+    """An agent core configured with `planner.backend = "torch"` publishes the same summaries and tracks the same
+    plan as the default numba core (float32, so to single-precision rounding)."""
+    cores = [
+        AgentCore(AgentConfig(robot_id=1, goal=(1.0, 0.5), planner=PlannerSettings(backend=b)))
+        for b in ("numba", "torch")
+    ]
+    assert [c.planner.backend for c in cores] == ["numba", "torch"]
+    for core in cores:
+        core.initialize(0.0, (0.0, 0.0))
+        for _ in range(5):
+            core.iterate(0.0, (0.0, 0.0))
+        core.control_step(0.25, (0.02, 0.01))
+        core.iterate(0.25, (0.02, 0.01))
+        core.update_plan()
+    a, b = (c.summary for c in cores)
+    np.testing.assert_allclose(a.positions, b.positions, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(a.log_unary, b.log_unary, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(cores[0].plan[0], cores[1].plan[0], rtol=1e-4, atol=1e-4)
+    with pytest.raises(ConfigError, match="backend"):
+        PlannerSettings(backend="cuda")
