@@ -8,8 +8,9 @@
     beliefs.particles[name], beliefs.log_weights[name], beliefs.estimate(name)
 
 This package imports none of agent/bridge/hw/sim_hw and does no I/O (no asyncio, sockets, LCM, files). The
-generic core is torch; the planning engine (`runtime.mpc`) keeps its state in torch tensors and runs its
-arithmetic in the numba kernels of `runtime.fused` (compiled once, cached on disk by numba).
+generic core is torch; the planning engine (`runtime.mpc`) keeps its state in numpy arrays and runs its
+arithmetic in the numba kernels of `runtime.fused` (compiled once, cached on disk by numba) without importing
+torch, or in plain torch with autograd (`runtime.mpc_torch`).
 """
 
 from __future__ import annotations

@@ -22,8 +22,8 @@ Their parts, each also callable alone:
 - `stein_move`: the score (paper Eq. 7), the Stein direction (paper Eq. 6) with the RBF kernel (median heuristic)
   and one Adam step.
 
-They take and return numpy arrays (zero-copy views of the torch tensors the planner holds; `runtime.costs` and
-`runtime.mpc` wrap them). The readable torch forms in `runtime.costs`, `runtime.kernels` and `runtime.optim` are
+They take and return numpy arrays (the planner's state is numpy arrays: `runtime.mpc`; `runtime.costs` wraps the
+parts for torch callers). The readable torch forms in `runtime.costs`, `runtime.kernels` and `runtime.optim` are
 the reference: tests check these kernels against them and against autograd. Compiled on first use and cached on
 disk (`cache=True`), one specialization per dtype; float32 input keeps exp/pow in single precision.
 
