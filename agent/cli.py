@@ -75,6 +75,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sw.add_argument("--iterations", type=int, default=None, help="SVBP iterations per control step")
     sw.add_argument("--particles", type=int, default=None, help="particles per robot (default 50)")
     sw.add_argument("--stale-policy", choices=("absent", "predict"), default=None)
+    sw.add_argument(
+        "--backend",
+        choices=("numba", "torch"),
+        default=None,
+        help="planner backend: numba (default, the fused kernels) or torch (readable, autograd; ~6x slower)",
+    )
     sw.add_argument("--no-plots", action="store_true", help="skip the plots")
     sw.add_argument("--quiet", action="store_true", help="no progress lines")
     sw.set_defaults(handler=_swarm)
@@ -131,6 +137,7 @@ SWARM_FLAGS = {
     "--latency": ("comm", "inject_latency"),
     "--drop": ("comm", "inject_drop"),
     "--stale-policy": ("comm", "stale_policy"),
+    "--backend": ("planner", "backend"),
 }
 
 

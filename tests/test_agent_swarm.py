@@ -128,3 +128,14 @@ def test_run_line_prints_zero_as_zero():
     result["robots"] = [{"min_separation": None, "time_to_goal": None}, {"min_separation": 0.7, "time_to_goal": 2.5}]
     line = run_line(result)
     assert "min separation 0.70 m" in line and "time to goal inf s" in line
+
+
+def test_two_robot_swarm_with_the_torch_backend(tmp_path):
+    """The loopback swarm with every agent on the torch planner (`planner.backend = "torch"`) crosses safely too."""
+    from agent.config import PlannerSettings
+
+    scene = circle_scene(2)
+    planner = PlannerSettings(backend="torch")
+    result = asyncio.run(run_swarm(scene, tmp_path, planner=planner, timeout=30, progress=False, plots=False))
+    _check(result, 2)
+    assert all(a["step_ms_median"] < 250 for a in result["agents"])  # inside the control period

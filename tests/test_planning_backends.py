@@ -116,3 +116,49 @@ def test_an_agent_plans_the_same_with_either_backend():
     np.testing.assert_allclose(cores[0].plan[0], cores[1].plan[0], rtol=1e-4, atol=1e-4)
     with pytest.raises(ConfigError, match="backend"):
         PlannerSettings(backend="cuda")
+
+
+def test_closed_loop_runs_agree_between_backends():
+    """A short closed-loop run (SVBP-MPC controlling simulated double integrators on a paper scene) applies the same
+    controls with either backend on the same seed, to float32 rounding."""
+    from experiments.planning.controllers import make_controller
+    from experiments.planning.scenes import load_scene
+    from experiments.planning.sim import step_double_integrator
+
+    scene = load_scene("swap_rooms")
+    starts, goals = np.asarray(scene.starts, float), np.asarray(scene.goals, float)
+    x0 = np.concatenate([starts, np.zeros_like(starts)], 1)
+    runs = []
+    for backend in ("numba", "torch"):
+        ctrl = make_controller("svbp", particles=16, iterations=5, backend=backend)
+        ctrl.reset(scene, x0, goals, seed=3)
+        x, applied = x0.copy(), []
+        for _ in range(8):
+            u = ctrl.act(x)
+            applied.append(u)
+            x = step_double_integrator(x, u, scene.dt)
+        runs.append((np.array(applied), x))
+    np.testing.assert_allclose(runs[0][0], runs[1][0], rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(runs[0][1], runs[1][1], rtol=1e-4, atol=1e-4)
+    assert np.abs(runs[0][0]).max() > 0.1  # the robots were driven
+
+
+def test_plan_command_with_the_torch_backend(tmp_path):
+    """`steinswarm plan --backend torch` runs a scene end to end and reports it like the default backend."""
+    import json
+    import subprocess
+    import sys
+
+    from tests.hwtest_util import REPO_ROOT
+
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "steinswarm", "plan", "--scene", "swap_rooms", "--method", "svbp", "--runs", "1"]
+    cmd += ["--backend", "torch", "--particles", "8", "--iterations", "3", "--time-limit", "1.0", "--out", str(out)]
+    cmd += ["--json", str(tmp_path / "r.json")]
+    env = {**__import__("os").environ, "PYTHONPATH": str(REPO_ROOT)}
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240, check=False)
+    assert proc.returncode == 0, proc.stderr
+    (run,) = json.loads((tmp_path / "r.json").read_text())["runs"]
+    assert run["method"] == "svbp" and run["step_ms_median"] > 0 and len(run["robots"]) >= 2
+    bad = subprocess.run([*cmd[:4], "--backend", "cuda"], env=env, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "invalid choice: 'cuda'" in bad.stderr

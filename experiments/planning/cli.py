@@ -35,6 +35,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--iterations", type=int, default=30, help="SVBP iterations per control step (default 30)")
     p.add_argument("--weighting", choices=("uniform", "belief"), default="uniform", help="SVBP message weights")
     p.add_argument("--radius", type=float, default=0.7, help="collision factor radius r in m (default 0.7)")
+    p.add_argument(
+        "--backend",
+        choices=("numba", "torch"),
+        default="numba",
+        help="SVBP planner backend: numba (default, fused kernels) or torch (readable, autograd, slower)",
+    )
     p.add_argument("--time-limit", type=float, default=None, help="simulated seconds per run (default: scene's, 60)")
     p.add_argument("--out", default="results/planning", help="output folder (default results/planning)")
     p.add_argument("--json", default=None, help="also write the results JSON here")
@@ -85,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
                 options = {}
                 if method in ("svbp", "stein"):
                     options = {"weighting": args.weighting, "costs": {"collision_radius": args.radius}}
+                    options["backend"] = args.backend
                 ctrl = make_controller(method, args.particles, args.iterations, **options)
                 t0 = time.time()
 

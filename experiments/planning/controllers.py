@@ -34,6 +34,10 @@ class SVBPController:
 
         opts = dict(self.options)
         backend = opts.pop("backend", "numba")
+        if backend == "torch":  # one thread, as on a robot (and the runs of a sweep share the cores)
+            import torch
+
+            torch.set_num_threads(1)
         costs = CostWeights(**opts.pop("costs", {}))
         if self.stein_only:
             opts["comm_radius"] = 1e-9  # no neighbours: independent Stein MPC per robot
