@@ -5,7 +5,7 @@ rectangle and a circle obstacle; the time of each `SVBPMPC.__call__` is measured
 numbers include the dense phase where all particle clouds overlap. Also times the per-robot `robot_step` with two
 neighbours (what one agent computes).
 
-    PYTHONPATH=. python benchmarks/bench_plan.py [--robots 3 8] [--steps 40]
+    PYTHONPATH=. python benchmarks/bench_plan.py [--robots 3 8] [--steps 40] [--backend numba|torch]
 """
 
 from __future__ import annotations
@@ -26,13 +26,13 @@ def circle_swap(r: int):
     return starts, goals
 
 
-def bench_swarm(r: int, steps: int, particles: int, iterations: int) -> dict:
+def bench_swarm(r: int, steps: int, particles: int, iterations: int, backend: str = "numba") -> dict:
     from experiments.planning.sim import step_double_integrator
     from runtime.mpc import SVBPMPC, MPCConfig
     from runtime.problem import Obstacles
 
     obs = Obstacles.make([((5.0, 7.5), (1.0, 1.0))], [((2.5, 5.0), 0.4)])
-    mpc = SVBPMPC(MPCConfig(particles=particles, iterations=iterations), obs, seed=0)
+    mpc = SVBPMPC(MPCConfig(particles=particles, iterations=iterations), obs, seed=0, backend=backend)
     starts, goals = circle_swap(r)
     mpc.reset(starts, goals)
     x = starts.copy()
@@ -52,10 +52,10 @@ def bench_swarm(r: int, steps: int, particles: int, iterations: int) -> dict:
     }
 
 
-def bench_robot(particles: int, horizon: int, iterations: int, reps: int = 20) -> dict:
-    from runtime.mpc import MPCConfig, Planner
+def bench_robot(particles: int, horizon: int, iterations: int, reps: int = 20, backend: str = "numba") -> dict:
+    from runtime.mpc import MPCConfig, make_planner
 
-    planner = Planner(MPCConfig(particles=particles, horizon=horizon, dynamics="single", dt=0.25))
+    planner = make_planner(MPCConfig(particles=particles, horizon=horizon, dynamics="single", dt=0.25), None, backend)
     starts = np.array([[0.0, 0.0], [0.5, 0.2], [0.2, 0.6]])
     goals = np.array([[2.0, 2.0], [-1.0, 0.0], [0.0, -2.0]])
     swarm = planner.init(starts, goals, np.random.default_rng(0))
@@ -89,18 +89,23 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--particles", type=int, default=50)
     ap.add_argument("--iterations", type=int, default=30)
+    ap.add_argument("--backend", choices=("numba", "torch"), default="numba", help="planner backend (default numba)")
     args = ap.parse_args()
     from runtime.mpc import warm_up
 
     print(f"kernels ready in {warm_up():.1f} s (numba: compiled on the first run, then loaded from its cache)")
-    print(f"numba planner, 1 thread, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    if args.backend == "torch":
+        import torch
+
+        torch.set_num_threads(1)
+    print(f"{args.backend} planner, 1 thread, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     for r in args.robots:
-        res = bench_swarm(r, args.steps, args.particles, args.iterations)
+        res = bench_swarm(r, args.steps, args.particles, args.iterations, args.backend)
         print(
             f"swarm  {r:2d} robots: median {res['median_ms']:7.1f} ms, p90 {res['p90_ms']:7.1f} ms, "
             f"max {res['max_ms']:7.1f} ms per control step ({res['slabs_per_iteration_mean']:.1f} slabs/iteration)"
         )
-    res = bench_robot(50, 10, 1)
+    res = bench_robot(50, 10, 1, backend=args.backend)
     print(f"robot_step, 2 neighbours, 50 particles, T = 10 (velocity space): {res['median_ms']:.2f} ms per iteration")
 
 
