@@ -183,6 +183,8 @@ class PlannerSettings:
     goal_running: float = field(default=0.5, metadata=checked(_nonneg()))
     goal_terminal: float = field(default=6.0, metadata=checked(_nonneg()))
     control: float = field(default=0.4, metadata=checked(_nonneg()))  # weight of ||u||^2 (u = velocity here)
+    # weight of ||u_k - u_{k-1}||^2 (the change of velocity between plan steps): smooth commands on a real robot
+    control_rate: float = field(default=0.0, metadata=checked(_nonneg()))
     obstacle_margin: float = field(default=0.25, metadata=checked(_nonneg()))
 
     def __post_init__(self) -> None:

@@ -40,6 +40,7 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
         goal_terminal=p.goal_terminal,
         velocity=0.0,
         control=p.control,
+        control_rate=p.control_rate,
         max_speed=cfg.max_speed,
         max_control=cfg.max_speed,
         collision_radius=p.collision_radius,

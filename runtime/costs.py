@@ -49,7 +49,8 @@ def signed_distance(points: torch.Tensor, obs: Obstacles) -> torch.Tensor:
 def unary_cost(
     pos: torch.Tensor, vel: torch.Tensor, u: torch.Tensor, goal: torch.Tensor, obs: Obstacles, w: CostWeights
 ) -> torch.Tensor:
-    """The trajectory cost (= -log phi) of paper Eq. 11, readable form.
+    """The trajectory cost (= -log phi) of paper Eq. 11, readable form, plus an optional control-rate term
+    `control_rate * sum_k ||u_k - u_{k-1}||^2` (not in the paper; smooth plans for real robots).
 
     pos `(..., T+1, 2)` (k = 0 is the start), vel `(..., Tv, 2)` (the velocities the dynamics exposes), u
     `(..., T, 2)`, goal `(..., 2)`. Returns `(...)`.
@@ -58,6 +59,8 @@ def unary_cost(
     dist2 = (pos - goal[..., None, :]).square().sum(-1)  # ... T+1
     cost = w.goal_running * dist2[..., 1:t].sum(-1) + w.goal_terminal * dist2[..., t]
     cost = cost + w.velocity * vel.square().sum((-1, -2)) + w.control * u.square().sum((-1, -2))
+    if w.control_rate:
+        cost = cost + w.control_rate * (u[..., 1:, :] - u[..., :-1, :]).square().sum((-1, -2))
     speed = vel.norm(dim=-1)  # ... Tv
     unorm = u.norm(dim=-1)  # ... T
     cost = cost + w.bound_weight * (speed - w.max_speed).clamp_min(0.0).square().sum(-1)

@@ -68,13 +68,14 @@ class UnaryConsts(NamedTuple):
     bound_weight: float
     margin: float
     power: float
+    w_rate: float  # weight of ||u_k - u_{k-1}||^2, k = 1..T-1
 
 
 def prepare_unary(obs, w, sch, dtype) -> UnaryConsts:
     """The unary kernel's constants from a problem's obstacles, `CostWeights` and `Schedule` (`runtime.problem`),
     converted once to `dtype`."""
     arrays = (sch.goal, sch.vel, sch.ctrl, sch.obstacle, obs.center, obs.half, obs.radius)
-    floats = (w.max_speed, w.max_control, w.bound_weight, w.obstacle_margin, w.obstacle_power)
+    floats = (w.max_speed, w.max_control, w.bound_weight, w.obstacle_margin, w.obstacle_power, w.control_rate)
     return UnaryConsts(*(np.ascontiguousarray(a, dtype=dtype) for a in arrays), *(float(f) for f in floats))
 
 
@@ -153,7 +154,7 @@ def unary_kernel(
     w_goal, w_vel, w_ctrl, w_obs = unary.w_goal, unary.w_vel, unary.w_ctrl, unary.w_obs
     o_center, o_half, o_radius = unary.o_center, unary.o_half, unary.o_radius
     max_speed, max_control, bound_weight = unary.max_speed, unary.max_control, unary.bound_weight
-    margin, power = unary.margin, unary.power
+    margin, power, w_rate = unary.margin, unary.power, unary.w_rate
     n_robots, n_particles, d_p = pos.shape
     t_p = d_p // 2  # T+1 positions
     n_obs = o_center.shape[0]
@@ -216,6 +217,15 @@ def unary_kernel(
                         ey += s * vy
                     g[r, n, 2 * k] = ex
                     g[r, n, 2 * k + 1] = ey
+            if w_rate > 0.0:  # control rate: the change of the control between consecutive steps
+                for k in range(1, u.shape[2] // 2):
+                    dx = u[r, n, 2 * k] - u[r, n, 2 * k - 2]
+                    dy = u[r, n, 2 * k + 1] - u[r, n, 2 * k - 1]
+                    c += w_rate * (dx * dx + dy * dy)
+                    g_u[r, n, 2 * k] += 2.0 * w_rate * dx
+                    g_u[r, n, 2 * k + 1] += 2.0 * w_rate * dy
+                    g_u[r, n, 2 * k - 2] -= 2.0 * w_rate * dx
+                    g_u[r, n, 2 * k - 1] -= 2.0 * w_rate * dy
             for q in range(n_near):
                 o = near[q]
                 cx = o_center[o, 0]

@@ -30,6 +30,7 @@ class CostWeights:
     goal_terminal: float = 6.0  # ||p_T - goal||^2
     velocity: float = 0.35  # ||v_k||^2
     control: float = 0.5  # ||u_k||^2
+    control_rate: float = 0.0  # ||u_k - u_{k-1}||^2, k = 1..T-1: smooth plans (0 in the paper's experiments)
     max_speed: float = 2.0  # soft bound |v| <= max_speed
     max_control: float = 3.0  # soft bound |u| <= max_control
     bound_weight: float = 100.0  # w max(0, |v| - v_max)^2 (same for |u|)
@@ -47,6 +48,8 @@ class CostWeights:
             raise GraphError(f"collision_radius must be > 0, got {self.collision_radius!r}")
         if not self.obstacle_power >= 1:
             raise GraphError(f"obstacle_power must be >= 1, got {self.obstacle_power!r}")
+        if not self.control_rate >= 0:
+            raise GraphError(f"control_rate must be >= 0, got {self.control_rate!r}")
 
 
 class Schedule(NamedTuple):

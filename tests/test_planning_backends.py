@@ -12,13 +12,16 @@ from agent.config import AgentConfig, ConfigError, PlannerSettings
 from agent.core import AgentCore
 from runtime.errors import GraphError
 from runtime.mpc import MPCConfig, PlanState, make_planner
-from runtime.problem import Obstacles
+from runtime.problem import CostWeights, Obstacles
 
 FIELDS = ("controls", "pos", "vel", "log_phi", "score_phi", "log_in")
 
 
 def _pair(dynamics: str, weighting: str, bandwidth="median"):
-    cfg = MPCConfig(particles=12, horizon=6, dynamics=dynamics, dt=0.2, weighting=weighting, bandwidth=bandwidth)
+    costs = CostWeights(control_rate=0.7)  # every cost term on
+    cfg = MPCConfig(
+        particles=12, horizon=6, dynamics=dynamics, dt=0.2, weighting=weighting, bandwidth=bandwidth, costs=costs
+    )
     obs = Obstacles.make([((1.0, 0.5), (0.4, 0.4))], [((0.3, 1.0), 0.3)], np.float64)
     return make_planner(cfg, obs, "numba", np.float64), make_planner(cfg, obs, "torch", np.float64)
 

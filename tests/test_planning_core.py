@@ -78,9 +78,11 @@ def _random_problem(seed: int, b: int = 2, n: int = 6, t: int = 8):
     return dyn, x0, u, goal
 
 
-def test_unary_analytic_gradient_matches_autograd():
-    """The fast unary cost equals the readable one, and its analytic gradient equals autograd's (obstacles hit)."""
-    w = CostWeights()
+@pytest.mark.parametrize("control_rate", [0.0, 2.5])
+def test_unary_analytic_gradient_matches_autograd(control_rate):
+    """The fast unary cost equals the readable one, and its analytic gradient equals autograd's (obstacles hit,
+    with and without the control-rate term)."""
+    w = CostWeights(control_rate=control_rate)
     obs = Obstacles.make([((5.0, 5.0), (1.0, 2.0))], [((4.0, 4.5), 0.6)], dtype=NF64)
     dyn, x0, u, goal = _random_problem(1)
     b, n, t, _ = u.shape
@@ -100,8 +102,8 @@ def test_unary_analytic_gradient_matches_autograd():
 
 
 def test_unary_gradient_matches_finite_differences():
-    """Central finite differences of the unary cost agree with the analytic gradient."""
-    w = CostWeights()
+    """Central finite differences of the unary cost agree with the analytic gradient (control-rate term on)."""
+    w = CostWeights(control_rate=1.5)
     obs = Obstacles.make([((5.0, 5.0), (1.0, 2.0))], [((4.0, 4.5), 0.6)], dtype=NF64)
     dyn, x0, u, goal = _random_problem(2, b=1, n=1)
     t = u.shape[2]
