@@ -177,10 +177,14 @@ class PlannerSettings:
     init_std: float = field(default=0.3, metadata=checked(_positive()))
     seed: int = field(default=0, metadata=checked(_int_in(0)))
     backend: str = field(default="numba", metadata=checked(_one_of(PLANNER_BACKENDS)))  # or "torch" (readable)
+    # the tracked plan: "mode_mean" (weighted mean of the particles near the best one: smooth, straight paths) or
+    # "best" (the highest-weight particle, as in the paper); estimate_bandwidth scales the median distance
+    estimate: str = field(default="mode_mean", metadata=checked(_one_of(("mode_mean", "best"))))
+    estimate_bandwidth: float = field(default=0.5, metadata=checked(_positive()))
     collision_radius: float = field(
         default=0.5, metadata=checked(_positive())
     )  # r of the collision factor (paper: 0.5 m)
-    goal_running: float = field(default=0.5, metadata=checked(_nonneg()))
+    goal_running: float = field(default=1.5, metadata=checked(_nonneg()))
     goal_terminal: float = field(default=6.0, metadata=checked(_nonneg()))
     control: float = field(default=0.4, metadata=checked(_nonneg()))  # weight of ||u||^2 (u = velocity here)
     # weight of ||u_k - u_{k-1}||^2 (the change of velocity between plan steps): smooth commands on a real robot

@@ -54,6 +54,8 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
         dt=p.dt,
         dynamics="single",
         step_size=p.lr,
+        estimate=p.estimate,
+        estimate_bandwidth=p.estimate_bandwidth,
         init_std=p.init_std,
         costs=costs,
     )
@@ -241,8 +243,8 @@ class AgentCore:
         return steps
 
     def update_plan(self) -> None:
-        """Track the highest-weight particle's trajectory from now on."""
-        self.plan = (self.planner.best_trajectory(self.state)[0].copy(), self.t0)
+        """Track the planner's estimate from now on (`planner.estimate`: the mean of the best mode by default)."""
+        self.plan = (self.planner.trajectory(self.state)[0].copy(), self.t0)
 
     def finish_step(self, ms: float, now: float, position: Point) -> None:
         """After a control step that took `ms`: new plan, timing counts, arrival (within the goal tolerance;

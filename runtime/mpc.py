@@ -61,6 +61,7 @@ from runtime.problem import CostWeights, Obstacles, dynamics_kind, schedule, ste
 
 WEIGHTINGS = ("uniform", "belief")  # = MPCConfig.WEIGHTINGS
 BACKENDS = ("numba", "torch")  # make_planner's backends
+ESTIMATES = ("best", "mode_mean")  # = MPCConfig.estimate's choices
 
 
 @dataclass(frozen=True)
@@ -81,6 +82,11 @@ class MPCConfig(SteinOptions):
     dynamics: str = "double"  # "double" (acceleration control) or "single" (velocity control)
     init_std: float = 0.5  # initial controls ~ N(0, init_std^2)
     shift_fill: str = "zero"  # the control appended when shifting: "zero" or "last"
+    # what is executed: "best" (the highest-weight particle, the paper) or "mode_mean" (the weighted mean of the
+    # particles near it, kernel exp(-d^2 / (estimate_bandwidth * median d^2)) on the trajectories: the mean of the
+    # best mode, without the sampling wiggle of a single particle and without averaging across modes)
+    estimate: str = "best"
+    estimate_bandwidth: float = 0.5
     comm_radius: float = 10.0  # robots closer than this (start positions) are neighbours in swarm_step
     costs: CostWeights = field(default_factory=CostWeights)
 
@@ -102,6 +108,11 @@ class MPCConfig(SteinOptions):
                 raise GraphError(f"{name} must be a finite number > 0, got {v!r}")
         if self.shift_fill not in ("zero", "last"):
             raise GraphError(f"shift_fill must be 'zero' or 'last', got {self.shift_fill!r}")
+        if self.estimate not in ESTIMATES:
+            raise GraphError(f"estimate must be one of {', '.join(ESTIMATES)}, got {self.estimate!r}")
+        v = self.estimate_bandwidth
+        if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            raise GraphError(f"estimate_bandwidth must be a finite number > 0, got {v!r}")
         dynamics_kind(self.dynamics)
 
 
@@ -427,6 +438,42 @@ class Planner:
         b = i.shape[0]
         return state.pos[np.arange(b), i].reshape(b, -1, 2)
 
+    def estimate_weights(self, state: PlanState) -> np.ndarray:
+        """The weights `(B, N)` (rows sum to 1) of the particles in the executed estimate (`config.estimate`).
+
+        "best": one-hot at the highest-weight particle i*. "mode_mean": w_j k(x_j, x_i*) normalized, with w the
+        particle weights (phi times the incoming messages) and k an RBF kernel on the position trajectories whose
+        bandwidth is `estimate_bandwidth` times the median squared distance to x_i*: the local weighted mean of
+        the best mode: a particle of another mode (the other side of an obstacle or robot) gets at most
+        exp(-2 / estimate_bandwidth) of a near particle's kernel weight when the modes split the particles evenly
+        (the median is then half the squared distance between them), far less when the best mode holds most."""
+        log_w = self.log_weights(state).astype(np.float64)  # B N
+        b, n = log_w.shape
+        i = log_w.argmax(-1)
+        if self.config.estimate == "best":
+            out = np.zeros((b, n))
+            out[np.arange(b), i] = 1.0
+            return out
+        pos = state.pos.astype(np.float64)  # B N 2(T+1)
+        d2 = ((pos - pos[np.arange(b), i][:, None]) ** 2).sum(-1)  # B N
+        h = np.maximum(np.median(d2, -1, keepdims=True) * self.config.estimate_bandwidth, 1e-12)
+        logit = log_w - d2 / h
+        w = np.exp(logit - logit.max(-1, keepdims=True))
+        return w / w.sum(-1, keepdims=True)
+
+    def control(self, state: PlanState) -> np.ndarray:
+        """The first control to execute `(B, 2)`: of the estimate `config.estimate` (a mean of first controls is
+        the first control of the mean trajectory: the rollout is linear in the controls)."""
+        w = self.estimate_weights(state)
+        return np.einsum("bn,bnd->bd", w, state.controls[..., :2].astype(np.float64)).astype(state.controls.dtype)
+
+    def trajectory(self, state: PlanState) -> np.ndarray:
+        """The estimate's position trajectory `(B, T+1, 2)` (what a robot tracks)."""
+        w = self.estimate_weights(state)
+        b = w.shape[0]
+        mean = np.einsum("bn,bnd->bd", w, state.pos.astype(np.float64))
+        return mean.reshape(b, -1, 2).astype(state.pos.dtype)
+
 
 def check_neighbours(nb: NeighbourData, horizon: int) -> None:
     """Neighbour summaries have the shapes `robot_step` needs and finite positions (both backends check this)."""
@@ -486,7 +533,7 @@ class SVBPMPC:
             info = {"slabs": 0}
         self.state = state
         self.last_info = {"slabs": info["slabs"]}
-        return p.best_control(state)
+        return p.control(state)
 
 
 _WARM: set[np.dtype] = set()

@@ -123,7 +123,7 @@ def test_iterate_uses_the_selected_neighbours_and_publishes_their_ids():
 
 
 def test_finish_step_counts_missed_deadlines_and_updates_the_plan():
-    """A step longer than dt is a missed deadline; the plan is the highest-weight trajectory at the state's t0."""
+    """A step longer than dt is a missed deadline; the plan is the planner's estimate at the state's t0."""
     core = make_core()
     core.initialize(3.0, (0.0, 0.0))
     core.iterate(3.0, (0.0, 0.0))
@@ -131,7 +131,7 @@ def test_finish_step_counts_missed_deadlines_and_updates_the_plan():
     core.finish_step(DT * 1000 + 1, 3.4, (0.0, 0.0))
     assert core.steps == 2 and core.missed_deadlines == 1 and list(core.step_ms) == [249.0, 251.0]
     plan, t0 = core.plan
-    np.testing.assert_array_equal(plan, core.planner.best_trajectory(core.state)[0])
+    np.testing.assert_array_equal(plan, core.planner.trajectory(core.state)[0])
     assert t0 == 3.0
     st = core.status(3.5, (0.0, 0.0))
     assert st["loop"]["missed_deadlines"] == 1 and st["distance_to_goal"] == 1.0 and st["initialized"]

@@ -460,3 +460,40 @@ def test_shared_stein_options_checked_once_and_used_by_the_kernels():
     torch.testing.assert_close(T(new.opt.v), opt.v[0], rtol=1e-9, atol=1e-12)
     (u_default,), _ = ascent_step([x], [direction], _adam(state.opt), "adam", 0.03)
     assert not torch.allclose(T(new.controls), u_default, rtol=1e-6, atol=1e-8)  # the constants took effect
+
+
+def test_mode_mean_estimate_averages_the_best_mode_only():
+    """`estimate="mode_mean"` executes the weighted mean of the particles near the best one: with two separated
+    clusters of particles it stays inside the best one (no averaging across modes), with equal particles it is
+    that particle, and "best" is the highest-weight particle; the control is the mean trajectory's first control."""
+    cfg = MPCConfig(particles=8, horizon=4, dynamics="single", dt=0.25, estimate="mode_mean")
+    planner = Planner(cfg, dtype=NF64)
+    state = planner.init(np.zeros((1, 2)), np.array([[2.0, 0.0]]), rng(0))
+    u = np.zeros((1, 8, 8))
+    u[0, :4, 1::2] = 1.0 + 0.01 * np.arange(4)[:, None]  # mode A: up (y velocity ~1)
+    u[0, 4:, 1::2] = -1.0  # mode B: down
+    state = planner.shift(state._replace(controls=u), state.start, steps=0)
+    log_w = np.zeros(8)
+    log_w[1] = 1.0  # the best particle is in mode A
+    state = state._replace(log_phi=log_w[None], log_in=np.zeros((1, 0, 8)))
+    w = planner.estimate_weights(state)
+    # modes splitting the particles evenly are the worst case of the median bandwidth: each far particle gets
+    # exp(-1 / (2 * 0.5 / 2)) = exp(-4) of a near one's weight at the default bandwidth
+    assert w.sum() == pytest.approx(1.0) and w[0, 4:].sum() < 0.05 and w[0, 1] == w[0].max()
+    narrow = Planner(MPCConfig(particles=8, horizon=4, dynamics="single", dt=0.25, estimate="mode_mean",
+                               estimate_bandwidth=0.2), dtype=NF64)  # fmt: skip
+    assert narrow.estimate_weights(state)[0, 4:].sum() < 1e-3
+    traj = planner.trajectory(state)[0]
+    assert 0.24 < traj[1, 1] < 0.26  # the mean of mode A's first step (y = 0.25 * ~1.01), not ~0
+    np.testing.assert_allclose(planner.control(state)[0], (w[0, :, None] * u[0, :, :2]).sum(0))
+    np.testing.assert_allclose(traj, (w[0, :, None, None] * planner.trajectories(state.pos)[0]).sum(0))
+    same = state._replace(controls=np.repeat(u[:, 1:2], 8, 1))
+    same = planner.shift(same, state.start, steps=0)._replace(log_phi=log_w[None], log_in=np.zeros((1, 0, 8)))
+    np.testing.assert_allclose(planner.trajectory(same), planner.best_trajectory(same))
+    best = Planner(MPCConfig(particles=8, horizon=4, dynamics="single", dt=0.25), dtype=NF64)
+    np.testing.assert_array_equal(best.trajectory(state), best.best_trajectory(state))
+    np.testing.assert_array_equal(best.control(state), best.best_control(state))
+    with pytest.raises(GraphError, match="estimate must be one of best, mode_mean"):
+        MPCConfig(estimate="mean")
+    with pytest.raises(GraphError, match="estimate_bandwidth must be a finite number > 0"):
+        MPCConfig(estimate_bandwidth=0.0)

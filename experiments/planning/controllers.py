@@ -56,7 +56,7 @@ class SVBPController:
         return self.mpc(states).astype(np.float64)
 
     def plan(self) -> np.ndarray:
-        return self.mpc.planner.best_trajectory(self.mpc.state).astype(np.float64)
+        return self.mpc.planner.trajectory(self.mpc.state).astype(np.float64)
 
 
 class ORCAController:
