@@ -85,6 +85,38 @@ class Link:
         self.rtt, self.offset = min(self.sync_samples)
 
 
+class CommandStats:
+    """RMS acceleration and jerk of the velocity commands (finite differences over the tracker's ticks), counted
+    while the robot is commanded to move: how smooth what the motors are asked to do is."""
+
+    def __init__(self) -> None:
+        self.last: tuple[float, np.ndarray, np.ndarray | None] | None = None  # (t, v, a)
+        self.sum_a2 = self.sum_j2 = 0.0
+        self.n_a = self.n_j = 0
+
+    def add(self, t: float, v: np.ndarray) -> None:
+        if self.last is not None:
+            t0, v0, a0 = self.last
+            dt = t - t0
+            if dt <= 0.0:
+                return
+            a = (v - v0) / dt
+            if np.any(v) or np.any(v0):
+                self.sum_a2 += float(a @ a)
+                self.n_a += 1
+                if a0 is not None:
+                    j = (a - a0) / dt
+                    self.sum_j2 += float(j @ j)
+                    self.n_j += 1
+            self.last = (t, v, a)
+        else:
+            self.last = (t, v, None)
+
+    def report(self) -> dict[str, float | None]:
+        rms = lambda s, n: math.sqrt(s / n) if n else None  # noqa: E731
+        return {"command_accel_rms": rms(self.sum_a2, self.n_a), "command_jerk_rms": rms(self.sum_j2, self.n_j)}
+
+
 class AgentCore:
     """One robot's planning and decisions. Pure apart from the random generator it owns."""
 
@@ -106,6 +138,7 @@ class AgentCore:
         self.summary: sm.BeliefSummary | None = None
         self.plan: tuple[np.ndarray, float] | None = None  # (T+1 2 positions, t0)
         self.step_ms: deque[float] = deque(maxlen=4000)
+        self.commands = CommandStats()
         self.steps = 0
         self.missed_deadlines = 0
         self.iterations = 0
@@ -268,7 +301,9 @@ class AgentCore:
         if not self.enabled or self.plan is None or position is None or self.goal is None:
             return None
         plan, t0 = self.plan
-        return self.tracker.command(plan, t0, self.mpc_config.dt, now, position, self.goal)
+        v = self.tracker.command(plan, t0, self.mpc_config.dt, now, position, self.goal)
+        self.commands.add(now, v)
+        return v
 
     # ------------------------------------------------------------------ status
 
@@ -308,6 +343,7 @@ class AgentCore:
                 "step_ms_max": float(steps.max()),
                 "missed_deadlines": self.missed_deadlines,
                 "dt": self.mpc_config.dt,
+                **self.commands.report(),
             },
         }
 

@@ -236,6 +236,8 @@ async def run_swarm(
                 "step_ms_p95": loop.get("step_ms_p95"),
                 "missed_deadlines": loop.get("missed_deadlines"),
                 "steps": loop.get("steps"),
+                "command_accel_rms": loop.get("command_accel_rms"),
+                "command_jerk_rms": loop.get("command_jerk_rms"),
                 "clock_offsets_s": {nb["id"]: nb["clock_offset_s"] for nb in status.get(i, {}).get("neighbours", [])},
                 "invalid_beliefs": sum(nb["invalid"] for nb in status.get(i, {}).get("neighbours", [])),
             }

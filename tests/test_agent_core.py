@@ -162,3 +162,24 @@ def test_clock_offset_keeps_the_lowest_rtt_sample():
     for _ in range(8):
         link.add_clock_sample(0.02, 4.0)  # the 0.01 sample falls out of the window
     assert (link.rtt, link.offset) == (0.02, 4.0)
+
+
+def test_command_stats_known_answers():
+    """RMS acceleration and jerk of the commands: a constant-acceleration ramp has its acceleration and no jerk; a
+    command that alternates has the jerk of its finite differences; standing still counts nothing."""
+    from agent.core import CommandStats
+
+    ramp = CommandStats()
+    for k in range(21):
+        ramp.add(0.05 * k, np.array([0.3 * 0.05 * k, 0.0]))  # 0.3 m/s^2
+    rep = ramp.report()
+    assert rep["command_accel_rms"] == pytest.approx(0.3) and rep["command_jerk_rms"] == pytest.approx(0.0, abs=1e-9)
+    flip = CommandStats()
+    for k in range(10):
+        flip.add(0.05 * k, np.array([0.1 * (k % 2), 0.0]))  # 0 / 0.1 m/s every tick
+    rep = flip.report()
+    assert rep["command_accel_rms"] == pytest.approx(2.0) and rep["command_jerk_rms"] == pytest.approx(80.0)
+    still = CommandStats()
+    for k in range(5):
+        still.add(0.05 * k, np.zeros(2))
+    assert still.report() == {"command_accel_rms": None, "command_jerk_rms": None}
