@@ -86,20 +86,20 @@ class Link:
 
 
 class CommandStats:
-    """RMS acceleration and jerk of the velocity commands (finite differences over the tracker's ticks), counted
-    while the robot is commanded to move: how smooth what the motors are asked to do is."""
+    """RMS acceleration and jerk of the velocity commands: finite differences of consecutive commands over the
+    tracker's period (the motors get one command per tick; the loop's timing jitter is left out), counted while
+    the robot is commanded to move: how smooth what the motors are asked to do is."""
 
-    def __init__(self) -> None:
-        self.last: tuple[float, np.ndarray, np.ndarray | None] | None = None  # (t, v, a)
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self.last: tuple[np.ndarray, np.ndarray | None] | None = None  # (v, a)
         self.sum_a2 = self.sum_j2 = 0.0
         self.n_a = self.n_j = 0
 
-    def add(self, t: float, v: np.ndarray) -> None:
+    def add(self, v: np.ndarray) -> None:
+        dt = self.period
         if self.last is not None:
-            t0, v0, a0 = self.last
-            dt = t - t0
-            if dt <= 0.0:
-                return
+            v0, a0 = self.last
             a = (v - v0) / dt
             if np.any(v) or np.any(v0):
                 self.sum_a2 += float(a @ a)
@@ -108,9 +108,9 @@ class CommandStats:
                     j = (a - a0) / dt
                     self.sum_j2 += float(j @ j)
                     self.n_j += 1
-            self.last = (t, v, a)
+            self.last = (v, a)
         else:
-            self.last = (t, v, None)
+            self.last = (v, None)
 
     def report(self) -> dict[str, float | None]:
         rms = lambda s, n: math.sqrt(s / n) if n else None  # noqa: E731
@@ -138,7 +138,7 @@ class AgentCore:
         self.summary: sm.BeliefSummary | None = None
         self.plan: tuple[np.ndarray, float] | None = None  # (T+1 2 positions, t0)
         self.step_ms: deque[float] = deque(maxlen=4000)
-        self.commands = CommandStats()
+        self.commands = CommandStats(1.0 / config.tracker.rate_hz)
         self.steps = 0
         self.missed_deadlines = 0
         self.iterations = 0
@@ -302,7 +302,7 @@ class AgentCore:
             return None
         plan, t0 = self.plan
         v = self.tracker.command(plan, t0, self.mpc_config.dt, now, position, self.goal)
-        self.commands.add(now, v)
+        self.commands.add(v)
         return v
 
     # ------------------------------------------------------------------ status

@@ -169,17 +169,17 @@ def test_command_stats_known_answers():
     command that alternates has the jerk of its finite differences; standing still counts nothing."""
     from agent.core import CommandStats
 
-    ramp = CommandStats()
+    ramp = CommandStats(0.05)
     for k in range(21):
-        ramp.add(0.05 * k, np.array([0.3 * 0.05 * k, 0.0]))  # 0.3 m/s^2
+        ramp.add(np.array([0.3 * 0.05 * k, 0.0]))  # 0.3 m/s^2
     rep = ramp.report()
     assert rep["command_accel_rms"] == pytest.approx(0.3) and rep["command_jerk_rms"] == pytest.approx(0.0, abs=1e-9)
-    flip = CommandStats()
+    flip = CommandStats(0.05)
     for k in range(10):
-        flip.add(0.05 * k, np.array([0.1 * (k % 2), 0.0]))  # 0 / 0.1 m/s every tick
+        flip.add(np.array([0.1 * (k % 2), 0.0]))  # 0 / 0.1 m/s every tick
     rep = flip.report()
     assert rep["command_accel_rms"] == pytest.approx(2.0) and rep["command_jerk_rms"] == pytest.approx(80.0)
-    still = CommandStats()
-    for k in range(5):
-        still.add(0.05 * k, np.zeros(2))
+    still = CommandStats(0.05)
+    for _ in range(5):
+        still.add(np.zeros(2))
     assert still.report() == {"command_accel_rms": None, "command_jerk_rms": None}
