@@ -19,26 +19,21 @@ STOP_SPEED = 0.05  # m/s: below this away from the goal counts as a stop
 REVERSAL_ANGLE = math.pi / 2  # rad: a turn of the direction of motion sharper than this counts as a reversal
 
 
-def smoothness(p: np.ndarray, rate: float) -> tuple[float, int]:
-    """RMS jerk (m/s^3) and heading reversals of a track `(G, 2)` sampled at `rate` Hz.
-
-    Jerk is the third finite difference of the positions, over the samples where the robot moves (a standing robot
-    has none): what a real MBot feels as shaking. A heading reversal is a turn of the direction of motion by more
-    than `REVERSAL_ANGLE` between consecutive 0.25 s displacements while moving: the stop-and-go wiggle of a plan
-    that flips between particles."""
-    if len(p) < 4:
-        return 0.0, 0
-    jerk = np.diff(p, 3, axis=0) * rate**3  # G-3 2
-    step = np.linalg.norm(np.diff(p, axis=0), axis=-1) * rate  # G-1: speed
-    moving = step[1:-1] >= STOP_SPEED  # G-3: at the middle of each jerk stencil
-    jerk_rms = float(np.sqrt(np.mean(np.sum(jerk[moving] ** 2, -1)))) if moving.any() else 0.0
+def heading_reversals(p: np.ndarray, rate: float) -> int:
+    """Heading reversals of a track `(G, 2)` sampled at `rate` Hz: turns of the direction of motion by more than
+    `REVERSAL_ANGLE` between consecutive 0.25 s displacements while moving, the back-and-forth wiggle of a plan
+    that flips between particles. (The smoothness of the commands themselves, RMS acceleration and jerk, is
+    measured by the agent: `agent.core.CommandStats`; the monitor's pose samples are too irregular for a third
+    derivative.)"""
     w = max(round(0.25 * rate), 1)
+    if len(p) < 2 * w + 1:
+        return 0
     d = p[w::w] - p[:-w:w]  # displacements over 0.25 s windows
     length = np.linalg.norm(d, axis=-1)
     fast = length >= STOP_SPEED * w / rate
     both = fast[:-1] & fast[1:]
     cos = np.sum(d[:-1] * d[1:], -1)[both] / (length[:-1] * length[1:])[both]
-    return jerk_rms, int(np.sum(cos < math.cos(REVERSAL_ANGLE)))
+    return int(np.sum(cos < math.cos(REVERSAL_ANGLE)))
 
 
 def metrics(
@@ -81,7 +76,6 @@ def metrics(
         stops = int(np.sum(moving[:-1] & ~moving[1:] & away[1:] & started[1:]))
         min_sep = float(sep[r].min()) if len(ids) > 1 else math.inf
         straight = float(np.linalg.norm(np.asarray(goals[i]) - p[0]))
-        jerk_rms, reversals = smoothness(p, rate)
         out.append(
             {
                 "id": i,
@@ -90,8 +84,7 @@ def metrics(
                 "path_length": float(step.sum()),
                 # path length over the straight line from the start to the goal (None when they coincide)
                 "path_ratio": float(step.sum()) / straight if straight > tolerance else None,
-                "jerk_rms": jerk_rms,
-                "heading_reversals": reversals,
+                "heading_reversals": heading_reversals(p, rate),
                 "min_separation": min_sep if math.isfinite(min_sep) else None,
                 "collided": bool(min_sep < 2 * radius),
                 "stops": stops,

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from agent.launcher import respawn_agent, run_swarm
-from agent.metrics import metrics, smoothness
+from agent.metrics import heading_reversals, metrics
 from agent.scene import circle_scene
 
 REPO = Path(__file__).resolve().parent.parent
@@ -50,24 +50,20 @@ def test_metrics_known_answers():
     assert r0["reached"] and not r1["reached"] and r1["time_to_goal"] is None
     assert abs(r0["min_separation"] - 0.15) < 1e-9 and r0["collided"] and r1["collided"]
     assert r1["stops"] == 1 and r0["stops"] == 0
-    assert r0["path_ratio"] == pytest.approx(1.0) and r0["heading_reversals"] == 0  # (its sudden stop has jerk)
+    assert r0["path_ratio"] == pytest.approx(1.0) and r0["heading_reversals"] == 0
     assert r1["heading_reversals"] == 0  # it turns, but never by more than 90 degrees within 0.25 s
 
 
-def test_smoothness_known_answers():
-    """RMS jerk of a sinusoidal wiggle is A w^3 / sqrt(2) (as the third finite difference sees it), a straight
-    constant-speed line has none, and a back-and-forth track has one heading reversal per turn."""
+def test_heading_reversals_known_answers():
+    """A straight line and a gentle wiggle have no heading reversal, a back-and-forth track one per turn, a robot
+    standing still none."""
     rate = 20.0
     t = np.arange(0, 5, 1 / rate)
-    assert smoothness(np.stack([0.3 * t, 0 * t], -1), rate) == (pytest.approx(0.0, abs=1e-9), 0)
-    amp, w, h = 0.05, 2 * math.pi, 1 / rate
-    jerk, reversals = smoothness(np.stack([0.3 * t, amp * np.sin(w * t)], -1), rate)
-    assert jerk == pytest.approx(amp * (2 * math.sin(w * h / 2)) ** 3 / h**3 / math.sqrt(2), rel=0.03)
-    assert reversals == 0
+    assert heading_reversals(np.stack([0.3 * t, 0 * t], -1), rate) == 0
+    assert heading_reversals(np.stack([0.3 * t, 0.05 * np.sin(2 * math.pi * t)], -1), rate) == 0
     x = np.interp(t, [0, 1, 2, 3, 4, 5], [0, 0.3, 0, 0.3, 0, 0.3])
-    assert smoothness(np.stack([x, 0 * x], -1), rate)[1] == 4
-    still = np.zeros((50, 2))
-    assert smoothness(still, rate) == (0.0, 0)
+    assert heading_reversals(np.stack([x, 0 * x], -1), rate) == 4
+    assert heading_reversals(np.zeros((50, 2)), rate) == 0
 
 
 def test_two_robot_swarm_reaches_goals(tmp_path):
