@@ -36,6 +36,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--weighting", choices=("uniform", "belief"), default="uniform", help="SVBP message weights")
     p.add_argument("--radius", type=float, default=0.7, help="collision factor radius r in m (default 0.7)")
     p.add_argument(
+        "--estimate",
+        choices=("best", "mode_mean"),
+        default="best",
+        help="SVBP's executed control: of the highest-weight particle (best, the paper) or the mean of its mode",
+    )
+    p.add_argument(
         "--backend",
         choices=("numba", "torch"),
         default="numba",
@@ -92,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
                 if method in ("svbp", "stein"):
                     options = {"weighting": args.weighting, "costs": {"collision_radius": args.radius}}
                     options["backend"] = args.backend
+                    options["estimate"] = args.estimate
                 ctrl = make_controller(method, args.particles, args.iterations, **options)
                 t0 = time.time()
 
