@@ -61,7 +61,7 @@ def test_planning_kernels_report_after_warm_up() -> None:
     """The session fixture warmed the kernels up: every specialization was either compiled or loaded, in a
     folder this user can write."""
     r = cache_report()
-    assert r.kernels >= 6
+    assert r.kernels >= 4  # the planner's entry points: rollout_unary, move_evaluate, swarm_ and robot_iteration
     assert r.loaded + r.compiled >= r.kernels
     assert r.folders and r.writable
     assert all(Path(f).is_dir() for f in r.folders)
