@@ -62,6 +62,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=("svbp", "svbp-uniform", "pbp"),
         help="comma-separated, from svbp, svbp-uniform, svbp-density, pbp, pbp-uniform (default svbp,svbp-uniform,pbp)",
     )
+    p.add_argument(
+        "--shape",
+        choices=("range", "chain", "tree", "spider", "loop", "grid"),
+        default="range",
+        help="graph shape: range (edges between robots within 2 m, default) or a fixed topology",
+    )
     p.add_argument("--alpha", type=float, default=1.0, help="range factor coefficient (default 1)")
     p.add_argument("--svbp-iterations", type=int, default=100)
     p.add_argument("--pbp-iterations", type=int, default=50)

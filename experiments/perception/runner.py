@@ -48,6 +48,7 @@ def config_from_args(args: argparse.Namespace) -> SweepConfig:
         seed=args.seed,
         methods=tuple(args.methods),
         alpha=args.alpha,
+        shape=args.shape,
         gibbs=GibbsSettings(chains=args.gibbs_chains, sweeps=args.gibbs_sweeps),
         specs=specs,
     )
@@ -95,6 +96,7 @@ def run_command(args: argparse.Namespace) -> int:
         "results": summary,
         "config": {
             "nodes": cfg.nodes,
+            "shape": cfg.shape,
             "clutter": list(cfg.clutter),
             "runs": cfg.runs,
             "particles": cfg.particles,

@@ -82,6 +82,7 @@ class SweepConfig:
     seed: int = 0
     methods: tuple[str, ...] = ("svbp", "svbp-uniform", "pbp")
     alpha: float = 1.0
+    shape: str = "range"  # graph shape of the instances (`problem.SHAPES`)
     gibbs: GibbsSettings = field(default_factory=GibbsSettings)
     specs: dict = field(default_factory=method_specs)
 
@@ -98,7 +99,7 @@ class SweepConfig:
             raise PerceptionError(f"unknown method(s) {unknown or self.methods}, known: {', '.join(self.specs)}")
 
     def problem(self, clutter: int) -> ProblemSettings:
-        return ProblemSettings(nodes=self.nodes, clutter=clutter, alpha=self.alpha)
+        return ProblemSettings(nodes=self.nodes, clutter=clutter, alpha=self.alpha, shape=self.shape)
 
     @property
     def noisy_level(self) -> int:
@@ -142,7 +143,7 @@ def tasks(cfg: SweepConfig) -> list[Task]:
 def task_key(cfg: SweepConfig, task: Task) -> str:
     """Hash of everything that determines a task's result."""
     blob = {
-        "problem": asdict(cfg.problem(task.clutter)),
+        "problem": cfg.problem(task.clutter).key_dict(),
         "instance_seed": instance_seed(cfg.seed, task.run),
         "particles": task.particles,
         "method": cfg.specs[task.method].as_dict(),
