@@ -46,6 +46,16 @@ VARIANTS: dict[str, dict] = {
     "density+reset": {"weighting": "density", "step_size": 0.05, **RESET},
     "uniform+reset, step 0.1": {"weighting": "uniform", "step_size": 0.1, **RESET},
     "density+reset, step 0.1": {"weighting": "density", "step_size": 0.1, **RESET},
+    "density+reset, step 0.2": {"weighting": "density", "step_size": 0.2, **RESET},
+    "density+reset/10, step 0.1": {"weighting": "density", "step_size": 0.1, **RESET, "reset_every": 10},
+    "density+reset/10, step 0.2": {"weighting": "density", "step_size": 0.2, **RESET, "reset_every": 10},
+    "density+reset/5, step 0.1": {"weighting": "density", "step_size": 0.1, **RESET, "reset_every": 5},
+    "density+reset/10 at 5 %, step 0.1": {
+        "weighting": "density",
+        "step_size": 0.1,
+        "reset_every": 10,
+        "reset_threshold": 0.05,
+    },
 }
 NODES = {"spider": 7}  # others: 8
 

@@ -32,16 +32,24 @@ from runtime.options import SteinOptions
 
 @dataclass(frozen=True)
 class SVBPOptions(SteinOptions):
-    """SVBP's options: the shared Stein options (weighting, optimizer and its constants, bandwidth) and these."""
+    """SVBP's options: the shared Stein options (weighting, optimizer and its constants, bandwidth) and these.
+
+    Defaults (chosen from the sweep over cluttered graphs of six shapes in docs/perception.md, "Defaults of
+    `infer`"): density-corrected messages, Adam with step 0.1, particles under 1 % of the best weight re-seeded
+    every 20 iterations. They override the shared `SteinOptions` defaults here only; the planner's `MPCConfig`
+    keeps its own (uniform weighting, step 0.01, no resets).
+    """
 
     WEIGHTINGS: ClassVar[tuple[str, ...]] = msg.WEIGHTINGS
     OPTIMIZERS: ClassVar[tuple[str, ...]] = OPTIMIZERS
 
+    weighting: str = "density"
+    step_size: float = 0.1  # Adam's learning rate (or the plain step with optimizer="sgd")
     tol: float | None = None  # stop when no particle moved more than tol in an iteration
     final_sweeps: int = 5
     # Re-seed particles whose weight is below reset_threshold x the best weight next to high-weight particles
     # every reset_every iterations (0: never). The paper notes such particles "could be reset in practice".
-    reset_every: int = 0
+    reset_every: int = 20
     reset_threshold: float = 0.01
 
     def __post_init__(self) -> None:
