@@ -7,7 +7,7 @@ Cases:
   joined by a trajectory collision factor written as a plain torch function (the autograd path). Every node of
   the star is updated, so this is an upper bound on one robot's update with 15 neighbours.
 
-Run: `python benchmarks/bench_core.py [--iterations 200] [--dtype float32] [--json FILE]`
+Run: `python benchmarks/bench_core.py [--iterations 200] [--dtype float32] [--weighting belief] [--json FILE]`
 """
 
 from __future__ import annotations
@@ -70,11 +70,14 @@ def star_graph(neighbours: int = 15, steps: int = 10, seed: int = 0) -> FactorGr
     return g
 
 
-def time_iterations(g: FactorGraph, iterations: int, dtype: torch.dtype, particles: int = 50) -> list[float]:
+def time_iterations(
+    g: FactorGraph, iterations: int, dtype: torch.dtype, particles: int = 50, weighting: str = "belief"
+) -> list[float]:
     cg = compile_graph(g)
     gen = torch.Generator().manual_seed(0)
     xs = initial_particles(g, cg, particles, None, gen, dtype)
-    algo = SVBP(cg, SVBPOptions())
+    # No resets: an iteration's time, not the occasional reset's; the weighting is the one timed.
+    algo = SVBP(cg, SVBPOptions(weighting=weighting, reset_every=0))
     state = algo.init(xs, gen)
     for _ in range(10):  # warm-up
         state, _ = algo.step(state)
@@ -91,12 +94,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--iterations", type=int, default=200)
     p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     p.add_argument("--json", type=Path, help="also write the results here")
+    p.add_argument(
+        "--weighting",
+        choices=["belief", "uniform", "density"],
+        default="belief",
+        help="message weighting timed (default belief, as in docs/runtime.md's table; infer's default is density)",
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     dtype = getattr(torch, args.dtype)
-    results = {"machine": platform.processor() or platform.machine(), "torch": torch.__version__, "cases": {}}
+    results = {
+        "machine": platform.processor() or platform.machine(),
+        "torch": torch.__version__,
+        "weighting": args.weighting,
+        "cases": {},
+    }
     for name, graph in (("8-node", eight_node_graph()), ("star-15", star_graph())):
-        t = time_iterations(graph, args.iterations, dtype)
+        t = time_iterations(graph, args.iterations, dtype, weighting=args.weighting)
         ms = sorted(1000 * x for x in t)
         row = {
             "median_ms": statistics.median(ms),

@@ -52,7 +52,7 @@ def _demo(args: argparse.Namespace) -> int:
         g.add_edge(s, s + 1, DistancePairwise(float((pos[s] - pos[s + 1]).norm())))
     print(f"{args.nodes} robots on a chain, {args.clutter} clutter components each, {args.particles} particles")
     runs = [
-        ("svbp", args.iterations, {"weighting": "density", "step_size": 0.1}),
+        ("svbp", args.iterations, {}),  # infer's defaults (docs/perception.md, "Defaults of `infer`")
         ("pbp", max(1, args.iterations // 2), {}),
     ]
     for method, iters, opts in runs:

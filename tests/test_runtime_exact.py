@@ -85,7 +85,8 @@ def test_bimodal_unary_keeps_both_modes():
 
 def test_density_weighting_picks_good_estimates_under_clutter():
     """On a cluttered localization chain, density-corrected weights find the robots where belief weights of
-    not-yet-converged particles do not (the 1/m correction assumes the particles already follow the belief)."""
+    not-yet-converged particles do not (the 1/m correction assumes the particles already follow the belief).
+    Without resets (the setting this was measured in; resets, on by default now, rescue belief weighting here)."""
     from runtime import DistancePairwise, FactorGraph
 
     gen = torch.Generator().manual_seed(3)
@@ -98,7 +99,7 @@ def test_density_weighting_picks_good_estimates_under_clutter():
         g.add_edge(s, s + 1, DistancePairwise(float((pos[s] - pos[s + 1]).norm())))
     err = {}
     for w in ("belief", "density"):
-        b = infer(g, "svbp", num_particles=50, iterations=100, seed=0, weighting=w, step_size=0.1)
+        b = infer(g, "svbp", num_particles=50, iterations=100, seed=0, weighting=w, step_size=0.1, reset_every=0)
         err[w] = float(torch.stack([(b.estimate(s) - pos[s]).norm() for s in range(6)]).mean())
     assert err["density"] < 0.3
     assert err["density"] < err["belief"], err
