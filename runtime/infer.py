@@ -43,7 +43,8 @@ def infer(
     """Particle beliefs of every node of `graph`.
 
     method: "svbp" (options: weighting, optimizer, step_size, bandwidth, tol, final_sweeps, betas, reset_every,
-    reset_threshold) or "pbp" (options: weighting, jitter, final_sweeps, resample_last).
+    reset_threshold; defaults `SVBPOptions`: density weighting, Adam 0.1, resets every 20 iterations, chosen by the
+    sweep in docs/perception.md) or "pbp" (options: weighting, jitter, final_sweeps, resample_last).
     init: `{name: (N, dim)}` starting particles (others from each node's init spec); seed fixes every random draw.
     callback(iteration, info) is called after every iteration (progress, diagnostics).
     """

@@ -79,3 +79,22 @@ def test_help_explains_the_experiment(capsys):
     assert exc.value.code == 0
     out = capsys.readouterr().out
     assert "Gibbs" in out and "--runs 2 --clutter 4" in out
+
+
+def test_shape_option_runs_fixed_topologies_and_names_bad_ones(tmp_path, capsys):
+    """--shape loop runs loop instances (the record's instance is the generator's loop); a spider with too few
+    nodes exits with status 2 and says what it needs."""
+    from experiments.perception.problem import ProblemSettings, generate
+    from experiments.perception.sweep import instance_seed
+    from steinswarm.cli import main
+
+    args = [*TINY, "--methods", "svbp", "--particle-sweep", "", "--no-figures", "--quiet"]
+    assert main(["perception", *args, "--shape", "loop", "--out", str(tmp_path / "loop")]) == 0
+    (record,) = [json.loads(line) for line in (tmp_path / "loop" / "runs.jsonl").read_text().splitlines()]
+    assert (
+        record["instance_key"] == generate(ProblemSettings(nodes=4, clutter=2, shape="loop"), instance_seed(0, 0)).key()
+    )
+    assert json.loads((tmp_path / "loop" / "summary.json").read_text())["config"]["shape"] == "loop"
+    capsys.readouterr()
+    assert main(["perception", *args, "--shape", "spider", "--nodes", "3", "--out", str(tmp_path / "bad")]) == 2
+    assert "a spider needs nodes >= 4, got 3" in capsys.readouterr().err
