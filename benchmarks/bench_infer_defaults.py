@@ -50,6 +50,10 @@ VARIANTS: dict[str, dict] = {
     "density+reset/10, step 0.1": {"weighting": "density", "step_size": 0.1, **RESET, "reset_every": 10},
     "density+reset/10, step 0.2": {"weighting": "density", "step_size": 0.2, **RESET, "reset_every": 10},
     "density+reset/5, step 0.1": {"weighting": "density", "step_size": 0.1, **RESET, "reset_every": 5},
+    "density+reset/25, step 0.1": {"weighting": "density", "step_size": 0.1, **RESET, "reset_every": 25},
+    "density+reset/50, step 0.1": {"weighting": "density", "step_size": 0.1, **RESET, "reset_every": 50},
+    "density+reset, step 0.15": {"weighting": "density", "step_size": 0.15, **RESET},
+    "density+reset at 0.1 %, step 0.1": {"weighting": "density", "step_size": 0.1, **RESET, "reset_threshold": 0.001},
     "density+reset/10 at 5 %, step 0.1": {
         "weighting": "density",
         "step_size": 0.1,
