@@ -49,7 +49,7 @@ class ProblemSettings:
     nodes: int = 8
     clutter: int = 0  # total clutter components, spread at random over the robots
     map_size: float = 8.0
-    radius: float = 2.0  # communication radius: robots closer than this share a range edge
+    radius: float = 2.0  # communication radius: "range" links robots closer than this; other shapes: edges < it
     min_dist: float = 1.0
     max_neighbours: int = 4
     variance: float = 0.1  # every mixture component is N(mu, variance I)
