@@ -37,6 +37,7 @@ import torch
 from agent import summary as sm
 from agent.config import AgentConfig
 from agent.core import AgentCore, Link, mpc_config
+from agent.metrics import ROBOT_RADIUS
 from bridge.client import BridgeClient, ConnectionLost
 from bridge.protocol import BridgeError, Schema
 from bridge.server import BridgeServer, ServiceError
@@ -73,7 +74,7 @@ class Agent:
             config.bridge_port,
             token=config.token,
             public_read=config.public_read,
-            info={"robot_id": config.robot_id, "role": "steinswarm agent"},
+            info={"robot_id": config.robot_id, "role": "steinswarm agent", **scene_info(config)},
         )
         self._register()
 
@@ -95,6 +96,8 @@ class Agent:
     def _register(self) -> None:
         s = self.server
         s.add_topic("belief", "steinswarm/BeliefSummary", description="belief summary after every SVBP iteration")
+        s.add_topic("pose", "steinswarm/Pose", description="the robot's pose estimate {t, x, y, theta}, tracker rate")
+        s.add_topic("plan", "steinswarm/Plan", description="the tracked trajectory after every control step")
         s.add_service(
             "goal", self._svc_goal, commanding=True, args=Schema({"x": float, "y": float}), description="set a goal"
         )
@@ -126,6 +129,10 @@ class Agent:
     def _svc_plan(self, args: dict[str, Any]) -> dict[str, Any]:
         if self.core.plan is None:
             raise ServiceError("no plan yet")
+        return self._plan_msg()
+
+    def _plan_msg(self) -> dict[str, Any]:
+        """The tracked trajectory as sent: `positions` `(T+1, 2)` float32 from `t0` every `dt`."""
         plan, t0 = self.core.plan
         return {"t0": t0, "dt": self.mpc_config.dt, "positions": plan.astype(np.float32), "seq": self.core.seq}
 
@@ -230,6 +237,7 @@ class Agent:
             if core.state is None:
                 await self._initialize()
                 core.update_plan()
+                self.server.publish("plan", self._plan_msg())
                 next_tick = loop.time()
             next_tick += c.dt
             delay = next_tick - loop.time()
@@ -245,6 +253,7 @@ class Agent:
                 await asyncio.sleep(0)
             arrived = core.arrived_at is not None
             core.finish_step((time.perf_counter() - start) * 1000, self.clock(), self._position())
+            self.server.publish("plan", self._plan_msg())
             if core.arrived_at is not None and not arrived:
                 log.info("arrived at goal")
 
@@ -253,7 +262,10 @@ class Agent:
         loop = asyncio.get_running_loop()
         next_tick = loop.time()
         while True:
-            v = self.core.command(self.clock(), self._position())
+            pose = self.robot.pose()
+            if pose is not None:
+                self.server.publish("pose", {"t": self.clock(), "x": pose.x, "y": pose.y, "theta": pose.theta})
+            v = self.core.command(self.clock(), None if pose is None else (pose.x, pose.y))
             if v is None:
                 if self.robot.last_command != ZERO_TWIST:
                     self.robot.stop("stopped" if not self.core.enabled else "no plan")
@@ -308,6 +320,15 @@ class Agent:
                     raise t.exception()
         finally:
             await self.close()
+
+
+def scene_info(config: AgentConfig) -> dict[str, Any]:
+    """What a viewer needs to draw this robot and its world, for the `info` service: the robot's radius (m), its
+    speed limit and the obstacles it plans around."""
+    obstacles = [
+        {"shape": o.shape, "center": list(o.center), "size": list(o.size), "radius": o.radius} for o in config.obstacles
+    ]
+    return {"robot_radius": ROBOT_RADIUS, "max_speed": config.max_speed, "obstacles": obstacles}
 
 
 __all__ = ["Agent", "ConnectionLost", "mpc_config"]

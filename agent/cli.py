@@ -75,6 +75,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sw.add_argument("--iterations", type=int, default=None, help="SVBP iterations per control step")
     sw.add_argument("--particles", type=int, default=None, help="particles per robot (default 50)")
     sw.add_argument("--stale-policy", choices=("absent", "predict"), default=None)
+    sw.add_argument(
+        "--view",
+        action="store_true",
+        help="serve the live view (steinswarm view) of the swarm and print its URL; the run then continues "
+        "after the robots arrived, for new goals from the page, until Ctrl-C",
+    )
+    sw.add_argument("--view-port", type=int, default=8080, metavar="P", help="port of the view (default 8080, 0 = any)")
     sw.add_argument("--no-plots", action="store_true", help="skip the plots")
     sw.add_argument("--quiet", action="store_true", help="no progress lines")
     sw.set_defaults(handler=_swarm)
@@ -106,6 +113,10 @@ def _swarm(args: argparse.Namespace) -> int:
         raise CommandLineError(f"--runs must be >= 1, got {args.runs}")
     if not args.timeout > 0:
         raise CommandLineError(f"--timeout must be > 0, got {args.timeout}")
+    if args.view and args.runs != 1:
+        raise CommandLineError("--view watches one run: leave out --runs")
+    if not 0 <= args.view_port <= 65535:
+        raise CommandLineError(f"--view-port must be 0 to 65535, got {args.view_port}")
     if args.robots is not None and args.robots < 1:
         raise CommandLineError(f"--robots must be >= 1, got {args.robots}")
     scene = load_swarm_scene(args.scene, args.robots, args.obstacle)
@@ -120,6 +131,7 @@ def _swarm(args: argparse.Namespace) -> int:
         timeout=args.timeout,
         progress=not args.quiet,
         plots=not args.no_plots,
+        view_port=args.view_port if args.view else None,
     )
 
 

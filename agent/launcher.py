@@ -158,8 +158,12 @@ async def run_swarm(
     progress: bool = True,
     plots: bool = True,
     chaos: Any = None,
+    view_port: int | None = None,
 ) -> dict[str, Any]:
     """One run of the loopback swarm; returns the metrics object (and writes metrics.json, plots, logs).
+
+    `view_port`: also serve the live view (`bridge.view`) on 127.0.0.1 at this port (0: any) and keep running
+    after the robots arrived, until Ctrl-C (then the metrics are written as usual).
 
     `planner` and `comm` (defaults: the config defaults) are every agent's settings; `seed` is the planner seed.
     `chaos(procs, monitor, t)` (tests): called every monitor tick, may kill and restart agents."""
@@ -177,9 +181,13 @@ async def run_swarm(
     warm_kernels(progress)  # once here, so that the agents load the compiled kernels instead of each compiling them
     procs = [spawn_agent(c, st, run_dir) for c, st in zip(cfgs, starts, strict=True)]
     monitor = Monitor({i: f"ws://127.0.0.1:{ports[i]}" for i in range(n)}, token)
+    (run_dir / "scene.json").write_text(json.dumps(_scene_doc(scene)))
+    view = None
     t0 = time.time()
     try:
         await monitor.connect(startup_timeout, procs)
+        if view_port is not None:
+            view = await _start_view(scene, ports, token, view_port)
         # Start together once every agent is initialized and has heard every neighbour.
         deadline = time.monotonic() + startup_timeout
         while True:
@@ -211,7 +219,17 @@ async def run_swarm(
                         raise AgentError(
                             f"agent {p.id} exited with {p.popen.returncode} at t={now:.1f} s; see {p.log_path}"
                         )
-            if all(d < GOAL_TOLERANCE for d in dists) or now > timeout:
+            arrived = all(d < GOAL_TOLERANCE for d in dists)
+            if view is not None and (arrived or now > timeout):
+                if progress:
+                    print(
+                        f"  t={now:5.1f}s  {'all robots arrived' if arrived else 'timeout'}; the view stays up"
+                        " for new goals until Ctrl-C",
+                        flush=True,
+                    )
+                await _until_interrupted()
+                break
+            if arrived or now > timeout:
                 break
             if progress and now - last_print >= 1.0:
                 last_print = now
@@ -222,6 +240,8 @@ async def run_swarm(
         await asyncio.sleep(0.1)
         status = await monitor.poll()
     finally:
+        if view is not None:
+            await view.stop()
         await monitor.close()
         stop_agents(procs)
     tracks = {i: np.array(monitor.tracks[i], dtype=np.float64).reshape(-1, 3) for i in range(n)}
@@ -262,6 +282,46 @@ async def run_swarm(
     if progress:
         print(f"{run_line(result)} -> {run_dir}")
     return result
+
+
+def _scene_doc(scene: SwarmScene) -> dict[str, Any]:
+    """scene.json of a run: what a replay draws besides the robots' logs (arena bounds, obstacles, starts, goals)."""
+    return {
+        "name": scene.name,
+        "bounds": list(scene.bounds),
+        "starts": [list(s) for s in scene.starts],
+        "goals": [list(g) for g in scene.goals],
+        "obstacles": [
+            {"shape": o.shape, "center": list(o.center), "size": list(o.size), "radius": o.radius}
+            for o in scene.obstacles
+        ],
+    }
+
+
+async def _start_view(scene: SwarmScene, ports: list[int], token: str, port: int) -> Any:
+    """The live view of the swarm on 127.0.0.1: commands go to the robots with the swarm's token, the page
+    needs none (loopback only)."""
+    from bridge.view.server import ViewServer
+
+    robots = [(i, f"ws://127.0.0.1:{p}") for i, p in enumerate(ports)]
+    obstacles = _scene_doc(scene)["obstacles"]
+    view = ViewServer(robots, port=port, robot_token=token, bounds=scene.bounds, obstacles=obstacles)
+    try:
+        await view.start()
+    except OSError as exc:
+        raise AgentError(f"cannot serve the view on 127.0.0.1:{port}: {exc.strerror or exc}") from None
+    print(f"view: {view.url}", flush=True)
+    return view
+
+
+async def _until_interrupted() -> None:
+    """Wait for Ctrl-C (the task's cancellation by asyncio.run), then carry on so that the run is still written."""
+    try:
+        await asyncio.Event().wait()
+    except asyncio.CancelledError:
+        task = asyncio.current_task()
+        if task is not None:
+            task.uncancel()
 
 
 def run_swarms(

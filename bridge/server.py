@@ -67,6 +67,8 @@ class BridgeServer:
     port: 0 picks a free port; `server.port` is the bound one after `start()`.
     max_size: largest accepted frame in bytes (binary or text); bigger frames close the connection with 1009.
     info: extra fields for the `info` service (e.g. {"robot_id": 3}).
+    process_request: websockets' hook `(connection, request) -> Response | None`, called before each handshake:
+        a Response answers a plain HTTP request (the view server serves its page so), None goes on to the websocket.
     """
 
     def __init__(
@@ -83,6 +85,7 @@ class BridgeServer:
         ping_timeout: float | None = 20.0,
         write_limit: int = 32 * 1024,
         close_timeout: float = 5.0,
+        process_request: Callable[[ServerConnection, Any], Any] | None = None,
     ) -> None:
         if token is not None and not (isinstance(token, str) and token):
             raise p.UsageError("token must be a non-empty string or None")
@@ -95,6 +98,7 @@ class BridgeServer:
         self.max_size, self.max_clients = max_size, max_clients
         self.ping_interval, self.ping_timeout, self.write_limit = ping_interval, ping_timeout, write_limit
         self.close_timeout = close_timeout
+        self.process_request = process_request
         self.info = {"hostname": socket.gethostname(), **(info or {})}
         self.endpoint = Endpoint(token, public_read)
         self._conns: dict[str, _Connection] = {}
@@ -156,6 +160,15 @@ class BridgeServer:
         self._published += 1
         return count
 
+    def subscribers(self, topic: str) -> int:
+        """How many connections are subscribed to `topic` now (in either spelling and codec)."""
+        return sum(1 for conn in self._conns.values() if p.bare_name(topic) in conn.session.subs)
+
+    @property
+    def clients(self) -> int:
+        """How many connections are open."""
+        return len(self._conns)
+
     # -- lifecycle ---------------------------------------------------------------------------------
 
     async def start(self) -> None:
@@ -172,6 +185,7 @@ class BridgeServer:
             ping_timeout=self.ping_timeout,
             write_limit=self.write_limit,
             close_timeout=self.close_timeout,
+            process_request=self.process_request,
             logger=logging.getLogger("bridge.server.websockets"),
         )
         log.info("bridge listening on ws://%s:%d", self.host, self.port)

@@ -63,6 +63,7 @@ class _VersionAction(argparse.Action):
 COMMAND_MODULES = [
     "runtime.cli",  # demo
     "bridge.cli",  # bridge list|info|echo|hz|call|pub|serve
+    "bridge.view.cli",  # view
     "hw.cli",  # drive, watchdog
     "sim_hw.cli",  # sim
     "experiments.planning.cli",  # plan
