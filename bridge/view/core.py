@@ -24,20 +24,20 @@ from typing import Any
 
 import numpy as np
 
-from bridge.errors import BridgeError
+from bridge.errors import BridgeError, ServiceError
 
 STATE_HZ = 15.0
 PARTICLES_HZ = 4.0
 STATUS_HZ = 1.0
 DEFAULT_RADIUS = 0.1025  # m, an MBot, until the robot's `info` says otherwise
-MAX_PARTICLES = 500  # particles x states per robot kept for drawing (more are thinned out)
-MAX_PARTICLE_STATES = 64
+MAX_PARTICLES = 200  # particle trajectories per robot kept for drawing (the first ones; more are left out)
+MAX_PARTICLE_STATES = 64  # states per trajectory kept
 
 # The status fields forwarded to pages (the rest of an agent's status stays on the robot).
 STATUS_KEYS = ("mode", "goal", "distance_to_goal", "initialized", "loop", "neighbours", "stop_reason", "pose_age_s")
 
 
-class ViewError(BridgeError):
+class ViewError(ServiceError):
     """A command the view refuses before it reaches a robot (unknown robot, goal outside the arena)."""
 
 
@@ -202,7 +202,7 @@ class ViewCore:
             pos = _points(msg.get("positions"), "belief.positions", 3)
         except BridgeError as exc:
             return self._bad(r, str(exc))
-        pos = pos[: max(1, MAX_PARTICLES // max(1, pos.shape[1])), :MAX_PARTICLE_STATES]
+        pos = pos[:MAX_PARTICLES, :MAX_PARTICLE_STATES]
         r.particles = np.rint(pos * 1000.0).astype(np.int32)
         r.received["belief"] += 1
         self._touch("fleet/particles")
