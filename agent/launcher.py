@@ -207,35 +207,37 @@ async def run_swarm(
         t_start = time.time()
         if progress:
             print(f"[{scene.name}] {n} robots started ({t_start - t0:.1f} s to bring up); timeout {timeout:.0f} s")
-        last_print = 0.0
-        while True:
-            now = time.time() - t_start
-            dists = [monitor.distance(i, goals[i]) for i in range(n)]
-            if chaos is not None:
-                await chaos(procs, monitor, now)
-            else:  # an agent that dies mid-run is an error, not a robot that merely did not arrive
-                for p in procs:
-                    if p.popen.poll() is not None:
-                        raise AgentError(
-                            f"agent {p.id} exited with {p.popen.returncode} at t={now:.1f} s; see {p.log_path}"
-                        )
-            arrived = all(d < GOAL_TOLERANCE for d in dists)
-            if view is not None and (arrived or now > timeout):
-                if progress:
-                    print(
-                        f"  t={now:5.1f}s  {'all robots arrived' if arrived else 'timeout'}; the view stays up"
-                        " for new goals until Ctrl-C",
-                        flush=True,
-                    )
-                await _until_interrupted()
-                break
-            if arrived or now > timeout:
-                break
-            if progress and now - last_print >= 1.0:
-                last_print = now
-                txt = " ".join(f"r{i}:{d:4.2f}" for i, d in enumerate(dists))
-                print(f"  t={now:5.1f}s  distance to goal [m] {txt}", flush=True)
-            await asyncio.sleep(0.05)
+        last_print, announced = 0.0, False
+        try:
+            while True:
+                now = time.time() - t_start
+                dists = [monitor.distance(i, goals[i]) for i in range(n)]
+                if chaos is not None:
+                    await chaos(procs, monitor, now)
+                else:  # an agent that dies mid-run is an error, not a robot that merely did not arrive
+                    for p in procs:
+                        if p.popen.poll() is not None:
+                            raise AgentError(
+                                f"agent {p.id} exited with {p.popen.returncode} at t={now:.1f} s; see {p.log_path}"
+                            )
+                done = all(d < GOAL_TOLERANCE for d in dists) or now > timeout
+                if done and view is None:
+                    break
+                if done and not announced:  # with the view: keep watching, for new goals, until Ctrl-C
+                    announced = True
+                    if progress:
+                        what = "all robots arrived" if now <= timeout else "timeout"
+                        print(f"  t={now:5.1f}s  {what}; the view stays up for new goals until Ctrl-C", flush=True)
+                if progress and not announced and now - last_print >= 1.0:
+                    last_print = now
+                    txt = " ".join(f"r{i}:{d:4.2f}" for i, d in enumerate(dists))
+                    print(f"  t={now:5.1f}s  distance to goal [m] {txt}", flush=True)
+                await asyncio.sleep(0.05)
+        except asyncio.CancelledError:
+            task = asyncio.current_task()
+            if view is None or task is None:
+                raise
+            task.uncancel()  # Ctrl-C ends a run with the view: its metrics are still written
         t_end = time.time()
         await asyncio.sleep(0.1)
         status = await monitor.poll()
@@ -312,16 +314,6 @@ async def _start_view(scene: SwarmScene, ports: list[int], token: str, port: int
         raise AgentError(f"cannot serve the view on 127.0.0.1:{port}: {exc.strerror or exc}") from None
     print(f"view: {view.url}", flush=True)
     return view
-
-
-async def _until_interrupted() -> None:
-    """Wait for Ctrl-C (the task's cancellation by asyncio.run), then carry on so that the run is still written."""
-    try:
-        await asyncio.Event().wait()
-    except asyncio.CancelledError:
-        task = asyncio.current_task()
-        if task is not None:
-            task.uncancel()
 
 
 def run_swarms(

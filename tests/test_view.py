@@ -433,7 +433,7 @@ def test_replay_of_a_run_folder(tmp_path):
     from bridge.view.replay import ReplayError
 
     (tmp_path / "empty").mkdir()
-    with pytest.raises(ReplayError, match="no robotN.lcmlog files"):
+    with pytest.raises(ReplayError, match=r"no robotN\.lcmlog files"):
         Replay.load(tmp_path / "empty")
     with pytest.raises(ReplayError, match="does not exist"):
         Replay.load(tmp_path / "nothing")

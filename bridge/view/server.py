@@ -11,7 +11,7 @@ services `scene`, `goal` `{robot, x, y}`, `stop` / `resume` `{robot: id | "all"}
 to the robots with the robots' token; a page needs the view's own token (`auth`) for them when it has one.
 
 Towards each robot it holds one `BridgeClient` (msgpack, reconnecting) with at most three subscriptions, each
-throttled by the robot's server: `pose` (20 Hz), `plan` (10 Hz) and, only while some page shows particles,
+throttled by the robot's server: `pose` (15 Hz), `plan` (10 Hz) and, only while some page shows particles,
 `belief` (4 Hz); plus one `status` call a second. However many pages are open, a robot serves one subscriber.
 
 The page itself (`bridge/view/static/`) is served over HTTP on the same port: websockets' `process_request`
@@ -40,7 +40,7 @@ from bridge.view.core import ViewCore, ViewError
 log = logging.getLogger("bridge.view")
 
 STATIC_FILES = ("view.html", "view.js", "view.css")
-POSE_THROTTLE_MS = 50
+POSE_THROTTLE_MS = 66  # about the rate of fleet/state (15 Hz): faster poses would only be dropped here
 PLAN_THROTTLE_MS = 100
 BELIEF_THROTTLE_MS = 250
 STATUS_PERIOD_S = 1.0
@@ -202,6 +202,8 @@ class ViewServer:
         self.http_requests += 1
         path = request.path.split("?", 1)[0]
         name = "view.html" if path in ("/", "/index.html") else path.lstrip("/")
+        if name == "favicon.ico":
+            return Response(204, "No Content", Headers([("Content-Length", "0")]))
         if name not in STATIC_FILES:
             return connection.respond(HTTPStatus.NOT_FOUND, f"not found: {path}; the page is at /\n")
         body = static_file(name)

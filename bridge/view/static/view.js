@@ -28,6 +28,7 @@
     cam: { cx: 0, cy: 0, scale: 100, fitted: false }, // world centre (m) and px per m
     frames: 0,
     frameTimes: [],
+    drawMs: 0, // moving average of one map redraw
     replay: null,
   };
 
@@ -417,7 +418,9 @@
     view.frames++;
     view.frameTimes.push(t);
     while (view.frameTimes.length && view.frameTimes[0] < t - 1000) view.frameTimes.shift();
+    const t0 = performance.now();
     draw();
+    view.drawMs = 0.95 * view.drawMs + 0.05 * (performance.now() - t0);
     requestAnimationFrame(frame);
   }
 
@@ -548,7 +551,7 @@
           <dt>to goal</dt><dd data-f="dist"></dd>
           <dt>step</dt><dd data-f="step"></dd>
           <dt>missed</dt><dd data-f="missed"></dd>
-          <dt>neighbours</dt><dd data-f="nbs"></dd>
+          <dt title="summary age and clock offset of each neighbour">neighbours</dt><dd data-f="nbs"></dd>
           <dt>link</dt><dd data-f="link"></dd>
           <dt>stop reason</dt><dd data-f="stop"></dd>
         </dl>
@@ -579,6 +582,7 @@
   }
 
   function modeClass(mode) {
+    if (mode === "replay") return "";
     if (mode === "running" || mode === "arrived") return "ok";
     if (mode === "stopped" || mode === "initializing" || mode === "no goal") return "warn";
     return "bad";
@@ -602,7 +606,7 @@
       setText(c.f.missed, loop.missed_deadlines === undefined ? "–" : String(loop.missed_deadlines));
       const nbs = (s.neighbours || []).map((n) =>
         `${n.id}: ${n.summary_age_s === null ? "none" : fmt(n.summary_age_s, 1, " s")}` +
-        ` (${fmt((n.clock_offset_s || 0) * 1000, 1, " ms")})`);
+        ` ${(n.clock_offset_s || 0) >= 0 ? "+" : "−"}${fmt(Math.abs((n.clock_offset_s || 0) * 1000), 1, " ms")}`);
       setText(c.f.nbs, nbs.length ? nbs.join(" · ") : "–");
       const link = s.connected ? "connected" : (s.link_error ? "down: " + s.link_error : "connecting");
       setText(c.f.link, `${link}${s.reconnects ? ", " + s.reconnects + " reconnects" : ""}`);
@@ -689,11 +693,8 @@
     select(id) {
       return select(id === null ? null : String(id));
     },
-    fps() {
-      return view.frameTimes.length;
-    },
-    frames() {
-      return view.frames;
+    stats() {
+      return { fps: view.frameTimes.length, frames: view.frames, draw_ms: view.drawMs };
     },
   };
 
