@@ -96,6 +96,28 @@ def test_state_frame_content_and_particles_in_mm():
     assert status["loop"] == {"steps": 3} and status["connected"] and status["distance_to_goal"] == 0.56
 
 
+def test_status_history_keeps_the_last_minute():
+    """The panel's plots: one (age, distance, step median) per status, the last 60 s, ages relative to now."""
+    core = _core(1)
+    for t in range(90):
+        core.on_status("r0", {"mode": "running", "distance_to_goal": 90 - t, "loop": {"step_ms_median": 5.0}}, t)
+    hist = core.status_msg(89.0)["robots"][0]["history"]
+    assert len(hist) == 61 and hist[0] == [60.0, 31.0, 5.0] and hist[-1] == [0.0, 1.0, 5.0]
+    core.on_status("r0", {"mode": "stopped", "distance_to_goal": None, "loop": "odd"}, 90.0)
+    assert core.status_msg(90.0)["robots"][0]["history"][-1] == [0.0, None, None]
+
+
+def test_status_pose_only_without_a_pose_topic():
+    """A robot without the `pose` topic (an older agent) is drawn at its status's pose; once poses arrive on the
+    topic, the status's (older, 1 Hz) pose no longer moves it."""
+    core = _core(1)
+    core.on_status("r0", {"mode": "running", "pose": [1.0, 2.0, 0.5]}, 1.0)
+    assert core.robots["r0"].pose == (1.0, 2.0, 0.5)
+    core.on_pose("r0", {"x": 1.1, "y": 2.0, "theta": 0.5}, 1.1)
+    core.on_status("r0", {"mode": "running", "pose": [1.0, 2.0, 0.5]}, 2.0)
+    assert core.robots["r0"].pose == (1.1, 2.0, 0.5)
+
+
 @pytest.mark.parametrize(
     ("method", "msg", "text"),
     [

@@ -19,6 +19,7 @@ by the core, not by the robots. Every message from a robot is checked here; a ba
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,6 +35,8 @@ MAX_PARTICLES = 200  # particle trajectories per robot kept for drawing (the fir
 MAX_PARTICLE_STATES = 64  # states per trajectory kept
 
 # The status fields forwarded to pages (the rest of an agent's status stays on the robot).
+HISTORY_S = 60.0  # the panel's plots: distance to goal and step time over the last minute, from each status
+
 STATUS_KEYS = ("mode", "goal", "distance_to_goal", "initialized", "loop", "neighbours", "stop_reason", "pose_age_s")
 
 
@@ -62,6 +65,7 @@ class RobotState:
     received: dict[str, int] = field(default_factory=lambda: {"pose": 0, "plan": 0, "belief": 0, "status": 0})
     invalid: int = 0
     last_error: str | None = None  # the last bad message or failed command
+    history: deque = field(default_factory=deque)  # (time, distance to goal, step ms median), last HISTORY_S
 
     @property
     def goal(self) -> list[float] | None:
@@ -220,9 +224,15 @@ class ViewCore:
         if new.get("goal") is not None:
             new["goal"] = [float(v) for v in new["goal"]]
         pose = msg.get("pose")
-        if r.pose is None and isinstance(pose, list | tuple) and len(pose) == 3 and all(map(_finite, pose)):
-            r.pose = (float(pose[0]), float(pose[1]), float(pose[2]))  # no pose topic (yet): better than none
+        if r.received["pose"] == 0 and isinstance(pose, list | tuple) and len(pose) == 3 and all(map(_finite, pose)):
+            r.pose = (float(pose[0]), float(pose[1]), float(pose[2]))  # no pose topic (yet): 1 Hz beats none
+            r.pose_at = now
         r.status = new
+        loop = new.get("loop") if isinstance(new.get("loop"), dict) else {}
+        dist, step = new.get("distance_to_goal"), loop.get("step_ms_median")
+        r.history.append((now, float(dist) if _finite(dist) else None, float(step) if _finite(step) else None))
+        while r.history and r.history[0][0] < now - HISTORY_S:
+            r.history.popleft()
         r.received["status"] += 1
         self._touch("fleet/state", "fleet/status")
         return None
@@ -328,6 +338,7 @@ class ViewCore:
                     "received": dict(r.received),
                     **{k: r.status.get(k) for k in STATUS_KEYS},
                     "mode": r.mode,
+                    "history": [[round(now - t, 2), d, st] for t, d, st in r.history],  # [age s, m, ms]
                 }
             )
         return {"t": self.t, "robots": robots}

@@ -32,7 +32,7 @@ from typing import Any
 from websockets.datastructures import Headers
 from websockets.http11 import Response
 
-from bridge.client import BridgeClient
+from bridge.client import BridgeClient, RequestRefused
 from bridge.errors import BridgeError, ProtocolError, ServiceError
 from bridge.server import BridgeServer
 from bridge.view.core import ViewCore, ViewError
@@ -288,8 +288,10 @@ class ViewServer:
             try:
                 await client.connect()
                 core.on_info(key, await client.call("info"))
-                await client.subscribe("pose", POSE_THROTTLE_MS, callback=lambda m: self._in(core.on_pose, key, m))
-                with contextlib.suppress(BridgeError):  # an older agent without the plan topic: no plan drawn
+                # An agent without these topics (an older version): poses from its status, no plan drawn.
+                with contextlib.suppress(RequestRefused):
+                    await client.subscribe("pose", POSE_THROTTLE_MS, callback=lambda m: self._in(core.on_pose, key, m))
+                with contextlib.suppress(RequestRefused):
                     await client.subscribe("plan", PLAN_THROTTLE_MS, callback=lambda m: self._in(core.on_plan, key, m))
                 break
             except BridgeError as exc:

@@ -156,7 +156,7 @@
       seen.add(key);
       order.push(key);
       const old = view.robots.get(key);
-      const shown = old || { history: [] };
+      const shown = old || {};
       Object.assign(shown, r);
       view.robots.set(key, shown);
     }
@@ -170,17 +170,7 @@
   }
 
   function onStatus(msg) {
-    const now = performance.now() / 1000;
-    for (const s of msg.robots) {
-      const key = String(s.id);
-      view.status.set(key, s);
-      const r = view.robots.get(key);
-      if (r) {
-        const step = s.loop ? s.loop.step_ms_median : null;
-        r.history.push([now, s.distance_to_goal, step]);
-        while (r.history.length && r.history[0][0] < now - HISTORY_S) r.history.shift();
-      }
-    }
+    for (const s of msg.robots) view.status.set(String(s.id), s);
     updateCards();
   }
 
@@ -612,10 +602,8 @@
       setText(c.f.link, `${link}${s.reconnects ? ", " + s.reconnects + " reconnects" : ""}`);
       setText(c.f.stop, s.stop_reason || "–");
       setText(c.err, s.last_error || "");
-      if (r) {
-        sparkline(c.plots[0], r.history, 1, colour(key));
-        sparkline(c.plots[1], r.history, 2, "#6b7380");
-      }
+      sparkline(c.plots[0], s.history || [], 1, colour(key));
+      sparkline(c.plots[1], s.history || [], 2, "#6b7380");
     }
   }
 
@@ -626,13 +614,12 @@
     if (cv.width !== w || cv.height !== h) { cv.width = w; cv.height = h; }
     const g = cv.getContext("2d");
     g.clearRect(0, 0, w, h);
-    const pts = hist.filter((p) => p[col] !== null && p[col] !== undefined);
+    const pts = hist.filter((p) => p[col] !== null && p[col] !== undefined); // [age s, distance m, step ms]
     if (pts.length < 2) return;
-    const now = performance.now() / 1000;
     const vmax = Math.max(...pts.map((p) => p[col])) || 1;
     g.beginPath();
     pts.forEach((p, i) => {
-      const x = w * (1 - (now - p[0]) / HISTORY_S);
+      const x = w * (1 - p[0] / HISTORY_S);
       const y = h - 2 * dpr - (h - 4 * dpr) * (p[col] / vmax);
       if (i === 0) g.moveTo(x, y); else g.lineTo(x, y);
     });
