@@ -102,7 +102,7 @@ def test_status_history_keeps_the_last_minute():
     for t in range(90):
         core.on_status("r0", {"mode": "running", "distance_to_goal": 90 - t, "loop": {"step_ms_median": 5.0}}, t)
     hist = core.status_msg(89.0)["robots"][0]["history"]
-    assert len(hist) == 61 and hist[0] == [60.0, 31.0, 5.0] and hist[-1] == [0.0, 1.0, 5.0]
+    assert len(hist) == 61 and hist[0] == [60.0, 61.0, 5.0] and hist[-1] == [0.0, 1.0, 5.0]
     core.on_status("r0", {"mode": "stopped", "distance_to_goal": None, "loop": "odd"}, 90.0)
     assert core.status_msg(90.0)["robots"][0]["history"][-1] == [0.0, None, None]
 
