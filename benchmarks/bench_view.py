@@ -146,19 +146,23 @@ def main() -> int:
                 cpu = 100 * (c1 - c0) / (t1 - t0)
                 page.screenshot(path=str(Path(tmp) / "bench.png"))
                 shutil.copy(Path(tmp) / "bench.png", "/tmp/bench_view.png")
-                print(f"{args.robots} robots ({drawn} cards), particles on, {args.seconds:.0f} s window:")
+                load = os.getloadavg()[0]
+                print(
+                    f"{args.robots} robots ({drawn} cards), particles on, {args.seconds:.0f} s window, load {load:.1f}:"
+                )
                 print(f"  page: {fps:.1f} frames/s in headless chromium, map redraw {draw_ms:.1f} ms")
                 print(f"  view server: {cpu:.1f} % of one core (user + system), RSS {rss_mb(view.pid):.1f} MB")
 
                 # 100 pages opening and closing, 3 at a time; the view server's memory before and after
                 before = rss_mb(view.pid)
                 context = browser.new_context()
+                sys.stdout.flush()
                 for _ in range(100 // 4):
                     tabs = [context.new_page() for _ in range(4)]
                     for tab in tabs:
                         tab.goto(url)
                     for tab in tabs:
-                        tab.wait_for_function("window.steinswarmView.robots().length > 0")
+                        tab.wait_for_function("window.steinswarmView.robots().length > 0", timeout=120_000)
                     for tab in tabs:
                         tab.close()
                 time.sleep(2.0)

@@ -148,3 +148,47 @@ def test_view_in_chromium_against_a_three_robot_swarm(tmp_path):
     # 1: not every robot reached the scene's goal (robot 0 was sent elsewhere); the run is still written
     assert proc.returncode in (0, 1), "".join(lines) + rest
     assert (out / "metrics.json").exists() and "[crossing] seed 0:" in rest
+    _replay_in_chromium(out, env)
+
+
+def _serve_replay(out: Path, env: dict, port: int = 0) -> tuple[subprocess.Popen, str]:
+    cmd = [sys.executable, "-m", "steinswarm", "view", "--replay", str(out), "--port", str(port)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    line = proc.stdout.readline()
+    assert line.startswith("view: "), line + proc.stdout.read()
+    return proc, line.split()[1]
+
+
+def _replay_in_chromium(out: Path, env: dict) -> None:
+    """The finished run replayed: 3 robots that move while playing and hold still when paused; commands disabled;
+    the page reconnects by itself when its view server comes back."""
+    proc, url = _serve_replay(out, env)
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+            try:
+                page = browser.new_page(viewport={"width": 1280, "height": 760})
+                page.goto(url)
+                robots = lambda: page.evaluate("window.steinswarmView.robots()")  # noqa: E731
+                _wait(lambda: len(robots()) == 3 and robots()[0]["x"] is not None, 30, "3 replayed robots")
+                assert page.is_visible("#replay") and page.is_disabled('[data-action="stop"][data-robot="all"]')
+                page.click("#replay-play")  # pause
+                _wait(lambda: page.inner_text("#replay-play") == "play", 5, "paused")
+                time.sleep(0.5)  # frames sent before the pause may still arrive
+                held = robots()
+                time.sleep(0.5)
+                assert robots() == held
+                page.click("#replay-play")  # play again (from the start, if it had reached the end)
+                _wait(lambda: robots() != held, 10, "replayed robots moving")
+                port = url.rsplit(":", 1)[1].strip("/")
+                proc.send_signal(signal.SIGINT)
+                proc.communicate(timeout=15)
+                _wait(lambda: "unreachable" in page.inner_text("#link"), 10, "the page noticing its server left")
+                proc, _ = _serve_replay(out, env, int(port))
+                _wait(lambda: page.inner_text("#link") == "live", 20, "the page reconnected")
+            finally:
+                browser.close()
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=15)
