@@ -89,10 +89,38 @@ def _status(i: int) -> dict:
     }  # fmt: skip
 
 
+async def raw_pages(url: str, n: int, pid: int) -> list[float]:
+    """n pages over raw websockets, 10 at a time: subscribe to every fleet topic, read for 0.2 s, close."""
+    import json
+
+    from websockets.asyncio.client import connect
+
+    async def one() -> None:
+        async with connect(url, compression=None, max_size=1 << 24) as ws:
+            for topic in ("fleet/state", "fleet/particles", "fleet/status"):
+                await ws.send(json.dumps({"op": "subscribe", "topic": topic}))
+            await ws.send(json.dumps({"op": "call_service", "service": "scene", "id": 1}))
+            end = time.monotonic() + 0.2
+            while time.monotonic() < end:
+                try:
+                    await asyncio.wait_for(ws.recv(), 0.2)
+                except TimeoutError:
+                    break
+
+    rss = [rss_mb(pid)]
+    for k in range(n // 10):
+        await asyncio.gather(*(one() for _ in range(10)))
+        if (k + 1) * 10 % (n // 5) == 0:
+            await asyncio.sleep(1.0)
+            rss.append(rss_mb(pid))
+    return rss
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--robots", type=int, default=16)
     ap.add_argument("--seconds", type=float, default=20.0, help="measuring window (default 20 s)")
+    ap.add_argument("--raw-pages", type=int, default=1000, help="then this many raw websocket pages (0: none)")
     ap.add_argument("--fleet-only", metavar="FILE", help=argparse.SUPPRESS)  # the stand-in robots' process
     args = ap.parse_args()
     if args.fleet_only:
@@ -170,6 +198,13 @@ def main() -> int:
                 print(f"  100 pages opened and closed: view server RSS {before:.1f} -> {after:.1f} MB")
                 context.close()
                 browser.close()
+            if args.raw_pages:
+                ws_url = "ws" + url[4:]
+                rss = asyncio.run(raw_pages(ws_url, args.raw_pages, view.pid))
+                print(
+                    f"  {args.raw_pages} raw JSON pages (subscribe all, scene, read 0.2 s, close), RSS after each "
+                    f"{args.raw_pages // 5}: " + " -> ".join(f"{v:.1f}" for v in rss) + " MB"
+                )
         finally:
             for p in (view, robots):
                 if p is not None:
