@@ -459,3 +459,39 @@ def test_replay_of_a_run_folder(tmp_path):
         Replay.load(tmp_path / "empty")
     with pytest.raises(ReplayError, match="does not exist"):
         Replay.load(tmp_path / "nothing")
+
+
+@pytest.mark.parametrize(
+    ("argv", "fleet", "text"),
+    [
+        (["view"], None, "give robot URLs, --fleet FILE or --replay DIR (exactly one of them)"),
+        (["view", "ws://a", "--replay", "x"], None, "exactly one of them"),
+        (["view", "--fleet", "F"], "[[robot]]\nid = 1\n", "robot[0].url must be a bridge URL"),
+        (["view", "--fleet", "F"], "[[robot]]\nid = -1\nurl = 'ws://a'\n", "robot[0].id must be a non-negative"),
+        (["view", "--fleet", "F"], "[[robot]]\nid = 1\nurl = 'a'\n[[robot]]\nid = 1\nurl = 'b'\n", "appears twice"),
+        (["view", "--fleet", "F"], "robot = 3\n", "has no [[robot]] entries"),
+        (["view", "--fleet", "F"], "[[robot\n", "is not valid TOML"),
+        (["view", "--fleet", "nope.toml"], None, "cannot read nope.toml"),
+        (["view", "--replay", "nope"], None, "replay folder 'nope' does not exist"),
+        (["view", "ws://a", "--port", "70000"], None, "--port must be 0 to 65535"),
+        (["swarm", "--view", "--runs", "2"], None, "--view watches one run: leave out --runs"),
+    ],
+)
+def test_command_line_errors(argv, fleet, text, tmp_path, capsys, monkeypatch):
+    """Bad arguments and fleet files: one line `error: ...` naming what was expected, exit status 2."""
+    from steinswarm.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    if fleet is not None:
+        (tmp_path / "F").write_text(fleet)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and text in err and err.count("\n") == 1
+
+
+def test_fleet_file_and_bounds_parse(tmp_path):
+    from bridge.view.cli import _bounds, load_fleet
+
+    (tmp_path / "f.toml").write_text('[[robot]]\nid = 2\nurl = "ws://r2:9090"\n\n[[robot]]\nid = 5\nurl = "r5"\n')
+    assert load_fleet(tmp_path / "f.toml") == [(2, "ws://r2:9090"), (5, "r5")]
+    assert _bounds("-1.5,1.5,-2,2") == (-1.5, 1.5, -2.0, 2.0)

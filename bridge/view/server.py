@@ -124,7 +124,7 @@ class ViewServer:
         self._wake.set()
         out = self.core.scene_msg()
         out["auth_required"] = self.server.token is not None
-        out["replay"] = None if self.replay is None else self.replay.state()
+        out["replay"] = None if self.replay is None else self.replay.state(self._now())
         return out
 
     async def _svc_goal(self, args: dict[str, Any]) -> dict[str, Any]:
@@ -192,7 +192,7 @@ class ViewServer:
             raise ProtocolError(f"args of replay: action must be play, pause or seek, got {action!r}")
         self.core.resend()
         self._wake.set()
-        return self.replay.state()
+        return self.replay.state(self._now())
 
     # -- HTTP: the page ---------------------------------------------------------------------------------
 
