@@ -260,7 +260,10 @@ async def test_raw_json_client_against_a_live_agent():
     try:
         async with await raw_connect(agent.server.url) as ws:
             topics = (await jrpc(ws, {"op": "call_service", "service": "/rosapi/topics", "id": 1}))["values"]
-            assert topics == {"topics": ["/belief"], "types": ["steinswarm/BeliefSummary"]}
+            assert topics == {
+                "topics": ["/belief", "/pose", "/plan"],
+                "types": ["steinswarm/BeliefSummary", "steinswarm/Pose", "steinswarm/Plan"],
+            }
             kind = await jrpc(ws, {"op": "call_service", "service": "/rosapi/topic_type", "args": {"topic": "/belief"}})
             assert kind["values"] == {"type": "steinswarm/BeliefSummary"}
             status = await jrpc(ws, {"op": "call_service", "service": "/status", "id": "s"})

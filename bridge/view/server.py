@@ -32,7 +32,7 @@ from typing import Any
 from websockets.datastructures import Headers
 from websockets.http11 import Response
 
-from bridge.client import BridgeClient, RequestRefused
+from bridge.client import BridgeClient, RequestRefused, normalize_url
 from bridge.errors import BridgeError, ProtocolError, ServiceError
 from bridge.server import BridgeServer
 from bridge.view.core import ViewCore, ViewError
@@ -88,6 +88,8 @@ class ViewServer:
         self.replay = replay
         if replay is not None:
             robots, bounds, obstacles = replay.robots(), replay.bounds, replay.obstacles
+        else:
+            robots = [(rid, normalize_url(url)) for rid, url in robots]  # host, host:port -> ws://host:port
         self.core = ViewCore(robots, bounds, obstacles)
         self.robot_token = robot_token
         self._links = {key: _Robot(key, r.url) for key, r in self.core.robots.items()}
