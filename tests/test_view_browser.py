@@ -3,7 +3,8 @@
 selected sets its goal (read back from the agent's own `status` service); "stop" brings it to mode stopped with a
 zero command, "resume" moves it again; a goal outside the arena is refused and the page says why.
 
-Set STEINSWARM_VIEW_SCREENSHOT=PATH to also save the screenshot there (docs/figures/view.png is made so)."""
+Screenshots go to the test's folder (mid-crossing, and after the commands); set STEINSWARM_VIEW_SCREENSHOT=PATH
+to also save the mid-crossing one there (docs/figures/view.png is made so)."""
 
 from __future__ import annotations
 
@@ -102,6 +103,11 @@ def test_view_in_chromium_against_a_three_robot_swarm(tmp_path):
                     math.dist(first[r["id"]], (r["x"], r["y"])) > 0.05 for r in robots()
                 )
                 _wait(moved, 60, "every robot moving on the page")
+                page.evaluate("window.steinswarmView.select(1)")
+                time.sleep(1.5)  # mid-crossing: plans and particles of all three in the picture
+                page.screenshot(path=str(tmp_path / "view_running.png"))
+                if os.environ.get("STEINSWARM_VIEW_SCREENSHOT"):
+                    shutil.copy(tmp_path / "view_running.png", os.environ["STEINSWARM_VIEW_SCREENSHOT"])
 
                 # a goal by click: select robot 0, click the map at a point inside the arena
                 assert page.evaluate("window.steinswarmView.select(0)") is True
@@ -131,9 +137,7 @@ def test_view_in_chromium_against_a_three_robot_swarm(tmp_path):
                 _wait(lambda: _status(out, 0)["mode"] in ("running", "arrived"), 10, "robot 0 resumed")
                 _wait(lambda: math.dist(_status(out, 0)["pose"][:2], held) > 0.1, 20, "robot 0 moving again")
                 time.sleep(1.0)
-                page.screenshot(path=str(tmp_path / "view.png"))
-                if os.environ.get("STEINSWARM_VIEW_SCREENSHOT"):
-                    shutil.copy(tmp_path / "view.png", os.environ["STEINSWARM_VIEW_SCREENSHOT"])
+                page.screenshot(path=str(tmp_path / "view.png"))  # after the commands, their messages shown
                 assert errors == []
             finally:
                 browser.close()

@@ -167,6 +167,15 @@
     }
     if (view.replay) updateReplay(msg.t);
     if (!view.cam.fitted) fit();
+    for (const [key, c] of cards) setText(c.f.dist, fmt(liveDistance(key), 2, " m"));
+  }
+
+  // distance to goal from the pose on the map (15 Hz), the status's (1 Hz) until a pose is known
+  function liveDistance(key) {
+    const r = view.robots.get(key);
+    if (r && r.goal && r.x !== null && r.x !== undefined) return Math.hypot(r.x - r.goal[0], r.y - r.goal[1]);
+    const s = view.status.get(key);
+    return s ? s.distance_to_goal : null;
   }
 
   function onStatus(msg) {
@@ -589,7 +598,7 @@
       const mode = r ? r.mode : "unknown";
       setText(c.mode, mode);
       c.mode.className = "mode pill " + modeClass(mode);
-      setText(c.f.dist, fmt(s.distance_to_goal, 2, " m"));
+      setText(c.f.dist, fmt(liveDistance(key), 2, " m"));
       const loop = s.loop || {};
       setText(c.f.step, loop.step_ms_median === undefined ? "–"
         : `median ${fmt(loop.step_ms_median, 1)} · p95 ${fmt(loop.step_ms_p95, 1)} ms`);
