@@ -495,3 +495,27 @@ def test_fleet_file_and_bounds_parse(tmp_path):
     (tmp_path / "f.toml").write_text('[[robot]]\nid = 2\nurl = "ws://r2:9090"\n\n[[robot]]\nid = 5\nurl = "r5"\n')
     assert load_fleet(tmp_path / "f.toml") == [(2, "ws://r2:9090"), (5, "r5")]
     assert _bounds("-1.5,1.5,-2,2") == (-1.5, 1.5, -2.0, 2.0)
+
+
+def test_the_page_is_in_the_built_wheel(tmp_path):
+    """The page's files are package data: a wheel built from the tree holds them next to the view's modules."""
+    import glob
+    import subprocess
+    import sys
+    import zipfile
+
+    from agent.launcher import REPO_ROOT
+
+    cmd = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), "."]
+    try:  # the installed setuptools builds it offline; else pip fetches one (build isolation)
+        import setuptools
+
+        if int(setuptools.__version__.split(".")[0]) >= 68:
+            cmd.insert(5, "--no-build-isolation")
+    except ImportError:
+        pass
+    subprocess.run(cmd, cwd=REPO_ROOT, check=True, capture_output=True, timeout=120)
+    (wheel,) = glob.glob(str(tmp_path / "steinswarm-*.whl"))
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for name in ("view.html", "view.js", "view.css"):
+        assert f"bridge/view/static/{name}" in names
