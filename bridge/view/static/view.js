@@ -100,7 +100,11 @@
     ws.onclose = (ev) => {
       for (const [, p] of pending) p.reject(new Error("connection to the view server lost"));
       pending.clear();
-      for (const r of view.robots.values()) r.connected = false;
+      for (const r of view.robots.values()) {
+        r.connected = false; // as far as this page can tell
+        r.mode = "disconnected";
+      }
+      updateCards();
       if (ev.code === 4001) {
         token = null;
         message("the view server refused the token (wrong token); enter it again", "error");
