@@ -81,6 +81,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="planner backend: numba (default, the fused kernels) or torch (readable, autograd; ~6x slower)",
     )
+    sw.add_argument(
+        "--view",
+        action="store_true",
+        help="serve the live view (steinswarm view) of the swarm and print its URL; the run then continues "
+        "after the robots arrived, for new goals from the page, until Ctrl-C",
+    )
+    sw.add_argument("--view-port", type=int, default=8080, metavar="P", help="port of the view (default 8080, 0 = any)")
     sw.add_argument("--no-plots", action="store_true", help="skip the plots")
     sw.add_argument("--quiet", action="store_true", help="no progress lines")
     sw.set_defaults(handler=_swarm)
@@ -112,6 +119,10 @@ def _swarm(args: argparse.Namespace) -> int:
         raise CommandLineError(f"--runs must be >= 1, got {args.runs}")
     if not args.timeout > 0:
         raise CommandLineError(f"--timeout must be > 0, got {args.timeout}")
+    if args.view and args.runs != 1:
+        raise CommandLineError("--view watches one run: leave out --runs")
+    if not 0 <= args.view_port <= 65535:
+        raise CommandLineError(f"--view-port must be 0 to 65535, got {args.view_port}")
     if args.robots is not None and args.robots < 1:
         raise CommandLineError(f"--robots must be >= 1, got {args.robots}")
     scene = load_swarm_scene(args.scene, args.robots, args.obstacle)
@@ -126,6 +137,7 @@ def _swarm(args: argparse.Namespace) -> int:
         timeout=args.timeout,
         progress=not args.quiet,
         plots=not args.no_plots,
+        view_port=args.view_port if args.view else None,
     )
 
 
