@@ -127,9 +127,10 @@ def decode(msg: Any, expect_particles: int | None = None) -> BeliefSummary:
             raise SummaryError(f"belief {who}: {key} must be floating point, got dtype {arr.dtype}")
     if not np.isfinite(pos).all():
         raise SummaryError(f"belief {who}: positions contain NaN or inf")
-    # log values may be -inf (a zero density) but never NaN or +inf
+    # log values may be -inf (a zero density) but never NaN or +inf: `x < inf` is false exactly for those (one
+    # ufunc; np.isposinf is a Python-level wrapper and cost half of this whole check)
     for key, arr in (("log_unary", log_unary), ("log_in", log_in)):
-        if np.isnan(arr).any() or np.isposinf(arr).any():
+        if not (arr < np.inf).all():
             raise SummaryError(f"belief {who}: {key} contains NaN or +inf")
     return BeliefSummary(
         int(msg["robot_id"]),
