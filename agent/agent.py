@@ -66,6 +66,8 @@ class Agent:
         self.rng = rng or random.Random(config.planner.seed * 1000 + config.robot_id)
         self.core = AgentCore(config)
         self.clients: dict[int, BridgeClient] = {}  # neighbour id -> connected client
+        self.rates: dict[int, float] = {}  # neighbour id -> throttle (ms) of its belief subscription (0: full rate)
+        self._retuning: set[asyncio.Task] = set()
         self._stop = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self.server = BridgeServer(
@@ -150,6 +152,14 @@ class Agent:
             client = self.clients.get(nb["id"])
             nb["connected"] = bool(client is not None and client.connected)
             nb["reconnects"] = 0 if client is None else client.reconnects
+            nb["throttle_ms"] = self.rates.get(nb["id"])
+        sent = self.server.stats()["topics"]["belief"]
+        out["traffic"] = {  # belief summaries: published (encoded once each), frames and bytes sent, received
+            "published": self.core.seq,
+            "sent_frames": sent["sent_frames"],
+            "sent_bytes": sent["sent_bytes"],
+            "received": sum(ln.received for ln in self.links),
+        }
         out["last_command"] = list(self.robot.last_command)
         out["stop_reason"] = self.robot.stop_reason
         return out
@@ -172,6 +182,31 @@ class Agent:
         if link.invalid > before and (link.invalid <= 5 or link.invalid % 100 == 0):
             log.warning("dropped belief (%d so far): %s", link.invalid, link.last_error)
 
+    def _throttle_ms(self, link: Link) -> float:
+        """The belief throttle this robot wants from a neighbour: full rate inside the neighbourhood, one summary
+        per `comm.far_period` outside it (0: full rate for all)."""
+        far = self.config.comm.far_period
+        return 0.0 if link.near or far == 0 else far * 1000.0
+
+    def _retune(self) -> None:
+        """Ask each connected neighbour whose neighbourhood membership changed for its new belief rate (in the
+        background: the control loop never waits for a neighbour)."""
+        for ln in self.links:
+            client, want = self.clients.get(ln.id), self._throttle_ms(ln)
+            if client is None or self.rates.get(ln.id) == want:
+                continue
+            self.rates[ln.id] = want  # also if the request fails: the client re-subscribes with it on reconnect
+            d = "?" if ln.distance is None else f"{ln.distance:.2f} m"
+            log.info("robot %d %s the neighbourhood (%s)", ln.id, "joined" if want == 0 else "left", d)
+            task = asyncio.create_task(self._resubscribe(client, want), name=f"agent-retune-{ln.id}")
+            self._retuning.add(task)
+            task.add_done_callback(self._retuning.discard)
+
+    @staticmethod
+    async def _resubscribe(client: BridgeClient, throttle_ms: float) -> None:
+        with contextlib.suppress(BridgeError):
+            await client.resubscribe("belief", throttle_ms, timeout=1.0)
+
     async def _link_task(self, link: Link) -> None:
         """Connect (retrying), subscribe, then estimate the clock offset periodically. Never raises."""
         delay = 0.2
@@ -179,9 +214,12 @@ class Agent:
             client = BridgeClient(
                 link.url, token=self.config.token, request_timeout=2.0, backoff_initial=0.2, backoff_max=2.0
             )
+            throttle = self._throttle_ms(link)
             try:
                 await client.connect()
-                await client.subscribe("belief", queue_length=1, callback=lambda m, ln=link: self._on_belief(ln, m))
+                await client.subscribe(
+                    "belief", throttle, queue_length=1, callback=lambda m, ln=link: self._on_belief(ln, m)
+                )
             except BridgeError as exc:
                 link.last_error = f"cannot reach robot {link.id}: {exc}"
                 await client.close()
@@ -189,6 +227,7 @@ class Agent:
                 delay = min(2.0, delay * 2)
                 continue
             self.clients[link.id] = client
+            self.rates[link.id] = throttle
         while True:
             await self._sync_clock(link)
             await asyncio.sleep(self.config.comm.clock_sync_period)
@@ -253,6 +292,7 @@ class Agent:
             arrived = core.arrived_at is not None
             core.finish_step((time.perf_counter() - start) * 1000, self.clock(), self._position())
             self.server.publish("plan", self._plan_msg())
+            self._retune()
             if core.arrived_at is not None and not arrived:
                 log.info("arrived at goal")
 
@@ -299,9 +339,9 @@ class Agent:
 
     async def close(self) -> None:
         self.robot.stop("agent shutdown")
-        for t in self._tasks:
+        for t in [*self._tasks, *self._retuning]:
             t.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await asyncio.gather(*self._tasks, *self._retuning, return_exceptions=True)
         self._tasks.clear()
         for client in self.clients.values():
             with contextlib.suppress(Exception):

@@ -199,9 +199,13 @@ class PlannerSettings:
 class CommSettings:
     TABLE: ClassVar[str] = "comm"
     radius: float = field(default=3.0, metadata=checked(_positive()))  # m: farther robots are not neighbours
+    hysteresis: float = field(default=0.5, metadata=checked(_nonneg()))  # m: a neighbour leaves beyond radius + this
     max_neighbours: int = field(
         default=0, metadata=checked(_int_in(0))
     )  # keep the k nearest (0: all within the radius)
+    # s between two belief summaries from a robot outside the neighbourhood (its bridge throttles them; enough
+    # to see it come near); 0: every robot's summaries at full rate
+    far_period: float = field(default=0.5, metadata=checked(_nonneg(hi=60.0)))
     max_summary_age: float = field(default=1.0, metadata=checked(_positive()))  # s: older summaries are stale
     stale_policy: str = field(
         default="absent", metadata=checked(_one_of(STALE_POLICIES))

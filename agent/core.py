@@ -25,6 +25,7 @@ from agent import summary as sm
 from agent.config import AgentConfig
 from agent.controller import Tracker
 from agent.errors import AgentError, SummaryError
+from agent.neighbourhood import changes, select_neighbourhood
 from runtime.mpc import MPCConfig, NeighbourData, PlanState, make_planner
 from runtime.problem import CostWeights, Obstacles
 
@@ -77,6 +78,10 @@ class Link:
     rtt: float | None = None
     sync_samples: deque = field(default_factory=lambda: deque(maxlen=8))
     used: bool = False
+    near: bool = False  # in this robot's neighbourhood (full-rate summaries); else the throttled view
+    distance: float | None = None  # m, from our position to its plan's mean position now, at the last selection
+    joined: int = 0  # times it entered the neighbourhood
+    left: int = 0  # times it left
 
     def add_clock_sample(self, rtt: float, offset: float) -> None:
         """One `time` call: round trip and offset estimate; the lowest-RTT sample of the last 8 is kept, since it
@@ -131,6 +136,7 @@ class AgentCore:
         self.goal: Point | None = config.goal
         self.enabled = config.autostart
         self.links = [Link(nb.id, nb.url) for nb in config.neighbours]
+        self.near: frozenset[int] = frozenset()  # the neighbourhood: ids of the links with full-rate summaries
         self.state: PlanState | None = None
         self.state_ids: list[int] = []  # neighbour ids of state.log_in's rows
         self.t0 = 0.0  # time of the state's first position (our clock)
@@ -193,33 +199,56 @@ class AgentCore:
     def select_neighbours(
         self, now: float, position: Point | None
     ) -> tuple[list[sm.BeliefSummary], list[float], list[bool]]:
-        """Fresh (or, with stale_policy "predict", predictable) summaries of robots within the comm radius of
-        `position` (all when it is None), nearest first, at most `comm.max_neighbours`: (summaries, their clock
-        offsets, which are stale and to be predicted). Marks each link's `used`."""
+        """The neighbours to plan with: fresh (or, with stale_policy "predict", predictable) summaries of the robots
+        in the neighbourhood, nearest first: (summaries, their clock offsets, which are stale and to be predicted).
+        Updates the neighbourhood first (`update_neighbourhood`); with `position` None (unknown) it is left as it
+        is and every usable summary is taken. Marks each link's `used`."""
         c = self.config.comm
         chosen = []
+        if position is not None:
+            self.update_neighbourhood(now, position)
         for ln in self.links:
             ln.used = False
             s = ln.latest
-            if s is None:
+            if s is None or (position is not None and not ln.near):
                 continue
             age = now - (s.t0 - ln.offset)
             stale = age > c.max_summary_age
-            if stale and (c.stale_policy == "absent" or age > 3 * c.max_summary_age + s.dt * s.horizon):
+            if stale and (c.stale_policy == "absent" or age > self._predict_window(s)):
                 continue
-            if position is not None:
-                d = float(np.linalg.norm(s.position_now(now + ln.offset) - np.asarray(position)))
-                if d > c.radius:
-                    continue
-            else:
-                d = 0.0
-            chosen.append((d, ln, stale))
-        chosen.sort(key=lambda x: x[0])
-        if c.max_neighbours:
+            chosen.append((0.0 if position is None else ln.distance, ln.id, ln, stale))
+        chosen.sort(key=lambda x: x[:2])
+        if position is None and c.max_neighbours:
             chosen = chosen[: c.max_neighbours]
-        for _, ln, _ in chosen:
+        for *_, ln, _ in chosen:
             ln.used = True
-        return [ln.latest for _, ln, _ in chosen], [ln.offset for _, ln, _ in chosen], [st for _, _, st in chosen]
+        return [ln.latest for *_, ln, _ in chosen], [ln.offset for *_, ln, _ in chosen], [x[3] for x in chosen]
+
+    def _predict_window(self, s: sm.BeliefSummary) -> float:
+        """s: how old a summary may get and still be extrapolated (3 x max age + its horizon)."""
+        return 3 * self.config.comm.max_summary_age + s.dt * s.horizon
+
+    def update_neighbourhood(self, now: float, position: Point) -> tuple[list[int], list[int]]:
+        """Recompute the neighbourhood at `position` (`agent.neighbourhood.select_neighbourhood`: comm radius with
+        hysteresis, the k nearest) from each link's summary (its mean position now; links with no summary or one
+        too old to predict are no members). Returns (joined, left) and counts them on the links."""
+        c = self.config.comm
+        here = np.asarray(position, dtype=np.float64)
+        distances = {}
+        for ln in self.links:
+            s, ln.distance = ln.latest, None
+            if s is None or now - (s.t0 - ln.offset) > self._predict_window(s):
+                continue
+            ln.distance = float(np.linalg.norm(s.position_now(now + ln.offset) - here))
+            distances[ln.id] = ln.distance
+        new = select_neighbourhood(distances, self.near, c.radius, c.hysteresis, c.max_neighbours)
+        joined, left = changes(self.near, new)
+        self.near = new
+        for ln in self.links:
+            ln.near = ln.id in new
+            ln.joined += ln.id in joined
+            ln.left += ln.id in left
+        return joined, left
 
     def neighbour_data(self, now: float, position: Point | None) -> tuple[NeighbourData, list[int]]:
         """The selected neighbours' summaries time-aligned onto this robot's grid, with the divide-out."""
@@ -320,12 +349,17 @@ class AgentCore:
             "distance_to_goal": dist,
             "seq": self.seq,
             "initialized": self.plan is not None,
+            "neighbourhood": sorted(self.near),
             "neighbours": [
                 {
                     "id": ln.id,
                     "url": ln.url,
                     "summary_age_s": None if ln.latest is None else now - (ln.latest.t0 - ln.offset),
                     "used": ln.used,
+                    "near": ln.near,
+                    "distance": ln.distance,
+                    "joined": ln.joined,
+                    "left": ln.left,
                     "received": ln.received,
                     "invalid": ln.invalid,
                     "injected_drops": ln.injected_drops,

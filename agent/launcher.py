@@ -134,6 +134,54 @@ def stop_agents(procs: list[Proc], timeout: float = 5.0) -> None:
             p.popen.wait()
 
 
+def proc_usage(pid: int) -> tuple[float, float, float] | None:
+    """(CPU seconds used, resident MB, peak resident MB) of a live process, from Linux's /proc; None elsewhere or
+    once it is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    ticks = os.sysconf("SC_CLK_TCK")
+    fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (name) ": state is field 3, utime 14, stime 15
+    cpu = (int(fields[11]) + int(fields[12])) / ticks
+    mem = {k: float(v.split()[0]) / 1024 for k, _, v in (ln.partition(":") for ln in status.splitlines()) if "kB" in v}
+    return cpu, mem.get("VmRSS", math.nan), mem.get("VmHWM", math.nan)
+
+
+def agent_report(i: int, first: dict[str, Any], last: dict[str, Any], usage: tuple, seconds: float) -> dict[str, Any]:
+    """One agent's entry in the metrics: loop timing, neighbourhood changes, traffic per second and CPU and memory
+    over the driving phase (`first` / `last`: its status at the start and end, `usage`: `proc_usage` at both)."""
+    loop = last.get("loop", {})
+    nbs = last.get("neighbours", [])
+    out: dict[str, Any] = {
+        "id": i,
+        "step_ms_median": loop.get("step_ms_median"),
+        "step_ms_p95": loop.get("step_ms_p95"),
+        "missed_deadlines": loop.get("missed_deadlines"),
+        "steps": loop.get("steps"),
+        "command_accel_rms": loop.get("command_accel_rms"),
+        "command_jerk_rms": loop.get("command_jerk_rms"),
+        "clock_offsets_s": {nb["id"]: nb["clock_offset_s"] for nb in nbs},
+        "invalid_beliefs": sum(nb["invalid"] for nb in nbs),
+        "neighbourhood": last.get("neighbourhood"),
+        "links": {nb["id"]: {"joined": nb.get("joined"), "left": nb.get("left"), "near": nb.get("near")} for nb in nbs},
+    }
+    a, b = first.get("traffic"), last.get("traffic")
+    if a and b and seconds > 0:
+        out["traffic"] = {
+            "published_per_s": (b["published"] - a["published"]) / seconds,
+            "sent_frames_per_s": (b["sent_frames"] - a["sent_frames"]) / seconds,
+            "sent_kB_per_s": (b["sent_bytes"] - a["sent_bytes"]) / seconds / 1000,
+            "received_per_s": (b["received"] - a["received"]) / seconds,
+        }
+    u0, u1 = usage
+    if u0 is not None and u1 is not None and seconds > 0:
+        out["cpu_fraction"] = (u1[0] - u0[0]) / seconds  # of one core
+        out["rss_mb"], out["peak_rss_mb"] = u1[1], u1[2]
+    return out
+
+
 def warm_kernels(progress: bool) -> None:
     """Compile the fused planning kernels (first run after an install: ~30 s here, minutes on a Pi) or load them
     from numba's on-disk cache (under a second)."""
@@ -205,6 +253,7 @@ async def run_swarm(
             await asyncio.sleep(0.1)
         await monitor.call_all("resume")
         t_start = time.time()
+        first, usage0 = dict(st), [proc_usage(p.popen.pid) for p in procs]  # poll() refills the same dict
         if progress:
             print(f"[{scene.name}] {n} robots started ({t_start - t0:.1f} s to bring up); timeout {timeout:.0f} s")
         last_print, announced = 0.0, False
@@ -241,6 +290,7 @@ async def run_swarm(
         t_end = time.time()
         await asyncio.sleep(0.1)
         status = await monitor.poll()
+        usage1 = [proc_usage(p.popen.pid) for p in procs]
     finally:
         if view is not None:
             await view.stop()
@@ -248,22 +298,9 @@ async def run_swarm(
         stop_agents(procs)
     tracks = {i: np.array(monitor.tracks[i], dtype=np.float64).reshape(-1, 3) for i in range(n)}
     robots, grid, pos = metrics(tracks, goals, t_start, t_end)
-    agents = []
-    for i in range(n):
-        loop = status.get(i, {}).get("loop", {})
-        agents.append(
-            {
-                "id": i,
-                "step_ms_median": loop.get("step_ms_median"),
-                "step_ms_p95": loop.get("step_ms_p95"),
-                "missed_deadlines": loop.get("missed_deadlines"),
-                "steps": loop.get("steps"),
-                "command_accel_rms": loop.get("command_accel_rms"),
-                "command_jerk_rms": loop.get("command_jerk_rms"),
-                "clock_offsets_s": {nb["id"]: nb["clock_offset_s"] for nb in status.get(i, {}).get("neighbours", [])},
-                "invalid_beliefs": sum(nb["invalid"] for nb in status.get(i, {}).get("neighbours", [])),
-            }
-        )
+    agents = [
+        agent_report(i, first.get(i, {}), status.get(i, {}), (usage0[i], usage1[i]), t_end - t_start) for i in range(n)
+    ]
     result = {
         "scene": scene.name,
         "seed": seed,

@@ -264,6 +264,15 @@ class BridgeClient:
         self._wake_reader.set()  # publishes arrive unasked from now on
         return sub
 
+    async def resubscribe(self, topic: str, throttle_rate: float, timeout: float | None = None) -> None:
+        """Change the throttle rate (ms) of a subscription in place: the server replaces its parameters and keeps
+        what is queued, the callback stays. The new rate holds across reconnects even if this request fails."""
+        sub = self._subs.get(topic)
+        if sub is None:
+            raise p.UsageError(f"not subscribed to {topic!r}; subscribe first")
+        sub.throttle_rate = throttle_rate
+        await self._request(p.to_frame(p.Subscribe(topic, throttle_rate, sub.queue_length)), timeout)
+
     async def publish(self, topic: str, msg: Any, *, wait: bool = True, timeout: float | None = None) -> None:
         """Publish to a writable topic; with wait=True, await the server's acknowledgement (or its error)."""
         if wait:

@@ -233,7 +233,15 @@ class BridgeServer:
                 },
             }
         total = sum(c["queued_bytes"] + c["transport_bytes"] for c in clients.values())
-        return {"clients": clients, "total_queued_bytes": total, "published": self._published}
+        return {
+            "clients": clients,
+            "total_queued_bytes": total,
+            "published": self._published,
+            "topics": {
+                name: {"sent_frames": t.sent_frames, "sent_bytes": t.sent_bytes}
+                for name, t in self.endpoint.topics.items()
+            },
+        }
 
     # -- one connection: the pump ------------------------------------------------------------------
 

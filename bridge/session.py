@@ -51,6 +51,8 @@ class Topic:
     handler: Handler | None
     schema: p.Schema | None
     description: str
+    sent_frames: int = 0  # subscription frames of this topic sent to any client, over the server's life
+    sent_bytes: int = 0
 
 
 @dataclass
@@ -176,11 +178,15 @@ class Session:
         self.control.clear()
         if self.closing:
             return out
-        for sub in self.subs.values():
+        for name, sub in self.subs.items():
             if sub.queue and sub.next_send <= now:
-                out.append(sub.queue.popleft())
+                frame = sub.queue.popleft()
+                out.append(frame)
                 sub.next_send = now + sub.throttle_s
                 sub.sent += 1
+                topic = self.endpoint.topics[name]
+                topic.sent_frames += 1
+                topic.sent_bytes += len(frame)
         return out
 
     def next_wakeup(self) -> float | None:

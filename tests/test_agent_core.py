@@ -80,7 +80,11 @@ def test_neighbour_selection_staleness_radius_and_nearest():
     core.accept(b, summary_msg(2, 10.0, (1.0, 0.0)), 10.0)
     sums, _, stale = core.select_neighbours(10.5, (0.0, 0.0))
     assert [s.robot_id for s in sums] == [2, 1] and stale == [False, False]  # nearest first
-    assert core.select_neighbours(10.5, (4.5, 0.0))[0][0].robot_id == 1  # robot 2 is 3.5 m away
+    assert len(core.select_neighbours(10.5, (4.5, 0.0))[0]) == 2  # robot 2 is 3.5 m away: within the hysteresis
+    assert [s.robot_id for s in core.select_neighbours(10.5, (4.8, 0.0))[0]] == [1]  # 3.8 m: it left
+    assert core.near == {1} and (b.joined, b.left, a.joined, a.left) == (1, 1, 1, 0)
+    assert [s.robot_id for s in core.select_neighbours(10.5, (3.4, 0.0))[0]] == [1, 2]  # 2.4 m: back in
+    core.update_neighbourhood(10.5, (0.0, 0.0))
     assert core.select_neighbours(11.2, (0.0, 0.0))[0] == []  # 1.2 s old: stale, absent
     a.offset = 0.5  # the neighbour's clock runs 0.5 s ahead: its t0 = 10.0 is 9.5 in ours
     b.offset = -0.5

@@ -93,8 +93,15 @@ async def test_bad_beliefs_are_dropped_and_counted():
     fake = BridgeServer("127.0.0.1", 0)
     fake.add_topic("belief", "steinswarm/BeliefSummary")
     await fake.start()
+    from agent.config import CommSettings
+
     cfg = AgentConfig(
-        robot_id=0, bridge_port=0, goal=(1.0, 0.0), neighbours=(Neighbour(1, fake.url),), lcm_url="memq://x"
+        robot_id=0,
+        bridge_port=0,
+        goal=(1.0, 0.0),
+        neighbours=(Neighbour(1, fake.url),),
+        lcm_url="memq://x",
+        comm=CommSettings(far_period=0.0),  # every message at full rate, not one per 0.5 s until it is near
     )
     agent, _, close = await _run_agent(cfg)
     try:

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent.config import CommSettings
 from agent.launcher import respawn_agent, run_swarm
 from agent.metrics import heading_reversals, metrics
 from agent.scene import circle_scene
@@ -72,6 +73,26 @@ def test_two_robot_swarm_reaches_goals(tmp_path):
     _check(result, 2)
     assert json.loads((tmp_path / "metrics.json").read_text())["robots"][0]["id"] == 0
     assert all((tmp_path / f"robot{i}.lcmlog").stat().st_size > 1000 for i in range(2))
+
+
+def test_links_appear_when_robots_meet_and_go_when_they_part(tmp_path):
+    """Two robots start 4 m apart (comm radius 1.5 m, hysteresis 0.3 m) and swap places: each starts outside the
+    other's neighbourhood (throttled beliefs only), the link appears as they approach and goes once they are
+    more than 1.8 m apart again; no missed deadline, no collision, both reach their goals."""
+    comm = CommSettings(radius=1.5, hysteresis=0.3)
+    scene = circle_scene(2, radius=2.0)
+    result = asyncio.run(run_swarm(scene, tmp_path, comm=comm, timeout=40, progress=False, plots=False))
+    why = json.dumps(result, default=str)
+    for r in result["robots"]:
+        assert r["reached"] and not r["collided"], why
+    for a in result["agents"]:
+        other = a["links"][1 - a["id"]]
+        assert other["joined"] >= 1 and other["left"] >= 1 and other["near"] is False, why
+        assert a["neighbourhood"] == [], why
+        assert a["missed_deadlines"] == 0, why
+        assert a["traffic"]["received_per_s"] > 0 and a["cpu_fraction"] > 0 and a["rss_mb"] > 50, why
+    # while apart each saw the other at one summary per 0.5 s; together, at 4 Hz x 3 iterations
+    assert all(a["traffic"]["received_per_s"] < 9 for a in result["agents"]), why
 
 
 def test_three_robot_swarm_via_cli(tmp_path):

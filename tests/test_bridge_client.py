@@ -285,3 +285,28 @@ async def test_call_in_flight_fails_at_once_when_the_server_goes_away():
         assert not client.connected
     finally:
         await client.close()
+
+
+async def test_resubscribe_changes_the_throttle_in_place():
+    """A full-rate subscription throttled to one message per 300 ms and back, keeping its callback; a topic not
+    subscribed is refused."""
+    server, _ = make_server()
+    got: list = []
+    async with server, BridgeClient(server.url) as client:
+        await client.subscribe("belief", callback=got.append)
+
+        async def publish_for(seconds: float) -> int:
+            n0 = len(got)
+            for i in range(int(seconds / 0.02)):
+                server.publish("belief", {"i": i})
+                await asyncio.sleep(0.02)
+            await asyncio.sleep(0.05)
+            return len(got) - n0
+
+        assert await publish_for(0.6) > 15  # ~30 published, all delivered at full rate
+        await client.resubscribe("belief", throttle_rate=300)
+        assert 1 <= await publish_for(0.6) <= 4  # one per 300 ms
+        await client.resubscribe("belief", throttle_rate=0)
+        assert await publish_for(0.6) > 15
+        with pytest.raises(p.UsageError, match="not subscribed to 'cmd'"):
+            await client.resubscribe("cmd", throttle_rate=10)

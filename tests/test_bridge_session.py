@@ -92,8 +92,11 @@ def test_keep_newest_queue_throttle_and_next_wakeup():
     assert s.subs["belief"].dropped == 3
     assert [f["msg"] for f in decoded(s.frames_to_send(10.0))] == [3]
     assert s.frames_to_send(10.05) == [] and s.next_wakeup() == pytest.approx(10.1)
-    assert [f["msg"] for f in decoded(s.frames_to_send(10.1))] == [4]
+    sent = s.frames_to_send(10.1)
+    assert [f["msg"] for f in decoded(sent)] == [4]
     assert s.next_wakeup() is None
+    topic = ep.topics["belief"]  # the endpoint counts what all its sessions sent of each topic
+    assert topic.sent_frames == 2 and topic.sent_bytes == 2 * len(sent[0])
 
 
 def test_subscribing_again_replaces_the_parameters():
