@@ -254,15 +254,17 @@ class Agent:
 
     # ------------------------------------------------------------------ loops
 
-    def iterate(self) -> None:
-        """One SVBP iteration with the neighbours at hand, then publish the summary."""
+    def iterate(self, publish: bool = True) -> None:
+        """One SVBP iteration with the neighbours at hand, then publish the summary (unless `publish` is False)."""
         summary = self.core.iterate(self.clock(), self._position())
-        self.server.publish("belief", sm.encode(summary))
+        if publish:
+            self.server.publish("belief", sm.encode(summary))
 
     async def _initialize(self) -> None:
         self.core.initialize(self.clock(), self._position())
-        for _ in range(max(1, self.mpc_config.init_iterations)):
-            self.iterate()
+        n = max(1, self.mpc_config.init_iterations)
+        for i in range(n):
+            self.iterate(publish=self.config.comm.publish == "iteration" or i == n - 1)
             await asyncio.sleep(0)  # let beliefs in between iterations
 
     async def _planner_loop(self) -> None:
@@ -286,8 +288,9 @@ class Agent:
                 next_tick = loop.time()
             start = time.perf_counter()
             core.control_step(self.clock(), self._position())
-            for _ in range(c.iterations):
-                self.iterate()
+            every = self.config.comm.publish == "iteration"
+            for i in range(c.iterations):
+                self.iterate(publish=every or i == c.iterations - 1)
                 await asyncio.sleep(0)
             arrived = core.arrived_at is not None
             core.finish_step((time.perf_counter() - start) * 1000, self.clock(), self._position())

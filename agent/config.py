@@ -45,6 +45,7 @@ from agent.errors import ConfigError
 DEFAULT_LCM_URL = "udpm://239.255.76.67:7667?ttl=0"
 STALE_POLICIES = ("absent", "predict")
 PLANNER_BACKENDS = ("numba", "torch")  # = runtime.mpc.BACKENDS (not imported: the config loads without numba)
+PUBLISH_MODES = ("iteration", "step")
 OBSTACLE_SHAPES = ("rectangle", "circle")
 
 Check = Callable[[Any, str], Any]  # (value, key) -> the checked value, or raises ConfigError naming the key
@@ -205,7 +206,9 @@ class CommSettings:
     )  # keep the k nearest (0: all within the radius)
     # s between two belief summaries from a robot outside the neighbourhood (its bridge throttles them; enough
     # to see it come near); 0: every robot's summaries at full rate
-    far_period: float = field(default=0.5, metadata=checked(_nonneg(hi=60.0)))
+    far_period: float = field(default=1.0, metadata=checked(_nonneg(hi=60.0)))
+    # publish the belief summary after every SVBP iteration, or once per control step (after its last iteration)
+    publish: str = field(default="iteration", metadata=checked(_one_of(PUBLISH_MODES)))
     max_summary_age: float = field(default=1.0, metadata=checked(_positive()))  # s: older summaries are stale
     stale_policy: str = field(
         default="absent", metadata=checked(_one_of(STALE_POLICIES))

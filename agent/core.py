@@ -200,13 +200,11 @@ class AgentCore:
         self, now: float, position: Point | None
     ) -> tuple[list[sm.BeliefSummary], list[float], list[bool]]:
         """The neighbours to plan with: fresh (or, with stale_policy "predict", predictable) summaries of the robots
-        in the neighbourhood, nearest first: (summaries, their clock offsets, which are stale and to be predicted).
-        Updates the neighbourhood first (`update_neighbourhood`); with `position` None (unknown) it is left as it
-        is and every usable summary is taken. Marks each link's `used`."""
+        in the neighbourhood (`update_neighbourhood`, once per control step), nearest first: (summaries, their
+        clock offsets, which are stale and to be predicted). With `position` None (unknown) every usable summary
+        is taken (at most `comm.max_neighbours`). Marks each link's `used`."""
         c = self.config.comm
         chosen = []
-        if position is not None:
-            self.update_neighbourhood(now, position)
         for ln in self.links:
             ln.used = False
             s = ln.latest
@@ -229,17 +227,24 @@ class AgentCore:
         return 3 * self.config.comm.max_summary_age + s.dt * s.horizon
 
     def update_neighbourhood(self, now: float, position: Point) -> tuple[list[int], list[int]]:
-        """Recompute the neighbourhood at `position` (`agent.neighbourhood.select_neighbourhood`: comm radius with
-        hysteresis, the k nearest) from each link's summary (its mean position now; links with no summary or one
-        too old to predict are no members). Returns (joined, left) and counts them on the links."""
-        c = self.config.comm
-        here = np.asarray(position, dtype=np.float64)
+        """Recompute the neighbourhood (`agent.neighbourhood.select_neighbourhood`: comm radius with hysteresis,
+        the k nearest). A robot's distance is the closest approach over the horizon (`now + k dt`) of its mean
+        plan to ours (our tracked plan, or `position` held before there is one): a robot heading for us counts
+        as near before it is, one driving alongside as far as it will stay. Links with no summary or one too old
+        to predict are no members. Returns (joined, left) and counts them on the links."""
+        c, mc = self.config.comm, self.mpc_config
+        times = now + mc.dt * np.arange(mc.horizon + 1)  # T+1, our clock
+        if self.plan is not None:
+            ours = sm.interp_path(self.plan[0], self.plan[1], mc.dt, times)  # T+1 2
+        else:
+            ours = np.broadcast_to(np.asarray(position, dtype=np.float64), (len(times), 2))
         distances = {}
         for ln in self.links:
             s, ln.distance = ln.latest, None
             if s is None or now - (s.t0 - ln.offset) > self._predict_window(s):
                 continue
-            ln.distance = float(np.linalg.norm(s.position_now(now + ln.offset) - here))
+            gap = s.mean_path_at(times + ln.offset) - ours  # T+1 2
+            ln.distance = float(np.sqrt(np.min(gap[:, 0] ** 2 + gap[:, 1] ** 2)))
             distances[ln.id] = ln.distance
         new = select_neighbourhood(distances, self.near, c.radius, c.hysteresis, c.max_neighbours)
         joined, left = changes(self.near, new)
@@ -269,6 +274,7 @@ class AgentCore:
         self.t0 = now
         self.state = self.planner.init(self._row(position), self._row(self.goal), self.rng, neighbour_slots=0)
         self.state_ids = []
+        self.update_neighbourhood(now, position)
 
     def iterate(self, now: float, position: Point | None) -> sm.BeliefSummary:
         """One SVBP iteration with the neighbours at hand; returns this robot's new summary (to publish)."""
@@ -295,7 +301,9 @@ class AgentCore:
 
     def control_step(self, now: float, position: Point) -> int:
         """Warm start for a new control step: shift by the number of dt since the state's first position (at most
-        the horizon), re-roll from `position` (and towards a new goal); returns the steps shifted."""
+        the horizon), re-roll from `position` (and towards a new goal), and update the neighbourhood; returns the
+        steps shifted."""
+        self.update_neighbourhood(now, position)
         c = self.mpc_config
         steps = min(max(round((now - self.t0) / c.dt), 0), c.horizon)
         goal = self._row(self.goal) if self._goal_changed else None

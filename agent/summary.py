@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -52,9 +53,26 @@ class BeliefSummary:
         """log phi_t + sum_u log m_{u->t}: `(M,)`."""
         return self.log_unary + self.log_in.sum(0)  # M
 
+    @cached_property
+    def mean_path(self) -> np.ndarray:
+        """Mean particle trajectory: `(T+1, 2)` float64 (computed once per summary)."""
+        return self.positions.mean(0, dtype=np.float64)
+
+    def mean_path_at(self, times: np.ndarray) -> np.ndarray:
+        """The mean trajectory at `times` (sender's clock), interpolated, held before the first and after the last
+        state: `(n,) -> (n, 2)`; the mean of `align`'s interpolation of the particles."""
+        return interp_path(self.mean_path, self.t0, self.dt, times)
+
     def position_now(self, t: float) -> np.ndarray:
-        """Mean particle position at time t (receiver's clock = sender's here): `(2,)`."""
-        return align(self.positions, self.t0, self.dt, t, self.dt, 1).mean(0)[0]
+        """Mean particle position at time t (sender's clock): `(2,)`."""
+        return self.mean_path_at(np.array([t]))[0]
+
+
+def interp_path(path: np.ndarray, t0: float, dt: float, times: np.ndarray) -> np.ndarray:
+    """A path sampled at `t0 + j dt` (`(J, 2)`), linearly interpolated at `times` `(n,)`, its ends held: `(n, 2)`."""
+    tau = (np.asarray(times, dtype=np.float64) - t0) / dt  # n: fractional state index (np.interp holds the ends)
+    j = np.arange(path.shape[0])
+    return np.stack([np.interp(tau, j, path[:, 0]), np.interp(tau, j, path[:, 1])], -1)
 
 
 def encode(s: BeliefSummary) -> dict[str, Any]:
@@ -159,21 +177,23 @@ def align(
     held; past the last state the last is held, or (extrapolate) the last segment's velocity continues (a
     constant-velocity prediction). Where the grids coincide the result equals the input exactly."""
     pos = np.asarray(positions)
-    lead = pos.shape[:-3]
-    j = pos.shape[-2]
+    lead, (m, j) = pos.shape[:-3], pos.shape[-3:-1]
     if j < 2:
         raise SummaryError(f"cannot align trajectories with {j} state(s); need at least 2")
-    t0s = np.broadcast_to(np.asarray(t0_src, dtype=np.float64), lead)[..., None]  # ... 1
-    dts = np.broadcast_to(np.asarray(dt_src, dtype=np.float64), lead)[..., None]  # ... 1
-    ext = np.broadcast_to(np.asarray(extrapolate, dtype=bool), lead)[..., None]  # ... 1
-    tau = np.maximum((t0_dst + dt_dst * np.arange(steps) - t0s) / dts, 0.0)  # ... steps: source index
-    i0 = np.minimum(np.floor(tau).astype(np.int64), j - 2)  # ... steps
-    frac = tau - i0  # ... steps; > 1 only past the last state
+    flat = pos.reshape(-1, m, j, 2)  # L M J 2, L = prod(lead)
+    n = flat.shape[0]
+    t0s = np.broadcast_to(np.asarray(t0_src, dtype=np.float64), lead).reshape(n, 1)  # L 1
+    dts = np.broadcast_to(np.asarray(dt_src, dtype=np.float64), lead).reshape(n, 1)  # L 1
+    ext = np.broadcast_to(np.asarray(extrapolate, dtype=bool), lead).reshape(n, 1)  # L 1
+    tau = np.maximum((t0_dst + dt_dst * np.arange(steps) - t0s) / dts, 0.0)  # L steps: source index
+    i0 = np.minimum(np.floor(tau).astype(np.int64), j - 2)  # L steps
+    frac = tau - i0  # L steps; > 1 only past the last state
     frac = np.where(ext, frac, np.minimum(frac, 1.0))
-    idx = i0[..., None, :, None]  # ... 1 steps 1
-    a = np.take_along_axis(pos, idx, axis=-2)  # ... M steps 2
-    b = np.take_along_axis(pos, idx + 1, axis=-2)  # ... M steps 2
-    return a + frac[..., None, :, None].astype(pos.dtype) * (b - a)  # ... M steps 2
+    rows = np.arange(n)[:, None]  # L 1
+    a = flat[rows, :, i0]  # L steps M 2 (one gather per state index, not per particle)
+    b = flat[rows, :, i0 + 1]  # L steps M 2
+    out = a + frac[..., None, None].astype(pos.dtype) * (b - a)  # L steps M 2
+    return np.ascontiguousarray(out.transpose(0, 2, 1, 3)).reshape(*lead, m, steps, 2)  # ... M steps 2
 
 
 def is_stale(s: BeliefSummary, now: float, max_age: float, offset: float = 0.0) -> bool:

@@ -78,13 +78,16 @@ def test_neighbour_selection_staleness_radius_and_nearest():
     a, b = core.links
     core.accept(a, summary_msg(1, 10.0, (2.0, 0.0)), 10.0)
     core.accept(b, summary_msg(2, 10.0, (1.0, 0.0)), 10.0)
+    assert core.select_neighbours(10.5, (0.0, 0.0))[0] == []  # no neighbourhood yet
+    assert core.update_neighbourhood(10.5, (0.0, 0.0)) == ([1, 2], [])
     sums, _, stale = core.select_neighbours(10.5, (0.0, 0.0))
     assert [s.robot_id for s in sums] == [2, 1] and stale == [False, False]  # nearest first
-    assert len(core.select_neighbours(10.5, (4.5, 0.0))[0]) == 2  # robot 2 is 3.5 m away: within the hysteresis
-    assert [s.robot_id for s in core.select_neighbours(10.5, (4.8, 0.0))[0]] == [1]  # 3.8 m: it left
+    assert core.update_neighbourhood(10.5, (4.5, 0.0)) == ([], [])  # robot 2 is 3.5 m away: within the hysteresis
+    assert core.update_neighbourhood(10.5, (4.8, 0.0)) == ([], [2])  # 3.8 m: it left
+    assert [s.robot_id for s in core.select_neighbours(10.5, (4.8, 0.0))[0]] == [1]
     assert core.near == {1} and (b.joined, b.left, a.joined, a.left) == (1, 1, 1, 0)
-    assert [s.robot_id for s in core.select_neighbours(10.5, (3.4, 0.0))[0]] == [1, 2]  # 2.4 m: back in
-    core.update_neighbourhood(10.5, (0.0, 0.0))
+    assert core.update_neighbourhood(10.5, (3.4, 0.0)) == ([2], [])  # 2.4 m: back in
+    assert core.update_neighbourhood(10.5, (0.0, 0.0)) == ([], [])
     assert core.select_neighbours(11.2, (0.0, 0.0))[0] == []  # 1.2 s old: stale, absent
     a.offset = 0.5  # the neighbour's clock runs 0.5 s ahead: its t0 = 10.0 is 9.5 in ours
     b.offset = -0.5
@@ -95,9 +98,11 @@ def test_neighbour_selection_staleness_radius_and_nearest():
     a, b = core.links
     core.accept(a, summary_msg(1, 10.0, (2.0, 0.0)), 10.0)
     core.accept(b, summary_msg(2, 10.0, (1.0, 0.0)), 10.0)
+    core.update_neighbourhood(11.2, (0.0, 0.0))
     sums, _, stale = core.select_neighbours(11.2, (0.0, 0.0))
     assert [s.robot_id for s in sums] == [2] and stale == [True]  # predicted, and only the nearest
-    assert core.select_neighbours(10.0 + 3 * 1.0 + DT * T + 0.01, (0.0, 0.0))[0] == []  # too old to predict
+    core.update_neighbourhood(10.0 + 3 * 1.0 + DT * T + 0.01, (0.0, 0.0))  # too old to predict: no member
+    assert core.near == set() and core.select_neighbours(10.0 + 3 * 1.0 + DT * T + 0.01, (0.0, 0.0))[0] == []
 
 
 def test_control_step_shifts_by_the_elapsed_steps():
@@ -120,10 +125,12 @@ def test_iterate_uses_the_selected_neighbours_and_publishes_their_ids():
     first = core.iterate(10.0, (0.0, 0.0))
     assert first.seq == 1 and first.neighbour_ids.tolist() == [] and first.log_in.shape == (0, N)
     core.accept(core.links[1], summary_msg(2, 10.0, (0.3, 0.0)), 10.0)  # within the collision radius
+    assert core.iterate(10.1, (0.0, 0.0)).neighbour_ids.tolist() == []  # not in the neighbourhood until ...
+    core.update_neighbourhood(10.1, (0.0, 0.0))  # ... the next control step's update
     s = core.iterate(10.1, (0.0, 0.0))
-    assert s.seq == 2 and s.neighbour_ids.tolist() == [2] and s.log_in.shape == (1, N)
+    assert s.seq == 3 and s.neighbour_ids.tolist() == [2] and s.log_in.shape == (1, N)
     assert (s.log_in < 0).any()  # the neighbour is close: its message is not flat
-    assert s.positions.shape == (N, T + 1, 2) and core.iterations == 2
+    assert s.positions.shape == (N, T + 1, 2) and core.iterations == 3
 
 
 def test_finish_step_counts_missed_deadlines_and_updates_the_plan():
@@ -187,3 +194,23 @@ def test_command_stats_known_answers():
     for _ in range(5):
         still.add(np.zeros(2))
     assert still.report() == {"command_accel_rms": None, "command_jerk_rms": None}
+
+
+def test_neighbourhood_distance_is_the_closest_approach_over_the_horizon():
+    """A robot 2.5 m away heading straight for us is near (it comes within 1 m over the horizon); one 1.2 m away
+    driving alongside at our speed is not (radius 1 m); with no plan of ours yet, our position is held."""
+    core = make_core(radius=1.0, hysteresis=0.0)
+    a, b = core.links
+    k = np.arange(T + 1, dtype=np.float32)[:, None]  # T+1 1
+    towards = np.array([2.5, 0.0], np.float32) + k * np.array([-0.4, 0.0], np.float32)  # 2.5 m -> 0.5 m
+    alongside = np.array([0.0, 1.2], np.float32) + k * np.array([0.1, 0.0], np.float32)
+    for link, path in ((a, towards), (b, alongside)):
+        msg = summary_msg(link.id, 10.0, (0.0, 0.0))
+        msg["positions"] = np.broadcast_to(path, (N, T + 1, 2)).copy()
+        assert core.accept(link, msg, 10.0)
+    assert core.update_neighbourhood(10.0, (0.0, 0.0)) == ([1], [])  # our position held: robot 2 stays 1.2 m off
+    assert a.distance == pytest.approx(0.5) and b.distance == pytest.approx(1.2)
+    ours = np.zeros((T + 1, 2)) + k * np.array([0.1, 0.0])  # our plan: alongside robot 2, away from robot 1
+    core.plan = (ours, 10.0)
+    core.update_neighbourhood(10.0, (0.0, 0.0))
+    assert b.distance == pytest.approx(1.2) and a.distance == pytest.approx(np.hypot(*(towards[-1] - ours[-1])))

@@ -175,3 +175,19 @@ def test_decentralized_equals_centralized(backend):
         wrong, _ = planner.robot_step(_slice(state, s, others), no_div)
         differs |= not np.allclose(wrong.controls[0], new.controls[s], atol=1e-5)
     assert differs
+
+
+def test_mean_path_is_the_mean_of_the_aligned_particles():
+    """The neighbourhood's cheap mean plan (interpolated mean trajectory) equals the mean of `align` over the
+    particles: before t0, on a state, between states, past the horizon."""
+    rng = np.random.default_rng(3)
+    s = sm.BeliefSummary(
+        1, 1, 10.0, 0.25, rng.normal(size=(6, 5, 2)).astype(np.float32), np.zeros(6, np.float32),
+        np.zeros((0, 6), np.float32), np.zeros(0, np.int64),
+    )  # fmt: skip
+    times = np.array([9.0, 10.0, 10.3, 10.75, 10.99, 30.0])
+    got = s.mean_path_at(times)
+    for t, row in zip(times, got, strict=True):
+        want = sm.align(s.positions, s.t0, s.dt, t, s.dt, 1).mean(0)[0]
+        np.testing.assert_allclose(row, want, atol=1e-6)
+        np.testing.assert_allclose(s.position_now(t), want, atol=1e-6)

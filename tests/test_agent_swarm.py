@@ -91,7 +91,7 @@ def test_links_appear_when_robots_meet_and_go_when_they_part(tmp_path):
         assert a["neighbourhood"] == [], why
         assert a["missed_deadlines"] == 0, why
         assert a["traffic"]["received_per_s"] > 0 and a["cpu_fraction"] > 0 and a["rss_mb"] > 50, why
-    # while apart each saw the other at one summary per 0.5 s; together, at 4 Hz x 3 iterations
+    # while apart each saw the other at one summary per second; together, at 4 Hz x 3 iterations
     assert all(a["traffic"]["received_per_s"] < 9 for a in result["agents"]), why
 
 
