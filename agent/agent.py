@@ -68,6 +68,9 @@ class Agent:
         self.clients: dict[int, BridgeClient] = {}  # neighbour id -> connected client
         self.rates: dict[int, float] = {}  # neighbour id -> throttle (ms) of its belief subscription (0: full rate)
         self._retuning: set[asyncio.Task] = set()
+        self._link_tasks: dict[int, asyncio.Task] = {}  # neighbour id -> its connection task
+        self.discovered: dict[int, Any] = {}  # robot id -> bridge.discovery.DiscoveredRobot (comm.discover)
+        self._discovery: list[Any] = []  # announcer, browser, their AsyncZeroconf
         self._stop = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self.server = BridgeServer(
@@ -160,6 +163,11 @@ class Agent:
             "sent_bytes": sent["sent_bytes"],
             "received": sum(ln.received for ln in self.links),
         }
+        if self.config.comm.discover:
+            out["discovered"] = [
+                {"id": r.id, "url": r.url, "version": r.version, "auth": r.auth, "usable": r.compatible}
+                for r in sorted(self.discovered.values(), key=lambda r: r.id)
+            ]
         out["last_command"] = list(self.robot.last_command)
         out["stop_reason"] = self.robot.stop_reason
         return out
@@ -231,6 +239,73 @@ class Agent:
         while True:
             await self._sync_clock(link)
             await asyncio.sleep(self.config.comm.clock_sync_period)
+
+    def _start_link(self, link: Link) -> None:
+        self._link_tasks[link.id] = asyncio.create_task(self._link_task(link), name=f"agent-link-{link.id}")
+
+    def _drop_link(self, robot_id: int) -> None:
+        """Stop talking to a neighbour and forget it (a discovered robot that went away or moved)."""
+        task = self._link_tasks.pop(robot_id, None)
+        if task is not None:
+            task.cancel()
+        client = self.clients.pop(robot_id, None)
+        if client is not None:
+            closing = asyncio.create_task(client.close(), name=f"agent-unlink-{robot_id}")
+            self._retuning.add(closing)
+            closing.add_done_callback(self._retuning.discard)
+        self.rates.pop(robot_id, None)
+        self.core.remove_link(robot_id)
+
+    def _discovered(self, robot: Any, present: bool) -> None:
+        """A robot appeared, changed or went on the network (comm.discover). Configured neighbours (config or
+        fleet file) keep their URL; a robot that speaks another protocol version is listed, not used."""
+        if robot.id == self.config.robot_id or any(nb.id == robot.id for nb in self.config.neighbours):
+            return
+        link = next((ln for ln in self.links if ln.id == robot.id), None)
+        if not present:
+            if self.discovered.get(robot.id) == robot:
+                del self.discovered[robot.id]
+                if link is not None:
+                    log.info("robot %d at %s went away", robot.id, robot.url)
+                    self._drop_link(robot.id)
+            return
+        self.discovered[robot.id] = robot
+        if not robot.compatible:
+            log.warning("robot %d at %s is listed but not used: %s", robot.id, robot.url, robot.why_not)
+            if link is not None:
+                self._drop_link(robot.id)
+            return
+        if link is not None and link.url == robot.url:
+            return
+        if link is not None:
+            self._drop_link(robot.id)
+        log.info("discovered robot %d at %s", robot.id, robot.url)
+        self._start_link(self.core.add_link(robot.id, robot.url))
+
+    async def _start_discovery(self) -> None:
+        from zeroconf.asyncio import AsyncZeroconf
+
+        from bridge.discovery import Announcer, Browser, announce_addresses
+
+        addresses = announce_addresses(self.config.bridge_host)
+        zc = AsyncZeroconf()
+        announcer = Announcer(self.config.robot_id, self.server.port, addresses, auth=self.config.token is not None)
+        browser = Browser(self._discovered)
+        self._discovery = [announcer, browser, zc]
+        await announcer.start(zc)
+        await browser.start(zc)
+        log.info("announcing robot %d on %s (mDNS); browsing for others", self.config.robot_id, ", ".join(addresses))
+
+    async def _stop_discovery(self) -> None:
+        if not self._discovery:
+            return
+        announcer, browser, zc = self._discovery
+        self._discovery = []
+        with contextlib.suppress(Exception):
+            await browser.close()
+            await announcer.close()
+        with contextlib.suppress(Exception):
+            await zc.async_close()
 
     async def _sync_clock(self, link: Link) -> None:
         client = self.clients.get(link.id)
@@ -336,15 +411,20 @@ class Agent:
             (log.info if report.compiled == 0 else log.warning)("%s", report.describe(took))
         await self.server.start()
         for ln in self.links:
-            self._tasks.append(asyncio.create_task(self._link_task(ln), name=f"agent-link-{ln.id}"))
+            self._start_link(ln)
+        if self.config.comm.discover:
+            await self._start_discovery()
         self._tasks.append(asyncio.create_task(self._planner_loop(), name="agent-planner"))
         self._tasks.append(asyncio.create_task(self._tracker_loop(), name="agent-tracker"))
 
     async def close(self) -> None:
         self.robot.stop("agent shutdown")
-        for t in [*self._tasks, *self._retuning]:
+        await self._stop_discovery()
+        tasks = [*self._tasks, *self._link_tasks.values(), *self._retuning]
+        for t in tasks:
             t.cancel()
-        await asyncio.gather(*self._tasks, *self._retuning, return_exceptions=True)
+        await asyncio.gather(*tasks, return_exceptions=True)
+        self._link_tasks.clear()
         self._tasks.clear()
         for client in self.clients.values():
             with contextlib.suppress(Exception):

@@ -36,6 +36,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     ag.add_argument("--config", required=True, metavar="FILE", help="agent config (TOML); see docs/agent.md")
+    ag.add_argument(
+        "--fleet",
+        metavar="FILE",
+        help="fleet file (TOML, [[robot]] id, url): every other robot in it is a neighbour; the config's own "
+        "[[neighbours]] override the fleet's entry of the same id",
+    )
     ag.add_argument("--sim", type=_start, metavar="X,Y[,THETA]", help="simulate the MBot in-process at this start")
     ag.add_argument("--sim-seed", type=int, default=0, help="seed of the simulated MBot")
     ag.add_argument("--record", metavar="PATH", help="record this process's LCM traffic to an LCM log")
@@ -103,6 +109,13 @@ def _agent(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     logging.getLogger("websockets").setLevel(max(logging.WARNING, logging.getLogger().level))
     config = load_config(args.config)
+    if args.fleet is not None:
+        from agent.fleet import apply_fleet, read_fleet
+
+        fleet = read_fleet(args.fleet)
+        if config.robot_id not in fleet.by_id():
+            logging.getLogger("agent").warning("robot %d is not in %s", config.robot_id, args.fleet)
+        config = apply_fleet(config, fleet)
     return asyncio.run(
         run_agent(config, sim_start=args.sim, record=args.record, ready_file=args.ready_file, sim_seed=args.sim_seed)
     )

@@ -202,18 +202,21 @@ class CommSettings:
     radius: float = field(default=3.0, metadata=checked(_positive()))  # m: farther robots are not neighbours
     hysteresis: float = field(default=0.5, metadata=checked(_nonneg()))  # m: a neighbour leaves beyond radius + this
     max_neighbours: int = field(
-        default=0, metadata=checked(_int_in(0))
-    )  # keep the k nearest (0: all within the radius)
+        default=6, metadata=checked(_int_in(0))
+    )  # keep the k nearest (0: all within the radius); bounds the work per robot whatever the swarm's size
     # s between two belief summaries from a robot outside the neighbourhood (its bridge throttles them; enough
     # to see it come near); 0: every robot's summaries at full rate
-    far_period: float = field(default=1.0, metadata=checked(_nonneg(hi=60.0)))
-    # publish the belief summary after every SVBP iteration, or once per control step (after its last iteration)
-    publish: str = field(default="iteration", metadata=checked(_one_of(PUBLISH_MODES)))
+    far_period: float = field(default=2.0, metadata=checked(_nonneg(hi=60.0)))
+    # publish the belief summary once per control step (after its last iteration), or after every SVBP iteration
+    # (3x the messages; the neighbours plan on their own clocks, so most intermediate summaries were never used)
+    publish: str = field(default="step", metadata=checked(_one_of(PUBLISH_MODES)))
     max_summary_age: float = field(default=1.0, metadata=checked(_positive()))  # s: older summaries are stale
     stale_policy: str = field(
         default="absent", metadata=checked(_one_of(STALE_POLICIES))
     )  # or "predict" (extrapolate the last plan)
     clock_sync_period: float = field(default=5.0, metadata=checked(_positive()))  # s between `time` calls
+    # announce this robot over mDNS (_steinswarm._tcp) and take every robot found so as a neighbour
+    discover: bool = field(default=False, metadata=checked(_bool))
     # Fault injection on received beliefs (loopback experiments only): extra delay (s) and drop probability.
     inject_latency: float = field(default=0.0, metadata=checked(_nonneg()))
     inject_drop: float = field(default=0.0, metadata=checked(_nonneg(hi=1.0)))

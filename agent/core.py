@@ -262,6 +262,19 @@ class AgentCore:
         nd = sm.neighbour_data(self.config.robot_id, sums, self.t0, c.dt, c.horizon, offsets, predict)
         return nd, [s.robot_id for s in sums]
 
+    def add_link(self, robot_id: int, url: str) -> Link:
+        """A new neighbour (a discovered robot); outside the neighbourhood until the next update."""
+        if robot_id == self.config.robot_id or any(ln.id == robot_id for ln in self.links):
+            raise AgentError(f"robot {robot_id} is this robot or already a neighbour")
+        link = Link(robot_id, url)
+        self.links.append(link)
+        return link
+
+    def remove_link(self, robot_id: int) -> None:
+        """Forget a neighbour (a robot that went away): no longer planned with."""
+        self.links = [ln for ln in self.links if ln.id != robot_id]
+        self.near = self.near - {robot_id}
+
     # ------------------------------------------------------------------ planning
 
     def _row(self, point: Point) -> np.ndarray:

@@ -28,8 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from agent.config import AgentConfig, CommSettings, Neighbour, PlannerSettings, config_to_toml
+from agent.config import AgentConfig, CommSettings, PlannerSettings, config_to_toml
 from agent.errors import AgentError
+from agent.fleet import Fleet, FleetEntry, fleet_to_toml
 from agent.metrics import GOAL_TOLERANCE, metrics, run_line
 from agent.monitor import Monitor
 from agent.scene import SwarmScene
@@ -50,15 +51,21 @@ def free_ports(n: int) -> list[int]:
     return ports
 
 
+def swarm_fleet(scene: SwarmScene, ports: list[int], starts: list[tuple[float, float, float]]) -> Fleet:
+    """The loopback swarm's fleet: robot i on 127.0.0.1:ports[i] starting at starts[i], the scene's bounds."""
+    robots = tuple(FleetEntry(i, f"ws://127.0.0.1:{ports[i]}", starts[i]) for i in range(len(ports)))
+    return Fleet(robots, tuple(scene.bounds))
+
+
 def agent_configs(
     scene: SwarmScene, ports: list[int], token: str, planner: PlannerSettings, comm: CommSettings
 ) -> list[AgentConfig]:
-    """Every robot's config: its simulated bus, goal and loopback port, all others as neighbours, and the shared
-    planner and comm settings (checked like a TOML config: the dataclasses check their fields)."""
+    """Every robot's config: its simulated bus, goal and loopback port, and the shared planner and comm settings
+    (checked like a TOML config: the dataclasses check their fields). No neighbours: the agents read them from
+    the fleet file (`swarm_fleet`)."""
     n = len(scene.starts)
     out = []
     for i in range(n):
-        nbs = tuple(Neighbour(j, f"ws://127.0.0.1:{ports[j]}") for j in range(n) if j != i)
         out.append(
             AgentConfig(
                 robot_id=i,
@@ -67,7 +74,6 @@ def agent_configs(
                 token=token,
                 autostart=False,
                 bridge_port=ports[i],
-                neighbours=nbs,
                 planner=planner,
                 comm=comm,
                 obstacles=tuple(scene.obstacles),
@@ -87,6 +93,7 @@ class Proc:
 
 
 def spawn_agent(cfg: AgentConfig, start: tuple[float, float, float], run_dir: Path) -> Proc:
+    """Start `steinswarm agent --sim` for `cfg` (its config written to run_dir, with run_dir/fleet.toml)."""
     i = cfg.robot_id
     cfg_path = run_dir / f"robot{i}.toml"
     cfg_path.write_text(config_to_toml(cfg))
@@ -101,6 +108,8 @@ def spawn_agent(cfg: AgentConfig, start: tuple[float, float, float], run_dir: Pa
         "agent",
         "--config",
         str(cfg_path),
+        "--fleet",
+        str(run_dir / "fleet.toml"),
         "--sim=" + ",".join(f"{v:.6f}" for v in start),  # "=": a start may begin with "-"
         "--sim-seed",
         str(i),
@@ -226,6 +235,7 @@ async def run_swarm(
     for s, g in zip(scene.starts, scene.goals, strict=True):
         starts.append((s[0], s[1], math.atan2(g[1] - s[1], g[0] - s[0])))
     goals = {i: tuple(scene.goals[i]) for i in range(n)}
+    (run_dir / "fleet.toml").write_text(fleet_to_toml(swarm_fleet(scene, ports, starts)))
     warm_kernels(progress)  # once here, so that the agents load the compiled kernels instead of each compiling them
     procs = [spawn_agent(c, st, run_dir) for c, st in zip(cfgs, starts, strict=True)]
     monitor = Monitor({i: f"ws://127.0.0.1:{ports[i]}" for i in range(n)}, token)

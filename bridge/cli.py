@@ -63,6 +63,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sp.set_defaults(handler=_run(_pub))
 
     sp = sub.add_parser(
+        "discover",
+        help="list the robots announcing themselves on this network (mDNS, _steinswarm._tcp)",
+        description=(
+            "Browse the local network for robots whose agent runs with comm.discover = true and print each one's "
+            "id, bridge URL, protocol version and whether commanding needs the token. A robot that speaks another "
+            "protocol version is listed and marked as not usable. Discovery never replaces the token."
+        ),
+    )
+    sp.add_argument("--timeout", type=float, default=3.0, help="seconds to listen for answers (default 3)")
+    sp.add_argument("--json", action="store_true", help="print the robots as JSON")
+    sp.set_defaults(handler=_run(_discover))
+
+    sp = sub.add_parser(
         "serve",
         help="run a standalone bridge (optionally exposing an MBot's LCM channels as topics)",
         description=(
@@ -261,6 +274,30 @@ async def _pub(args: argparse.Namespace) -> int:
             sent += 1
             await asyncio.sleep(1.0 / args.rate)
         print(f"published {sent} messages to {args.topic}")
+    return 0
+
+
+async def _discover(args: argparse.Namespace) -> int:
+    from bridge.discovery import discover
+    from steinswarm.errors import CommandLineError
+
+    if not args.timeout > 0:
+        raise CommandLineError(f"--timeout must be > 0, got {args.timeout}")
+    robots, errors = await discover(args.timeout)
+    if args.json:
+        rows = [
+            {"id": r.id, "url": r.url, "version": r.version, "auth": r.auth, "usable": r.compatible, "name": r.name}
+            for r in robots
+        ]
+        print(json.dumps(rows, indent=2))
+        return 0
+    if not robots:
+        print(f"no robots answered within {args.timeout:g} s")
+    for r in robots:
+        note = "" if r.compatible else f"  NOT USABLE: {r.why_not}"
+        print(f"robot {r.id}  {r.url}  protocol {r.version}  {'token needed' if r.auth else 'no token'}{note}")
+    for name, why in errors.items():
+        print(f"skipped {name}: {why}", file=sys.stderr)
     return 0
 
 

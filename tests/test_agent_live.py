@@ -101,7 +101,7 @@ async def test_bad_beliefs_are_dropped_and_counted():
         goal=(1.0, 0.0),
         neighbours=(Neighbour(1, fake.url),),
         lcm_url="memq://x",
-        comm=CommSettings(far_period=0.0),  # every message at full rate, not one per second until it is near
+        comm=CommSettings(far_period=0.0),  # every message at full rate, not one per 2 s until it is near
     )
     agent, _, close = await _run_agent(cfg)
     try:

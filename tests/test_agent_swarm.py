@@ -91,8 +91,8 @@ def test_links_appear_when_robots_meet_and_go_when_they_part(tmp_path):
         assert a["neighbourhood"] == [], why
         assert a["missed_deadlines"] == 0, why
         assert a["traffic"]["received_per_s"] > 0 and a["cpu_fraction"] > 0 and a["rss_mb"] > 50, why
-    # while apart each saw the other at one summary per second; together, at 4 Hz x 3 iterations
-    assert all(a["traffic"]["received_per_s"] < 9 for a in result["agents"]), why
+    # while apart each saw the other at one summary per 2 s; together, at 4 Hz
+    assert all(a["traffic"]["received_per_s"] < 3.5 for a in result["agents"]), why
 
 
 def test_three_robot_swarm_via_cli(tmp_path):
