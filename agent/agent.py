@@ -283,12 +283,10 @@ class Agent:
         self._start_link(self.core.add_link(robot.id, robot.url))
 
     async def _start_discovery(self) -> None:
-        from zeroconf.asyncio import AsyncZeroconf
-
-        from bridge.discovery import Announcer, Browser, announce_addresses
+        from bridge.discovery import Announcer, Browser, announce_addresses, start_zeroconf
 
         addresses = announce_addresses(self.config.bridge_host)
-        zc = AsyncZeroconf()
+        zc = start_zeroconf()
         announcer = Announcer(self.config.robot_id, self.server.port, addresses, auth=self.config.token is not None)
         browser = Browser(self._discovered)
         self._discovery = [announcer, browser, zc]
@@ -301,11 +299,11 @@ class Agent:
             return
         announcer, browser, zc = self._discovery
         self._discovery = []
-        with contextlib.suppress(Exception):
-            await browser.close()
-            await announcer.close()
-        with contextlib.suppress(Exception):
-            await zc.async_close()
+        for step in (announcer.close, browser.close, zc.async_close):  # the goodbye first: others drop us at once
+            try:
+                await step()
+            except Exception as exc:  # shutting down: log, go on with the rest
+                log.warning("closing discovery: %s: %s", type(exc).__name__, exc)
 
     async def _sync_clock(self, link: Link) -> None:
         client = self.clients.get(link.id)

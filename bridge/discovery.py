@@ -127,6 +127,17 @@ def announce_addresses(host: str) -> list[str]:
     return [addr]
 
 
+def start_zeroconf() -> Any:
+    """An `AsyncZeroconf` on every interface of this network namespace; DiscoveryError when it cannot start (no
+    interface with an IPv4 address, sockets refused)."""
+    from zeroconf.asyncio import AsyncZeroconf
+
+    try:
+        return AsyncZeroconf()
+    except (RuntimeError, OSError) as exc:
+        raise DiscoveryError(f"cannot start mDNS: {exc}") from exc
+
+
 class Announcer:
     """Announces one robot's bridge until `close()`."""
 
@@ -137,10 +148,9 @@ class Announcer:
 
     async def start(self, zc: Any | None = None) -> None:
         from zeroconf import NonUniqueNameException, ServiceInfo
-        from zeroconf.asyncio import AsyncZeroconf
 
         self._own = zc is None
-        self._zc = zc or AsyncZeroconf()
+        self._zc = zc or start_zeroconf()
         self._info = ServiceInfo(
             SERVICE_TYPE,
             service_name(self.robot_id),
@@ -148,16 +158,16 @@ class Announcer:
             properties=txt_record(self.robot_id, self.auth),
             parsed_addresses=self.addresses,
         )
-        try:
-            await self._zc.async_register_service(self._info)
+        try:  # zeroconf hands back a task that ends once the name is probed and announced
+            await (await self._zc.async_register_service(self._info))
         except NonUniqueNameException:
             raise DiscoveryError(f"another robot on this network already announces robot id {self.robot_id}") from None
 
     async def close(self) -> None:
         if self._zc is None:
             return
-        with contextlib.suppress(Exception):
-            await self._zc.async_unregister_service(self._info)
+        with contextlib.suppress(Exception):  # the goodbye packets: the others drop this robot at once
+            await (await self._zc.async_unregister_service(self._info))
         if self._own:
             await self._zc.async_close()
         self._zc = None
@@ -176,10 +186,10 @@ class Browser:
         self._tasks: set[asyncio.Task] = set()
 
     async def start(self, zc: Any | None = None) -> None:
-        from zeroconf.asyncio import AsyncServiceBrowser, AsyncZeroconf
+        from zeroconf.asyncio import AsyncServiceBrowser
 
         self._own = zc is None
-        self._zc = zc or AsyncZeroconf()
+        self._zc = zc or start_zeroconf()
         self._browser = AsyncServiceBrowser(self._zc.zeroconf, SERVICE_TYPE, handlers=[self._changed])
 
     def _changed(self, zeroconf: Any, service_type: str, name: str, state_change: Any) -> None:
@@ -247,5 +257,6 @@ __all__ = [
     "discover",
     "robot_from_service",
     "service_name",
+    "start_zeroconf",
     "txt_record",
 ]
