@@ -4,15 +4,17 @@ Sender side, per publish: `summary.encode` + the bridge's msgpack publish frame 
 shared by every subscriber (`BridgeServer.publish` caches the frame per codec). Receiver side, per message: the
 client's frame parsing (`ClientSession.receive`: msgpack, array maps back to numpy, reply checks) + `summary.decode`
 (every key, shape, dtype, NaN check) - what a neighbour subscription's callback does before the core keeps it.
-Then the bytes per second one robot sends at 4 Hz x 3 iterations, fully connected vs. with a neighbourhood of k
-robots at full rate and the rest throttled (`comm.max_neighbours`, `comm.far_period`).
+Then what one robot sends per second: fully connected with a summary after every one of 3 iterations at 4 Hz (the
+old exchange), and with the defaults (the k = `comm.max_neighbours` nearest at full rate, one summary per control
+step; the others one per `comm.far_period`), and what encoding and decoding them costs.
 
-    PYTHONPATH=. python benchmarks/bench_messages.py [--particles 50] [--horizon 10] [--k 4] [--repeat 5000]
+    PYTHONPATH=. python benchmarks/bench_messages.py [--particles 50] [--horizon 10] [--k 6] [--repeat 5000]
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import platform
 import time
 
@@ -53,10 +55,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--particles", type=int, default=50)
     ap.add_argument("--horizon", type=int, default=10)
-    ap.add_argument("--k", type=int, default=4, help="neighbours in the summary's log_in (its neighbourhood)")
+    ap.add_argument("--k", type=int, default=6, help="neighbourhood size (and rows of the summary's log_in)")
     ap.add_argument("--repeat", type=int, default=5000)
-    ap.add_argument("--rate", type=float, default=12.0, help="summaries published per second (4 Hz x 3)")
-    ap.add_argument("--far-period", type=float, default=0.5, help="s between two summaries to a far robot")
+    ap.add_argument("--far-period", type=float, default=2.0, help="s between two summaries to a far robot")
     args = ap.parse_args()
     s = make_summary(args.particles, args.horizon, args.k)
 
@@ -81,14 +82,22 @@ def main() -> None:
     print(f"encode (once per publish, all subscribers): median {enc[0]:.1f} us, p90 {enc[1]:.1f} us")
     print(f"receive + decode + validate (per subscriber): median {dec[0]:.1f} us, p90 {dec[1]:.1f} us")
     print()
-    print("| robots | full-rate peers | sent per robot [msg/s] | sent per robot [KB/s] | encode+decode CPU [% core] |")
+    print("| robots | exchange | summaries sent per robot [/s] | KB/s per robot | encode + decode [% core] |")
     print("|---|---|---|---|---|")
     for n in (4, 8, 16, 32):
-        for k in sorted({n - 1, min(args.k, n - 1)}, reverse=True):
-            far = (n - 1 - k) / args.far_period
-            msgs = args.rate * k + far
-            cpu = (args.rate * enc[0] + msgs * dec[0]) / 1e6 * 100  # one encode per publish, one decode per message
-            print(f"| {n} | {k} | {msgs:.0f} | {msgs * len(frame) / 1000:.0f} | {cpu:.1f} |")
+        for name, rate, k, far_period in (
+            ("all, every iteration", 12.0, n - 1, math.inf),
+            (
+                f"{min(args.k, n - 1)} nearest, once per step, others every {args.far_period:g} s",
+                4.0,
+                args.k,
+                args.far_period,
+            ),
+        ):
+            k = min(k, n - 1)
+            msgs = rate * k + (n - 1 - k) / far_period
+            cpu = (rate * enc[0] + msgs * dec[0]) / 1e6 * 100  # one encode per publish, one decode per message
+            print(f"| {n} | {name} | {msgs:.0f} | {msgs * len(frame) / 1000:.0f} | {cpu:.2f} |")
 
 
 if __name__ == "__main__":
