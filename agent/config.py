@@ -204,6 +204,7 @@ class CommSettings:
     max_neighbours: int = field(
         default=6, metadata=checked(_int_in(0))
     )  # keep the k nearest (0: all within the radius); bounds the work per robot whatever the swarm's size
+    rank_margin: float = field(default=0.1, metadata=checked(_nonneg()))  # m: a member ranks this much nearer
     # s between two belief summaries from a robot outside the neighbourhood (its bridge throttles them; enough
     # to see it come near); 0: every robot's summaries at full rate
     far_period: float = field(default=2.0, metadata=checked(_nonneg(hi=60.0)))

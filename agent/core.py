@@ -246,7 +246,7 @@ class AgentCore:
             gap = s.mean_path_at(times + ln.offset) - ours  # T+1 2
             ln.distance = float(np.sqrt(np.min(gap[:, 0] ** 2 + gap[:, 1] ** 2)))
             distances[ln.id] = ln.distance
-        new = select_neighbourhood(distances, self.near, c.radius, c.hysteresis, c.max_neighbours)
+        new = select_neighbourhood(distances, self.near, c.radius, c.hysteresis, c.max_neighbours, c.rank_margin)
         joined, left = changes(self.near, new)
         self.near = new
         for ln in self.links:

@@ -6,8 +6,10 @@ when a robot hovers at the edge of the radius:
 
 - a robot joins when it is within `radius` (distance <= radius);
 - a member stays until it is farther than `radius + hysteresis`;
-- with `max_neighbours` = k > 0 the k nearest candidates are kept, where a member counts as `hysteresis` nearer
-  than it is, so a newcomer displaces a member only when it is nearer by more than the margin;
+- with `max_neighbours` = k > 0 the k nearest candidates are kept, where a member counts as `rank_margin` nearer
+  than it is, so a newcomer displaces a member only when it is nearer by more than that margin (smaller than
+  the radius hysteresis: in a crowd every distance is under a metre, and a robot on a collision course must be
+  able to displace one that merely passes close);
 - a robot without a usable summary (none yet, or too old even to predict) has no distance and is no member.
 
 Ties are broken by robot id, so the selection is a function of its inputs alone.
@@ -24,18 +26,20 @@ def select_neighbourhood(
     radius: float,
     hysteresis: float = 0.0,
     max_neighbours: int = 0,
+    rank_margin: float = 0.0,
 ) -> frozenset[int]:
     """The new neighbourhood: robot ids out of `distances` (id -> distance in m, only the robots whose position is
     known), given the `current` members. See the module docstring for the rules."""
-    if radius <= 0 or hysteresis < 0 or max_neighbours < 0:
+    if radius <= 0 or hysteresis < 0 or max_neighbours < 0 or rank_margin < 0:
         raise ValueError(
-            f"radius must be > 0, hysteresis >= 0, max_neighbours >= 0; got {radius}, {hysteresis}, {max_neighbours}"
+            "radius must be > 0, hysteresis >= 0, max_neighbours >= 0, rank_margin >= 0; got "
+            f"{radius}, {hysteresis}, {max_neighbours}, {rank_margin}"
         )
     ranked = []
     for rid, d in distances.items():
         member = rid in current
         if d <= radius or (member and d <= radius + hysteresis):
-            ranked.append((d - hysteresis if member else d, rid))
+            ranked.append((d - rank_margin if member else d, rid))
     ranked.sort()
     if max_neighbours:
         ranked = ranked[:max_neighbours]

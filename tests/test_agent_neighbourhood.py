@@ -28,10 +28,11 @@ def test_a_robot_hovering_at_the_edge_does_not_flap():
 def test_k_nearest_with_hysteresis_on_the_ranking():
     d = {1: 1.0, 2: 2.0, 3: 1.8, 4: 0.5}
     assert select_neighbourhood(d, set(), 3.0, 0.5, max_neighbours=2) == {4, 1}
-    # members 1 and 2 rank 0.5 and 1.5; robot 3 at 1.8 does not displace robot 2 at 2.0 ...
-    assert select_neighbourhood({1: 1.0, 2: 2.0, 3: 1.8}, {1, 2}, 3.0, 0.5, max_neighbours=2) == {1, 2}
+    # members 1 and 2 rank 0.7 and 1.7 (margin 0.3); robot 3 at 1.8 does not displace robot 2 at 2.0 ...
+    assert select_neighbourhood({1: 1.0, 2: 2.0, 3: 1.8}, {1, 2}, 3.0, 0.5, 2, rank_margin=0.3) == {1, 2}
     # ... but it does once it is nearer by more than the margin
-    assert select_neighbourhood({1: 1.0, 2: 2.0, 3: 1.4}, {1, 2}, 3.0, 0.5, max_neighbours=2) == {1, 3}
+    assert select_neighbourhood({1: 1.0, 2: 2.0, 3: 1.6}, {1, 2}, 3.0, 0.5, 2, rank_margin=0.3) == {1, 3}
+    assert select_neighbourhood({1: 1.0, 2: 2.0, 3: 1.8}, {1, 2}, 3.0, 0.5, 2) == {1, 3}  # no margin: plain nearest
     # equal distances: the lower id wins, every time
     assert select_neighbourhood({5: 1.0, 3: 1.0, 9: 1.0}, set(), 3.0, 0.0, max_neighbours=2) == {3, 5}
     assert select_neighbourhood(d, set(), 3.0, 0.5, max_neighbours=0) == {1, 2, 3, 4}  # 0: no cap
@@ -39,6 +40,6 @@ def test_k_nearest_with_hysteresis_on_the_ranking():
 
 def test_changes_and_bad_arguments():
     assert changes({1, 2, 3}, {2, 3, 4, 5}) == ([4, 5], [1])
-    for args in ((0.0, 0.5, 0), (3.0, -0.1, 0), (3.0, 0.5, -1)):
+    for args in ((0.0, 0.5, 0), (3.0, -0.1, 0), (3.0, 0.5, -1), (3.0, 0.5, 1, -0.1)):
         with pytest.raises(ValueError, match="radius must be > 0"):
             select_neighbourhood({1: 1.0}, set(), *args)
