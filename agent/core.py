@@ -79,7 +79,7 @@ class Link:
     sync_samples: deque = field(default_factory=lambda: deque(maxlen=8))
     used: bool = False
     near: bool = False  # in this robot's neighbourhood (full-rate summaries); else the throttled view
-    distance: float | None = None  # m, from our position to its plan's mean position now, at the last selection
+    distance: float | None = None  # m, closest approach of its mean plan to ours over the horizon (last update)
     joined: int = 0  # times it entered the neighbourhood
     left: int = 0  # times it left
 
@@ -238,14 +238,19 @@ class AgentCore:
             ours = sm.interp_path(self.plan[0], self.plan[1], mc.dt, times)  # T+1 2
         else:
             ours = np.broadcast_to(np.asarray(position, dtype=np.float64), (len(times), 2))
-        distances = {}
+        known = []
         for ln in self.links:
             s, ln.distance = ln.latest, None
-            if s is None or now - (s.t0 - ln.offset) > self._predict_window(s):
-                continue
-            gap = s.mean_path_at(times + ln.offset) - ours  # T+1 2
-            ln.distance = float(np.sqrt(np.min(gap[:, 0] ** 2 + gap[:, 1] ** 2)))
-            distances[ln.id] = ln.distance
+            if s is not None and now - (s.t0 - ln.offset) <= self._predict_window(s) and s.horizon == mc.horizon:
+                known.append(ln)
+        distances = {}
+        if known:  # all at once: their mean plans on our grid (L T+1 2), closest approach to ours
+            paths = np.stack([ln.latest.mean_path for ln in known])[:, None]  # L 1 J 2
+            t0s = np.array([ln.latest.t0 - ln.offset for ln in known])  # L, our clock
+            dts = np.array([ln.latest.dt for ln in known])  # L
+            gap = sm.align(paths, t0s, dts, now, mc.dt, mc.horizon + 1)[:, 0] - ours  # L T+1 2
+            for ln, d in zip(known, np.sqrt((gap**2).sum(-1).min(-1)).tolist(), strict=True):
+                ln.distance = distances[ln.id] = d
         new = select_neighbourhood(distances, self.near, c.radius, c.hysteresis, c.max_neighbours, c.rank_margin)
         joined, left = changes(self.near, new)
         self.near = new
