@@ -69,6 +69,7 @@ class Agent:
         self.rates: dict[int, float] = {}  # neighbour id -> throttle (ms) of its belief subscription (0: full rate)
         self._retuning: set[asyncio.Task] = set()
         self._link_tasks: dict[int, asyncio.Task] = {}  # neighbour id -> its connection task
+        self.published = 0  # belief summaries published (each encoded once for all subscribers)
         self.discovered: dict[int, Any] = {}  # robot id -> bridge.discovery.DiscoveredRobot (comm.discover)
         self._discovery: list[Any] = []  # announcer, browser, their AsyncZeroconf
         self._stop = asyncio.Event()
@@ -158,7 +159,7 @@ class Agent:
             nb["throttle_ms"] = self.rates.get(nb["id"])
         sent = self.server.stats()["topics"]["belief"]
         out["traffic"] = {  # belief summaries: published (encoded once each), frames and bytes sent, received
-            "published": self.core.seq,
+            "published": self.published,
             "sent_frames": sent["sent_frames"],
             "sent_bytes": sent["sent_bytes"],
             "received": sum(ln.received for ln in self.links),
@@ -332,6 +333,7 @@ class Agent:
         summary = self.core.iterate(self.clock(), self._position())
         if publish:
             self.server.publish("belief", sm.encode(summary))
+            self.published += 1
 
     async def _initialize(self) -> None:
         self.core.initialize(self.clock(), self._position())

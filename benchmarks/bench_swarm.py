@@ -8,7 +8,7 @@ after each run: the machine may be shared.
 
     PYTHONPATH=. python benchmarks/bench_swarm.py [--robots 4 8 16 32] [--timeout 90] [--out bench_swarm_out]
         [--json FILE] [--iterations I] [comm.* overrides: --radius R --max-neighbours K --far-period S
-        --hysteresis H --publish iteration|step]
+        --hysteresis H --rank-margin M --publish iteration|step --stale-policy absent|predict]
 """
 
 from __future__ import annotations
@@ -25,7 +25,15 @@ from agent.config import CommSettings, PlannerSettings
 from agent.launcher import run_swarm
 from agent.scene import circle_scene
 
-COMM = {"radius": float, "max_neighbours": int, "far_period": float, "hysteresis": float, "publish": str}
+COMM = {
+    "radius": float,
+    "max_neighbours": int,
+    "far_period": float,
+    "hysteresis": float,
+    "rank_margin": float,
+    "publish": str,
+    "stale_policy": str,
+}
 
 
 def row(n: int, result: dict) -> dict:

@@ -93,6 +93,7 @@ def test_links_appear_when_robots_meet_and_go_when_they_part(tmp_path):
         assert a["traffic"]["received_per_s"] > 0 and a["cpu_fraction"] > 0 and a["rss_mb"] > 50, why
     # while apart each saw the other at one summary per 2 s; together, at 4 Hz
     assert all(a["traffic"]["received_per_s"] < 3.5 for a in result["agents"]), why
+    assert all(3.0 < a["traffic"]["published_per_s"] < 4.5 for a in result["agents"]), why  # once per 0.25 s step
 
 
 def test_three_robot_swarm_via_cli(tmp_path):
