@@ -4,13 +4,15 @@ What the robot knows and decides is `agent.core.AgentCore` (pure, tested without
 bytes and time around it. One asyncio process per robot:
 - a `BridgeServer` with the topic `belief` (this robot's summary after every SVBP iteration) and the services
   `goal`, `stop`, `resume` (commanding: they need the token when one is set), `belief`, `plan`, `status`;
-- one `BridgeClient` per configured neighbour, subscribed to its `belief` topic with a callback that only
-  validates and stores the newest summary (never blocking the control loop), plus a periodic `time` call that
-  estimates the clock offset (sender clock - ours, from the lowest-RTT sample);
+- one `BridgeClient` per neighbour (configured, from the fleet file, or discovered over mDNS with
+  `comm.discover`), subscribed to its `belief` topic with a callback that only validates and stores the newest
+  summary (never blocking the control loop), at full rate while the robot is in this one's neighbourhood and
+  throttled to one summary per `comm.far_period` otherwise (re-subscribed in the background when that changes),
+  plus a periodic `time` call that estimates the clock offset (sender clock - ours, from the lowest-RTT sample);
 - the planner loop at `dt`: `planner.init_iterations` initialization iterations when a goal first arrives, then
   per control step a warm-start shift to the measured pose and `planner.iterations` calls of `Planner.robot_step`
   with whatever neighbour summaries are fresh (time-aligned onto this robot's grid), publishing the summary after
-  each;
+  the last (`comm.publish = "step"`) or after each (`"iteration"`);
 - the tracker loop at `tracker.rate_hz`: feed-forward + feedback tracking of the trajectory of the highest-weight
   particle (w = phi * prod_t m_{t->s}, paper Eq. 2) through `MBotInterface.drive_world` (whose deadman zeroes the
   robot if this loop stops commanding or the pose goes stale; the separate `steinswarm watchdog` covers a killed
