@@ -29,8 +29,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "agent",
         help="run the SVBP-MPC agent of one robot (plans with its neighbours over the bridge, drives its MBot)",
         description=(
-            "Run one robot's agent: plans with decentralized SVBP-MPC, exchanges belief summaries with the "
-            "neighbours listed in the config over the websocket bridge, and drives the MBot over LCM "
+            "Run one robot's agent: plans with decentralized SVBP-MPC, exchanges belief summaries over the "
+            "websocket bridge with its neighbours (listed in the config, taken from --fleet, or found on the "
+            "network with comm.discover = true; full rate from the nearest, throttled from the rest), and drives "
+            "the MBot over LCM "
             "(deadman included; run `steinswarm watchdog` next to it on a real robot). Services: goal, stop, "
             "resume (commanding, need the token), belief, plan, status. Ctrl-C or SIGTERM stops the robot."
         ),

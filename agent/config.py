@@ -281,6 +281,11 @@ class AgentConfig:
 
     def __post_init__(self) -> None:
         _check_fields(self)
+        if self.comm.discover and (self.bridge_host in ("localhost", "::1") or self.bridge_host.startswith("127.")):
+            raise ConfigError(
+                f"comm.discover announces this robot, but bridge.host is {self.bridge_host!r} (loopback): other "
+                'robots could not reach it; set bridge.host to "0.0.0.0" or this robot\'s address'
+            )
         seen: set[int] = set()
         for i, nb in enumerate(self.neighbours):
             if nb.id == self.robot_id:

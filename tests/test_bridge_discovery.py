@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from agent.config import AgentConfig, CommSettings
+from agent.config import AgentConfig, CommSettings, ConfigError
 from bridge.discovery import (
     SERVICE_TYPE,
     DiscoveryError,
@@ -70,4 +70,6 @@ def test_a_loopback_bridge_is_not_announced():
     with pytest.raises(DiscoveryError, match=r"bridge\.host '127\.0\.0\.1' is loopback"):
         announce_addresses("127.0.0.1")
     assert announce_addresses("10.77.0.9") == ["10.77.0.9"]
-    assert AgentConfig(robot_id=1, comm=CommSettings(discover=True)).comm.discover is True
+    with pytest.raises(ConfigError, match=r"comm\.discover announces this robot, but bridge\.host is '127\.0\.0\.1'"):
+        AgentConfig(robot_id=1, comm=CommSettings(discover=True))  # the default host is loopback
+    assert AgentConfig(robot_id=1, bridge_host="0.0.0.0", comm=CommSettings(discover=True)).comm.discover
