@@ -4,13 +4,15 @@ What the robot knows and decides is `agent.core.AgentCore` (pure, tested without
 bytes and time around it. One asyncio process per robot:
 - a `BridgeServer` with the topic `belief` (this robot's summary after every SVBP iteration) and the services
   `goal`, `stop`, `resume` (commanding: they need the token when one is set), `belief`, `plan`, `status`;
-- one `BridgeClient` per configured neighbour, subscribed to its `belief` topic with a callback that only
-  validates and stores the newest summary (never blocking the control loop), plus a periodic `time` call that
-  estimates the clock offset (sender clock - ours, from the lowest-RTT sample);
+- one `BridgeClient` per neighbour (configured, from the fleet file, or discovered over mDNS with
+  `comm.discover`), subscribed to its `belief` topic with a callback that only validates and stores the newest
+  summary (never blocking the control loop), at full rate while the robot is in this one's neighbourhood and
+  throttled to one summary per `comm.far_period` otherwise (re-subscribed in the background when that changes),
+  plus a periodic `time` call that estimates the clock offset (sender clock - ours, from the lowest-RTT sample);
 - the planner loop at `dt`: `planner.init_iterations` initialization iterations when a goal first arrives, then
   per control step a warm-start shift to the measured pose and `planner.iterations` calls of `Planner.robot_step`
   with whatever neighbour summaries are fresh (time-aligned onto this robot's grid), publishing the summary after
-  each;
+  the last (`comm.publish = "step"`) or after each (`"iteration"`);
 - the tracker loop at `tracker.rate_hz`: feed-forward + feedback tracking of the trajectory of the highest-weight
   particle (w = phi * prod_t m_{t->s}, paper Eq. 2) through `MBotInterface.drive_world` (whose deadman zeroes the
   robot if this loop stops commanding or the pose goes stale; the separate `steinswarm watchdog` covers a killed
@@ -66,6 +68,12 @@ class Agent:
         self.rng = rng or random.Random(config.planner.seed * 1000 + config.robot_id)
         self.core = AgentCore(config)
         self.clients: dict[int, BridgeClient] = {}  # neighbour id -> connected client
+        self.rates: dict[int, float] = {}  # neighbour id -> throttle (ms) of its belief subscription (0: full rate)
+        self._retuning: set[asyncio.Task] = set()
+        self._link_tasks: dict[int, asyncio.Task] = {}  # neighbour id -> its connection task
+        self.published = 0  # belief summaries published (each encoded once for all subscribers)
+        self.discovered: dict[int, Any] = {}  # robot id -> bridge.discovery.DiscoveredRobot (comm.discover)
+        self._discovery: list[Any] = []  # announcer, browser, their AsyncZeroconf
         self._stop = asyncio.Event()
         self._tasks: list[asyncio.Task] = []
         self.server = BridgeServer(
@@ -150,6 +158,19 @@ class Agent:
             client = self.clients.get(nb["id"])
             nb["connected"] = bool(client is not None and client.connected)
             nb["reconnects"] = 0 if client is None else client.reconnects
+            nb["throttle_ms"] = self.rates.get(nb["id"])
+        sent = self.server.stats()["topics"]["belief"]
+        out["traffic"] = {  # belief summaries: published (encoded once each), frames and bytes sent, received
+            "published": self.published,
+            "sent_frames": sent["sent_frames"],
+            "sent_bytes": sent["sent_bytes"],
+            "received": sum(ln.received for ln in self.links),
+        }
+        if self.config.comm.discover:
+            out["discovered"] = [
+                {"id": r.id, "url": r.url, "version": r.version, "auth": r.auth, "usable": r.compatible}
+                for r in sorted(self.discovered.values(), key=lambda r: r.id)
+            ]
         out["last_command"] = list(self.robot.last_command)
         out["stop_reason"] = self.robot.stop_reason
         return out
@@ -172,6 +193,31 @@ class Agent:
         if link.invalid > before and (link.invalid <= 5 or link.invalid % 100 == 0):
             log.warning("dropped belief (%d so far): %s", link.invalid, link.last_error)
 
+    def _throttle_ms(self, link: Link) -> float:
+        """The belief throttle this robot wants from a neighbour: full rate inside the neighbourhood, one summary
+        per `comm.far_period` outside it (0: full rate for all)."""
+        far = self.config.comm.far_period
+        return 0.0 if link.near or far == 0 else far * 1000.0
+
+    def _retune(self) -> None:
+        """Ask each connected neighbour whose neighbourhood membership changed for its new belief rate (in the
+        background: the control loop never waits for a neighbour)."""
+        for ln in self.links:
+            client, want = self.clients.get(ln.id), self._throttle_ms(ln)
+            if client is None or self.rates.get(ln.id) == want:
+                continue
+            self.rates[ln.id] = want  # also if the request fails: the client re-subscribes with it on reconnect
+            d = "?" if ln.distance is None else f"{ln.distance:.2f} m"
+            log.info("robot %d %s the neighbourhood (%s)", ln.id, "joined" if want == 0 else "left", d)
+            task = asyncio.create_task(self._resubscribe(client, want), name=f"agent-retune-{ln.id}")
+            self._retuning.add(task)
+            task.add_done_callback(self._retuning.discard)
+
+    @staticmethod
+    async def _resubscribe(client: BridgeClient, throttle_ms: float) -> None:
+        with contextlib.suppress(BridgeError):
+            await client.resubscribe("belief", throttle_ms, timeout=1.0)
+
     async def _link_task(self, link: Link) -> None:
         """Connect (retrying), subscribe, then estimate the clock offset periodically. Never raises."""
         delay = 0.2
@@ -179,9 +225,12 @@ class Agent:
             client = BridgeClient(
                 link.url, token=self.config.token, request_timeout=2.0, backoff_initial=0.2, backoff_max=2.0
             )
+            throttle = self._throttle_ms(link)
             try:
                 await client.connect()
-                await client.subscribe("belief", queue_length=1, callback=lambda m, ln=link: self._on_belief(ln, m))
+                await client.subscribe(
+                    "belief", throttle, queue_length=1, callback=lambda m, ln=link: self._on_belief(ln, m)
+                )
             except BridgeError as exc:
                 link.last_error = f"cannot reach robot {link.id}: {exc}"
                 await client.close()
@@ -189,9 +238,75 @@ class Agent:
                 delay = min(2.0, delay * 2)
                 continue
             self.clients[link.id] = client
+            self.rates[link.id] = throttle
         while True:
             await self._sync_clock(link)
             await asyncio.sleep(self.config.comm.clock_sync_period)
+
+    def _start_link(self, link: Link) -> None:
+        self._link_tasks[link.id] = asyncio.create_task(self._link_task(link), name=f"agent-link-{link.id}")
+
+    def _drop_link(self, robot_id: int) -> None:
+        """Stop talking to a neighbour and forget it (a discovered robot that went away or moved)."""
+        task = self._link_tasks.pop(robot_id, None)
+        if task is not None:
+            task.cancel()
+        client = self.clients.pop(robot_id, None)
+        if client is not None:
+            closing = asyncio.create_task(client.close(), name=f"agent-unlink-{robot_id}")
+            self._retuning.add(closing)
+            closing.add_done_callback(self._retuning.discard)
+        self.rates.pop(robot_id, None)
+        self.core.remove_link(robot_id)
+
+    def _discovered(self, robot: Any, present: bool) -> None:
+        """A robot appeared, changed or went on the network (comm.discover). Configured neighbours (config or
+        fleet file) keep their URL; a robot that speaks another protocol version is listed, not used."""
+        if robot.id == self.config.robot_id or any(nb.id == robot.id for nb in self.config.neighbours):
+            return
+        link = next((ln for ln in self.links if ln.id == robot.id), None)
+        if not present:
+            if self.discovered.get(robot.id) == robot:
+                del self.discovered[robot.id]
+                if link is not None:
+                    log.info("robot %d at %s went away", robot.id, robot.url)
+                    self._drop_link(robot.id)
+            return
+        self.discovered[robot.id] = robot
+        if not robot.compatible:
+            log.warning("robot %d at %s is listed but not used: %s", robot.id, robot.url, robot.why_not)
+            if link is not None:
+                self._drop_link(robot.id)
+            return
+        if link is not None and link.url == robot.url:
+            return
+        if link is not None:
+            self._drop_link(robot.id)
+        log.info("discovered robot %d at %s", robot.id, robot.url)
+        self._start_link(self.core.add_link(robot.id, robot.url))
+
+    async def _start_discovery(self) -> None:
+        from bridge.discovery import Announcer, Browser, announce_addresses, start_zeroconf
+
+        addresses = announce_addresses(self.config.bridge_host)
+        zc = start_zeroconf()
+        announcer = Announcer(self.config.robot_id, self.server.port, addresses, auth=self.config.token is not None)
+        browser = Browser(self._discovered)
+        self._discovery = [announcer, browser, zc]
+        await announcer.start(zc)
+        await browser.start(zc)
+        log.info("announcing robot %d on %s (mDNS); browsing for others", self.config.robot_id, ", ".join(addresses))
+
+    async def _stop_discovery(self) -> None:
+        if not self._discovery:
+            return
+        announcer, browser, zc = self._discovery
+        self._discovery = []
+        for step in (announcer.close, browser.close, zc.async_close):  # the goodbye first: others drop us at once
+            try:
+                await step()
+            except Exception as exc:  # shutting down: log, go on with the rest
+                log.warning("closing discovery: %s: %s", type(exc).__name__, exc)
 
     async def _sync_clock(self, link: Link) -> None:
         client = self.clients.get(link.id)
@@ -215,15 +330,18 @@ class Agent:
 
     # ------------------------------------------------------------------ loops
 
-    def iterate(self) -> None:
-        """One SVBP iteration with the neighbours at hand, then publish the summary."""
+    def iterate(self, publish: bool = True) -> None:
+        """One SVBP iteration with the neighbours at hand, then publish the summary (unless `publish` is False)."""
         summary = self.core.iterate(self.clock(), self._position())
-        self.server.publish("belief", sm.encode(summary))
+        if publish:
+            self.server.publish("belief", sm.encode(summary))
+            self.published += 1
 
     async def _initialize(self) -> None:
         self.core.initialize(self.clock(), self._position())
-        for _ in range(max(1, self.mpc_config.init_iterations)):
-            self.iterate()
+        n = max(1, self.mpc_config.init_iterations)
+        for i in range(n):
+            self.iterate(publish=self.config.comm.publish == "iteration" or i == n - 1)
             await asyncio.sleep(0)  # let beliefs in between iterations
 
     async def _planner_loop(self) -> None:
@@ -247,12 +365,14 @@ class Agent:
                 next_tick = loop.time()
             start = time.perf_counter()
             core.control_step(self.clock(), self._position())
-            for _ in range(c.iterations):
-                self.iterate()
+            every = self.config.comm.publish == "iteration"
+            for i in range(c.iterations):
+                self.iterate(publish=every or i == c.iterations - 1)
                 await asyncio.sleep(0)
             arrived = core.arrived_at is not None
             core.finish_step((time.perf_counter() - start) * 1000, self.clock(), self._position())
             self.server.publish("plan", self._plan_msg())
+            self._retune()
             if core.arrived_at is not None and not arrived:
                 log.info("arrived at goal")
 
@@ -293,15 +413,20 @@ class Agent:
             (log.info if report.compiled == 0 else log.warning)("%s", report.describe(took))
         await self.server.start()
         for ln in self.links:
-            self._tasks.append(asyncio.create_task(self._link_task(ln), name=f"agent-link-{ln.id}"))
+            self._start_link(ln)
+        if self.config.comm.discover:
+            await self._start_discovery()
         self._tasks.append(asyncio.create_task(self._planner_loop(), name="agent-planner"))
         self._tasks.append(asyncio.create_task(self._tracker_loop(), name="agent-tracker"))
 
     async def close(self) -> None:
         self.robot.stop("agent shutdown")
-        for t in self._tasks:
+        await self._stop_discovery()
+        tasks = [*self._tasks, *self._link_tasks.values(), *self._retuning]
+        for t in tasks:
             t.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        await asyncio.gather(*tasks, return_exceptions=True)
+        self._link_tasks.clear()
         self._tasks.clear()
         for client in self.clients.values():
             with contextlib.suppress(Exception):

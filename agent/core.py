@@ -25,6 +25,7 @@ from agent import summary as sm
 from agent.config import AgentConfig
 from agent.controller import Tracker
 from agent.errors import AgentError, SummaryError
+from agent.neighbourhood import changes, select_neighbourhood
 from runtime.mpc import MPCConfig, NeighbourData, PlanState, make_planner
 from runtime.problem import CostWeights, Obstacles
 
@@ -77,6 +78,10 @@ class Link:
     rtt: float | None = None
     sync_samples: deque = field(default_factory=lambda: deque(maxlen=8))
     used: bool = False
+    near: bool = False  # in this robot's neighbourhood (full-rate summaries); else the throttled view
+    distance: float | None = None  # m, closest approach of its mean plan to ours over the horizon (last update)
+    joined: int = 0  # times it entered the neighbourhood
+    left: int = 0  # times it left
 
     def add_clock_sample(self, rtt: float, offset: float) -> None:
         """One `time` call: round trip and offset estimate; the lowest-RTT sample of the last 8 is kept, since it
@@ -131,6 +136,7 @@ class AgentCore:
         self.goal: Point | None = config.goal
         self.enabled = config.autostart
         self.links = [Link(nb.id, nb.url) for nb in config.neighbours]
+        self.near: frozenset[int] = frozenset()  # the neighbourhood: ids of the links with full-rate summaries
         self.state: PlanState | None = None
         self.state_ids: list[int] = []  # neighbour ids of state.log_in's rows
         self.t0 = 0.0  # time of the state's first position (our clock)
@@ -193,33 +199,66 @@ class AgentCore:
     def select_neighbours(
         self, now: float, position: Point | None
     ) -> tuple[list[sm.BeliefSummary], list[float], list[bool]]:
-        """Fresh (or, with stale_policy "predict", predictable) summaries of robots within the comm radius of
-        `position` (all when it is None), nearest first, at most `comm.max_neighbours`: (summaries, their clock
-        offsets, which are stale and to be predicted). Marks each link's `used`."""
+        """The neighbours to plan with: fresh (or, with stale_policy "predict", predictable) summaries of the robots
+        in the neighbourhood (`update_neighbourhood`, once per control step), nearest first: (summaries, their
+        clock offsets, which are stale and to be predicted). With `position` None (unknown) every usable summary
+        is taken (at most `comm.max_neighbours`). Marks each link's `used`."""
         c = self.config.comm
         chosen = []
         for ln in self.links:
             ln.used = False
             s = ln.latest
-            if s is None:
+            if s is None or (position is not None and not ln.near):
                 continue
             age = now - (s.t0 - ln.offset)
             stale = age > c.max_summary_age
-            if stale and (c.stale_policy == "absent" or age > 3 * c.max_summary_age + s.dt * s.horizon):
+            if stale and (c.stale_policy == "absent" or age > self._predict_window(s)):
                 continue
-            if position is not None:
-                d = float(np.linalg.norm(s.position_now(now + ln.offset) - np.asarray(position)))
-                if d > c.radius:
-                    continue
-            else:
-                d = 0.0
-            chosen.append((d, ln, stale))
-        chosen.sort(key=lambda x: x[0])
-        if c.max_neighbours:
+            chosen.append((0.0 if position is None else ln.distance, ln.id, ln, stale))
+        chosen.sort(key=lambda x: x[:2])
+        if position is None and c.max_neighbours:
             chosen = chosen[: c.max_neighbours]
-        for _, ln, _ in chosen:
+        for *_, ln, _ in chosen:
             ln.used = True
-        return [ln.latest for _, ln, _ in chosen], [ln.offset for _, ln, _ in chosen], [st for _, _, st in chosen]
+        return [ln.latest for *_, ln, _ in chosen], [ln.offset for *_, ln, _ in chosen], [x[3] for x in chosen]
+
+    def _predict_window(self, s: sm.BeliefSummary) -> float:
+        """s: how old a summary may get and still be extrapolated (3 x max age + its horizon)."""
+        return 3 * self.config.comm.max_summary_age + s.dt * s.horizon
+
+    def update_neighbourhood(self, now: float, position: Point) -> tuple[list[int], list[int]]:
+        """Recompute the neighbourhood (`agent.neighbourhood.select_neighbourhood`: comm radius with hysteresis,
+        the k nearest). A robot's distance is the closest approach over the horizon (`now + k dt`) of its mean
+        plan to ours (our tracked plan, or `position` held before there is one): a robot heading for us counts
+        as near before it is, one driving alongside as far as it will stay. Links with no summary or one too old
+        to predict are no members. Returns (joined, left) and counts them on the links."""
+        c, mc = self.config.comm, self.mpc_config
+        times = now + mc.dt * np.arange(mc.horizon + 1)  # T+1, our clock
+        if self.plan is not None:
+            ours = sm.interp_path(self.plan[0], self.plan[1], mc.dt, times)  # T+1 2
+        else:
+            ours = np.broadcast_to(np.asarray(position, dtype=np.float64), (len(times), 2))
+        known = []
+        for ln in self.links:
+            s, ln.distance = ln.latest, None
+            if s is not None and now - (s.t0 - ln.offset) <= self._predict_window(s) and s.horizon == mc.horizon:
+                known.append(ln)
+        distances = {}
+        if known:  # all at once: their mean plans on our grid (L T+1 2), closest approach to ours
+            paths = np.stack([ln.latest.mean_path for ln in known])[:, None]  # L 1 J 2
+            t0s = np.array([ln.latest.t0 - ln.offset for ln in known])  # L, our clock
+            dts = np.array([ln.latest.dt for ln in known])  # L
+            gap = sm.align(paths, t0s, dts, now, mc.dt, mc.horizon + 1)[:, 0] - ours  # L T+1 2
+            for ln, d in zip(known, np.sqrt((gap**2).sum(-1).min(-1)).tolist(), strict=True):
+                ln.distance = distances[ln.id] = d
+        new = select_neighbourhood(distances, self.near, c.radius, c.hysteresis, c.max_neighbours, c.rank_margin)
+        joined, left = changes(self.near, new)
+        self.near = new
+        for ln in self.links:
+            ln.near = ln.id in new
+            ln.joined += ln.id in joined
+            ln.left += ln.id in left
+        return joined, left
 
     def neighbour_data(self, now: float, position: Point | None) -> tuple[NeighbourData, list[int]]:
         """The selected neighbours' summaries time-aligned onto this robot's grid, with the divide-out."""
@@ -227,6 +266,19 @@ class AgentCore:
         c = self.mpc_config
         nd = sm.neighbour_data(self.config.robot_id, sums, self.t0, c.dt, c.horizon, offsets, predict)
         return nd, [s.robot_id for s in sums]
+
+    def add_link(self, robot_id: int, url: str) -> Link:
+        """A new neighbour (a discovered robot); outside the neighbourhood until the next update."""
+        if robot_id == self.config.robot_id or any(ln.id == robot_id for ln in self.links):
+            raise AgentError(f"robot {robot_id} is this robot or already a neighbour")
+        link = Link(robot_id, url)
+        self.links.append(link)
+        return link
+
+    def remove_link(self, robot_id: int) -> None:
+        """Forget a neighbour (a robot that went away): no longer planned with."""
+        self.links = [ln for ln in self.links if ln.id != robot_id]
+        self.near = self.near - {robot_id}
 
     # ------------------------------------------------------------------ planning
 
@@ -240,6 +292,7 @@ class AgentCore:
         self.t0 = now
         self.state = self.planner.init(self._row(position), self._row(self.goal), self.rng, neighbour_slots=0)
         self.state_ids = []
+        self.update_neighbourhood(now, position)
 
     def iterate(self, now: float, position: Point | None) -> sm.BeliefSummary:
         """One SVBP iteration with the neighbours at hand; returns this robot's new summary (to publish)."""
@@ -266,7 +319,9 @@ class AgentCore:
 
     def control_step(self, now: float, position: Point) -> int:
         """Warm start for a new control step: shift by the number of dt since the state's first position (at most
-        the horizon), re-roll from `position` (and towards a new goal); returns the steps shifted."""
+        the horizon), re-roll from `position` (and towards a new goal), and update the neighbourhood; returns the
+        steps shifted."""
+        self.update_neighbourhood(now, position)
         c = self.mpc_config
         steps = min(max(round((now - self.t0) / c.dt), 0), c.horizon)
         goal = self._row(self.goal) if self._goal_changed else None
@@ -320,12 +375,17 @@ class AgentCore:
             "distance_to_goal": dist,
             "seq": self.seq,
             "initialized": self.plan is not None,
+            "neighbourhood": sorted(self.near),
             "neighbours": [
                 {
                     "id": ln.id,
                     "url": ln.url,
                     "summary_age_s": None if ln.latest is None else now - (ln.latest.t0 - ln.offset),
                     "used": ln.used,
+                    "near": ln.near,
+                    "distance": ln.distance,
+                    "joined": ln.joined,
+                    "left": ln.left,
                     "received": ln.received,
                     "invalid": ln.invalid,
                     "injected_drops": ln.injected_drops,
