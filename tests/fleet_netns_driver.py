@@ -95,11 +95,34 @@ async def run(token: str, n: int, timeout: float) -> dict:
         t_end = time.time()
         after = await monitor.poll()
         await monitor.close()
+        view = await view_discover()  # while the foreign robot is still announced
     finally:
         await fake.async_close()
     tracks = {i: np.array(monitor.tracks[i], dtype=float).reshape(-1, 3) for i in robots}
     result, _, _ = metrics(tracks, goals, t_start, t_end)
-    return {"listing": listing, "ready": ready, "before": before, "after": after, "robots": result}
+    return {
+        "listing": listing, "ready": ready, "before": before, "after": after, "robots": result,
+        "view": view,
+    }  # fmt: skip
+
+
+async def view_discover() -> dict:
+    """`steinswarm view --discover`: the robots it found, as its `scene` service lists them, and what it said."""
+    from bridge.client import BridgeClient
+
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "steinswarm", "view", "--discover", "2", "--port", "0", "--host", "127.0.0.1",
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+    )  # fmt: skip
+    try:
+        line = (await asyncio.wait_for(proc.stdout.readline(), 60)).decode()
+        url = line.split()[1].replace("http://", "ws://").rstrip("/")
+        async with BridgeClient(url) as client:
+            scene = await client.call("scene")
+    finally:
+        proc.terminate()
+        _, err = await proc.communicate()
+    return {"line": line.strip(), "scene": scene, "stderr": err.decode()}
 
 
 async def gone(token: str, url: str, robot_id: int, timeout: float = 30.0) -> dict:

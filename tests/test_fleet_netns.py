@@ -136,6 +136,11 @@ def test_three_robots_on_a_lan_discover_each_other_and_cross(lan, tmp_path):
         for rob in out["robots"]:
             assert rob["reached"] and not rob["collided"], why
         assert "listed but not used: it speaks bridge protocol 99" in (tmp_path / "robot0.log").read_text()
+        # `steinswarm view --discover` serves the three robots it found, and says why it left the foreign one out
+        view = out["view"]
+        assert "3 robot(s)" in view["line"], view
+        assert sorted(r["url"] for r in view["scene"]["robots"]) == [f"ws://10.77.0.{11 + i}:9090" for i in range(N)]
+        assert "robot 99" in view["stderr"] and "listed but not used" in view["stderr"], view["stderr"]
 
         # a robot that goes away (SIGTERM: it unannounces) is dropped by the others without a restart
         procs[2].send_signal(signal.SIGTERM)

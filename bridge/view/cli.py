@@ -62,6 +62,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     vw.add_argument("urls", nargs="*", metavar="URL", help="robot bridge URLs (ws://host:port, host:port or host)")
     vw.add_argument("--fleet", metavar="FILE", help="fleet file (TOML): [[robot]] entries with id and url")
+    vw.add_argument(
+        "--discover",
+        type=float,
+        nargs="?",
+        const=3.0,
+        metavar="SECONDS",
+        help="find the robots on the LAN over mDNS (agents with comm.discover = true), browsing SECONDS (default 3) "
+        "before serving; robots of another bridge protocol are listed and left out; commands still need the token",
+    )
     vw.add_argument("--replay", metavar="DIR", help="replay a finished `steinswarm swarm` run from its --out folder")
     vw.add_argument("--host", default="127.0.0.1", help="address to serve the page on (default 127.0.0.1)")
     vw.add_argument("--port", type=int, default=8080, help="port of the page and its websocket (default 8080, 0 = any)")
@@ -84,9 +93,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _view(args: argparse.Namespace) -> int:
     import asyncio
 
-    sources = sum(bool(s) for s in (args.urls, args.fleet, args.replay))
+    sources = sum(bool(s) for s in (args.urls, args.fleet, args.replay, args.discover is not None))
     if sources != 1:
-        raise CommandLineError("give robot URLs, --fleet FILE or --replay DIR (exactly one of them)")
+        raise CommandLineError("give robot URLs, --fleet FILE, --discover or --replay DIR (exactly one of them)")
     if not 0 <= args.port <= 65535:
         raise CommandLineError(f"--port must be 0 to 65535, got {args.port}")
     token = os.environ.get(args.token_env) or None
@@ -98,9 +107,34 @@ def _view(args: argparse.Namespace) -> int:
         replay = Replay.load(args.replay)
     elif args.fleet:
         robots = list(load_fleet(args.fleet))
+    elif args.discover is not None:
+        robots = asyncio.run(_discovered(args.discover))
     else:
         robots = [(None, url) for url in args.urls]
     return asyncio.run(_serve(robots, args, token, replay))
+
+
+async def _discovered(seconds: float) -> list[tuple[int | None, str]]:
+    """`(id, url)` of the usable robots that answered over mDNS within `seconds`; the others are named on stderr."""
+    import sys
+
+    from bridge.discovery import discover
+
+    if not seconds > 0:
+        raise CommandLineError(f"--discover must be a number of seconds > 0, got {seconds:g}")
+    found, errors = await discover(seconds)
+    for r in found:
+        if not r.compatible:
+            print(f"view: robot {r.id} at {r.url} listed but not used: {r.why_not}", file=sys.stderr)
+    for name, why in errors.items():
+        print(f"view: skipped {name}: {why}", file=sys.stderr)
+    robots: list[tuple[int | None, str]] = [(r.id, r.url) for r in found if r.compatible]
+    if not robots:
+        raise CommandLineError(
+            f"--discover: no usable robot answered within {seconds:g} s (agents announce themselves with "
+            "comm.discover = true; mDNS must reach this host)"
+        )
+    return robots
 
 
 async def _serve(robots, args, token, replay) -> int:  # type: ignore[no-untyped-def]
