@@ -38,6 +38,7 @@ import numpy as np
 from agent import summary as sm
 from agent.config import AgentConfig
 from agent.core import AgentCore, Link, mpc_config
+from agent.errors import AgentError
 from agent.metrics import ROBOT_RADIUS
 from bridge.client import BridgeClient, ConnectionLost
 from bridge.protocol import BridgeError, Schema
@@ -115,7 +116,11 @@ class Agent:
         s.add_service("status", lambda args: self.status(), description="mode, neighbours, loop timing")
 
     def _svc_goal(self, args: dict[str, Any]) -> dict[str, Any]:
-        goal = self.core.set_goal(args["x"], args["y"])
+        try:
+            goal = self.core.set_goal(args["x"], args["y"])
+        except AgentError as exc:  # a goal outside the arena, in an obstacle or not finite: refused, said why
+            log.warning("goal refused: %s", exc)
+            raise ServiceError(str(exc)) from None
         log.info("new goal (%.3f, %.3f)", *goal)
         return {"goal": list(goal)}
 

@@ -98,6 +98,15 @@ def _point(v: Any, key: str) -> tuple[float, float]:
     return (_float(v[0], f"{key}[0]"), _float(v[1], f"{key}[1]"))
 
 
+def _bounds(v: Any, key: str) -> tuple[float, float, float, float]:
+    if not isinstance(v, list | tuple) or len(v) != 4:
+        raise ConfigError(f"{key} must be a list of four numbers [x_min, x_max, y_min, y_max], got {v!r}")
+    b = tuple(_float(x, f"{key}[{i}]") for i, x in enumerate(v))
+    if not (b[0] < b[1] and b[2] < b[3]):
+        raise ConfigError(f"{key} must have x_min < x_max and y_min < y_max, got {list(b)}")
+    return b  # type: ignore[return-value]
+
+
 def _optional(check: Check) -> Check:
     return lambda v, k: None if v is None else check(v, k)
 
@@ -265,6 +274,8 @@ class AgentConfig:
     robot_id: int = field(metadata=checked(_int_in(0)))
     lcm_url: str = field(default=DEFAULT_LCM_URL, metadata=checked(_str))
     goal: tuple[float, float] | None = field(default=None, metadata=checked(_optional(_point)))
+    # the room the robot may drive in, [x_min, x_max, y_min, y_max] (m): goals outside it are refused; None: no check
+    arena: tuple[float, float, float, float] | None = field(default=None, metadata=checked(_optional(_bounds)))
     token: str | None = field(default=None, metadata=checked(_optional(_str)))
     autostart: bool = field(default=True, metadata=checked(_bool))
     bridge_host: str = field(default="127.0.0.1", metadata=checked(_str, key="bridge.host"))

@@ -25,6 +25,7 @@ from agent import summary as sm
 from agent.config import AgentConfig
 from agent.controller import Tracker
 from agent.errors import AgentError, SummaryError
+from agent.metrics import ROBOT_RADIUS
 from agent.neighbourhood import changes, select_neighbourhood
 from runtime.mpc import MPCConfig, NeighbourData, PlanState, make_planner
 from runtime.problem import CostWeights, Obstacles
@@ -133,6 +134,8 @@ class AgentCore:
         self.tracker = Tracker(
             gain=config.tracker.gain, max_speed=config.max_speed, goal_tolerance=config.tracker.goal_tolerance
         )
+        if config.goal is not None:
+            self.check_goal(*config.goal)  # a config whose goal lies outside its own arena is refused at start
         self.goal: Point | None = config.goal
         self.enabled = config.autostart
         self.links = [Link(nb.id, nb.url) for nb in config.neighbours]
@@ -153,7 +156,35 @@ class AgentCore:
 
     # ------------------------------------------------------------------ commands and mode
 
+    def check_goal(self, x: float, y: float) -> None:
+        """Refuse (AgentError, saying why) a goal that is not finite, outside the arena (the robot's centre must
+        stay a radius inside it) or within a radius of an obstacle."""
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise AgentError(f"goal ({x}, {y}) is not finite")
+        r = ROBOT_RADIUS
+        if self.config.arena is not None:
+            x0, x1, y0, y1 = self.config.arena
+            if not (x0 + r <= x <= x1 - r and y0 + r <= y <= y1 - r):
+                raise AgentError(
+                    f"goal ({x:g}, {y:g}) is outside the arena: the robot's centre must stay within x {x0 + r:.2f} "
+                    f"to {x1 - r:.2f} and y {y0 + r:.2f} to {y1 - r:.2f} m"
+                )
+        for o in self.config.obstacles:
+            dx, dy = abs(x - o.center[0]), abs(y - o.center[1])
+            if o.shape == "circle":
+                inside = math.hypot(dx, dy) < o.radius + r
+            else:
+                qx, qy = dx - o.size[0] / 2, dy - o.size[1] / 2
+                inside = math.hypot(max(qx, 0.0), max(qy, 0.0)) + min(max(qx, qy), 0.0) < r
+            if inside:
+                raise AgentError(
+                    f"goal ({x:g}, {y:g}) is within the robot's radius ({r} m) of the {o.shape} at "
+                    f"({o.center[0]:g}, {o.center[1]:g})"
+                )
+
     def set_goal(self, x: float, y: float) -> Point:
+        """Set a new goal (checked: `check_goal`)."""
+        self.check_goal(float(x), float(y))
         self.goal = (float(x), float(y))
         self._goal_changed = True
         self.arrived_at = None

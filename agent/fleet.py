@@ -177,11 +177,13 @@ def fleet_to_toml(fleet: Fleet) -> str:
 
 
 def apply_fleet(config: AgentConfig, fleet: Fleet) -> AgentConfig:
-    """The config with every other robot of the fleet as a neighbour; the config's own `[[neighbours]]` override
-    the fleet's entry of the same id (and add robots the fleet lacks)."""
+    """The config with every other robot of the fleet as a neighbour and the fleet's arena; the config's own
+    `[[neighbours]]` override the fleet's entry of the same id (and add robots the fleet lacks), its own `arena`
+    the fleet's."""
     own = {nb.id: nb for nb in config.neighbours}
     nbs = [own.pop(r.id, None) or Neighbour(r.id, r.url) for r in fleet.robots if r.id != config.robot_id]
-    return replace(config, neighbours=(*nbs, *own.values()))
+    arena = config.arena if config.arena is not None else fleet.arena  # the config's own arena overrides
+    return replace(config, neighbours=(*nbs, *own.values()), arena=arena)
 
 
 __all__ = [

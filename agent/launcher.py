@@ -77,6 +77,7 @@ def agent_configs(
                 planner=planner,
                 comm=comm,
                 obstacles=tuple(scene.obstacles),
+                arena=tuple(scene.bounds),
             )
         )
     return out

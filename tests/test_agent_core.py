@@ -214,3 +214,32 @@ def test_neighbourhood_distance_is_the_closest_approach_over_the_horizon():
     core.plan = (ours, 10.0)
     core.update_neighbourhood(10.0, (0.0, 0.0))
     assert b.distance == pytest.approx(1.2) and a.distance == pytest.approx(np.hypot(*(towards[-1] - ours[-1])))
+
+
+def test_goal_checks_known_answers():
+    """check_goal: inside the arena by at least the robot's radius, not within a radius of a rectangle or circle,
+    finite; a config whose own goal breaks them is refused at start."""
+    from agent.config import ObstacleSpec
+    from agent.errors import AgentError
+
+    obstacles = (
+        ObstacleSpec("rectangle", (1.0, 0.0), size=(0.4, 0.4)),
+        ObstacleSpec("circle", (-1.0, 0.0), radius=0.2),
+    )
+    core = AgentCore(AgentConfig(robot_id=0, arena=(-1.5, 1.5, -1.5, 1.5), obstacles=obstacles))
+    for ok in [(0.0, 0.0), (1.39, 1.39), (1.0, 0.31), (1.31, 0.0), (-1.0, 0.31), (0.0, -1.39)]:
+        core.check_goal(*ok)
+    for bad, why in [
+        ((1.41, 0.0), "outside the arena"),
+        ((0.0, -1.45), "outside the arena"),
+        ((1.0, 0.29), "rectangle at"),  # 0.09 m from the box's face
+        ((1.0, 0.0), "rectangle at"),  # inside it
+        ((1.22, 0.22), "rectangle at"),  # 0.028 m from its corner
+        ((-1.0, 0.29), "circle at"),
+        ((float("inf"), 0.0), "not finite"),
+    ]:
+        with pytest.raises(AgentError, match=why):
+            core.check_goal(*bad)
+    assert AgentCore(AgentConfig(robot_id=0, goal=(5.0, 5.0))).goal == (5.0, 5.0)  # no arena: no bound
+    with pytest.raises(AgentError, match="outside the arena"):
+        AgentCore(AgentConfig(robot_id=0, goal=(5.0, 5.0), arena=(-1.5, 1.5, -1.5, 1.5)))

@@ -12,7 +12,7 @@ import pytest
 from agent import summary as sm
 from agent.agent import Agent
 from agent.config import AgentConfig, Neighbour
-from bridge.client import BridgeClient, RequestRefused
+from bridge.client import BridgeClient, RequestRefused, ServiceFailed
 from bridge.server import BridgeServer
 from hw.lcm_adapter import LcmAdapter
 from hw.robot import MBotInterface, RobotConfig
@@ -157,3 +157,28 @@ async def test_stale_policy():
                 assert predict == [True]
         finally:
             await close()
+
+
+async def test_goals_outside_the_arena_or_in_an_obstacle_are_refused():
+    """The goal service refuses a goal outside the arena (with the robot's radius), inside an obstacle or not
+    finite, saying why; the robot keeps its goal and an accepted goal still works."""
+    from agent.config import ObstacleSpec
+
+    box = ObstacleSpec("rectangle", (1.0, 0.0), size=(0.4, 0.4))
+    cfg = AgentConfig(
+        robot_id=0, bridge_port=0, token="t", goal=(0.5, 0.5), lcm_url="memq://arena", arena=(-1.5, 1.5, -1.5, 1.5),
+        obstacles=(box,),
+    )  # fmt: skip
+    agent, _sim, close = await _run_agent(cfg)
+    try:
+        async with BridgeClient(agent.server.url, token="t") as op:
+            with pytest.raises(ServiceFailed, match=r"outside the arena: the robot's centre must stay within x -1.40"):
+                await op.call("goal", {"x": 1e9, "y": 0.0})
+            with pytest.raises(ServiceFailed, match=r"within the robot's radius \(0.1025 m\) of the rectangle"):
+                await op.call("goal", {"x": 1.25, "y": 0.1})
+            with pytest.raises(RequestRefused, match="expected a finite number"):  # the bridge's schema, first
+                await op.call("goal", {"x": float("nan"), "y": 0.0})
+            assert agent.goal == (0.5, 0.5)
+            assert await op.call("goal", {"x": -1.0, "y": 1.0}) == {"goal": [-1.0, 1.0]}
+    finally:
+        await close()

@@ -464,7 +464,7 @@ def test_replay_of_a_run_folder(tmp_path):
 @pytest.mark.parametrize(
     ("argv", "fleet", "text"),
     [
-        (["view"], None, "give robot URLs, --fleet FILE or --replay DIR (exactly one of them)"),
+        (["view"], None, "give robot URLs, --fleet FILE, --discover or --replay DIR (exactly one of them)"),
         (["view", "ws://a", "--replay", "x"], None, "exactly one of them"),
         (["view", "--fleet", "F"], "[[robot]]\nid = 1\n", "robot[0].url must be a bridge URL"),
         (["view", "--fleet", "F"], "[[robot]]\nid = -1\nurl = 'ws://a'\n", "robot[0].id must be a non-negative"),
