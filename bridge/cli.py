@@ -265,8 +265,8 @@ async def _pub(args: argparse.Namespace) -> int:
     msg = json.loads(args.msg)
     async with _client(args) as client:
         if args.rate is None:
-            await client.publish(args.topic, msg)
-            print(f"published to {args.topic}")
+            note = await client.publish(args.topic, msg)
+            print(f"published to {args.topic}" + (f" ({note})" if note else ""))
             return 0
         sent = 0
         while args.count is None or sent < args.count:

@@ -273,10 +273,14 @@ class BridgeClient:
         sub.throttle_rate = throttle_rate
         await self._request(p.to_frame(p.Subscribe(topic, throttle_rate, sub.queue_length)), timeout)
 
-    async def publish(self, topic: str, msg: Any, *, wait: bool = True, timeout: float | None = None) -> None:
-        """Publish to a writable topic; with wait=True, await the server's acknowledgement (or its error)."""
+    async def publish(self, topic: str, msg: Any, *, wait: bool = True, timeout: float | None = None) -> str | None:
+        """Publish to a writable topic; with wait=True, await the server's acknowledgement (or its error) and
+        return its warning, if it published with one (e.g. a velocity clamped to the robot's limit), else None."""
         if wait:
-            await self._request(p.to_frame(p.Publish(topic, msg)), timeout)
+            reply = await self._request(p.to_frame(p.Publish(topic, msg)), timeout)
+            if isinstance(reply, p.Status) and reply.level == "warning":
+                return reply.msg
+            return None
         else:
             await self._send(p.encode(p.to_frame(p.Publish(topic, msg))))
             self._expect_strays()  # a refusal comes back as a status without id

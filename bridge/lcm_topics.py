@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import importlib
 import logging
+import math
 import time
 from dataclasses import dataclass
 from types import ModuleType
@@ -135,9 +136,10 @@ class LcmTopics:
         return on_message
 
     def _writer(self, channel: str, cls: type):
-        def on_publish(msg: dict[str, Any]) -> None:
+        def on_publish(msg: dict[str, Any]) -> str | None:
+            note = None
             if cls.__name__ == "twist2D_t":
-                self._check_twist(msg, channel)
+                msg, note = self._clamp_twist(msg, channel)
             out = cls()
             for key, value in msg.items():
                 setattr(out, key, value)
@@ -145,15 +147,25 @@ class LcmTopics:
             self.lc.publish(channel, out.encode())
             if channel == "MBOT_VEL_CMD":
                 self._arm_deadman(cls, moving=any(msg[k] != 0.0 for k in ("vx", "vy", "wz")))
+            if note is not None:
+                log.warning("%s", note)
+            return note  # the session answers the publisher with this warning instead of "ok"
 
         return on_publish
 
-    def _check_twist(self, msg: dict[str, Any], channel: str) -> None:
-        for key, limit in (("vx", self.limits.max_speed), ("vy", self.limits.max_speed)):
+    def _clamp_twist(self, msg: dict[str, Any], channel: str) -> tuple[dict[str, Any], str | None]:
+        """The twist with each component clamped to its limit (a robot told to go too fast goes at the limit, not
+        on with its previous command), and a note saying what was clamped (None when nothing was)."""
+        out, clamped = dict(msg), []
+        for key, limit, unit in (
+            ("vx", self.limits.max_speed, "m/s"),
+            ("vy", self.limits.max_speed, "m/s"),
+            ("wz", self.limits.max_turn, "rad/s"),
+        ):
             if abs(msg[key]) > limit:
-                raise p.ProtocolError(f"msg for {channel}: {key} is {msg[key]} m/s, limit is {limit} m/s")
-        if abs(msg["wz"]) > self.limits.max_turn:
-            raise p.ProtocolError(f"msg for {channel}: wz is {msg['wz']} rad/s, limit is {self.limits.max_turn} rad/s")
+                out[key] = math.copysign(limit, msg[key])
+                clamped.append(f"{key} {msg[key]:g} {unit} clamped to {out[key]:g} {unit} (the limit)")
+        return out, (f"msg for {channel}: {'; '.join(clamped)}" if clamped else None)
 
     def _arm_deadman(self, cls: type, moving: bool) -> None:
         if self._deadman is not None:

@@ -370,6 +370,9 @@ class Session:
         if inspect.isawaitable(result):
             self.in_flight += 1
             return [Pending(result, "publish", req.topic, req.id, codec)]
+        if isinstance(result, str):  # published, with a note for the publisher (e.g. a clamped command)
+            self._status(codec, result, req.id, "warning")
+            return []
         self._ok(codec, req.id)
         return []
 

@@ -330,9 +330,10 @@ async def test_raw_json_client_against_lcm_topics():
             assert (await jrpc(ws, {"op": "auth", "token": "k", "id": 2}))["msg"] == "ok"
             assert (await jrpc(ws, cmd))["msg"] == "ok"
             too_fast = await jrpc(ws, {**cmd, "msg": {"vx": 3.0, "vy": 0.0, "wz": 0.0}})
-            assert too_fast["msg"] == "msg for MBOT_VEL_CMD: vx is 3.0 m/s, limit is 1.0 m/s"
+            assert too_fast["level"] == "warning"  # published at the limit, and said so (level info shows it)
+            assert too_fast["msg"] == "msg for MBOT_VEL_CMD: vx 3 m/s clamped to 1 m/s (the limit)"
             await asyncio.sleep(UNIT)
-        assert [(c.vx, c.vy, c.wz) for c in commands[:1]] == [(pytest.approx(0.2), 0.0, 0.0)]
+        assert [(c.vx, c.vy, c.wz) for c in commands[:2]] == [(pytest.approx(0.2), 0.0, 0.0), (1.0, 0.0, 0.0)]
     finally:
         topics.close()
 

@@ -95,8 +95,6 @@ async def test_lcm_channels_as_topics(msgs):
 
         with pytest.raises(RequestRefused, match="not authenticated"):
             await reader.publish("MBOT_VEL_CMD", {"vx": 0.1, "vy": 0.0, "wz": 0.0})
-        with pytest.raises(RequestRefused, match=r"vx is 3\.0 m/s, limit is 1\.0 m/s"):
-            await driver.publish("MBOT_VEL_CMD", {"vx": 3.0, "vy": 0.0, "wz": 0.0})
         with pytest.raises(RequestRefused, match="wz is nan"):
             await driver.publish("MBOT_VEL_CMD", {"vx": 0.0, "vy": 0.0, "wz": float("nan")})
         with pytest.raises(RequestRefused, match="missing field 'wz'"):
@@ -111,9 +109,18 @@ async def test_lcm_channels_as_topics(msgs):
         await wait_for(lambda: len(commands) == 2, timeout=40 * UNIT)
         assert (commands[1].vx, commands[1].vy, commands[1].wz) == (0.0, 0.0, 0.0)
 
-        await driver.publish("MBOT_VEL_CMD", {"vx": 0.1, "vy": 0.0, "wz": 0.0})
+        # Too fast: published at the limit (not refused: the robot must not drive on with its previous command),
+        # and the publisher is told what was clamped.
+        note = await driver.publish("MBOT_VEL_CMD", {"vx": 3.0, "vy": -2.0, "wz": 9.0})
+        assert note == (
+            "msg for MBOT_VEL_CMD: vx 3 m/s clamped to 1 m/s (the limit); vy -2 m/s clamped to -1 m/s (the limit); "
+            "wz 9 rad/s clamped to 5 rad/s (the limit)"
+        )
         await wait_for(lambda: len(commands) == 3)
+        assert (commands[2].vx, commands[2].vy, commands[2].wz) == (1.0, -1.0, 5.0)
+        assert await driver.publish("MBOT_VEL_CMD", {"vx": 0.1, "vy": 0.0, "wz": 0.0}) is None  # within: plain ok
+        await wait_for(lambda: len(commands) == 4)
         topics.close()  # shutdown while moving: zero twist at once
-        assert len(commands) == 3  # not handled any more on the loop: read what LCM queued
+        assert len(commands) == 4  # not handled any more on the loop: read what LCM queued
         lc.handle_timeout(int(20 * UNIT * 1000))
-        assert commands[3].vx == 0.0
+        assert commands[4].vx == 0.0
