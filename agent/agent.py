@@ -392,7 +392,7 @@ class Agent:
             v = self.core.command(self.clock(), None if pose is None else (pose.x, pose.y))
             if v is None:
                 if self.robot.last_command != ZERO_TWIST:
-                    self.robot.stop("stopped" if not self.core.enabled else "no plan")
+                    self.robot.stop(self.core.stand_reason())
             else:
                 self.robot.drive_world(float(v[0]), float(v[1]))
             next_tick += period

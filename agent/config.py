@@ -224,6 +224,9 @@ class CommSettings:
     stale_policy: str = field(
         default="absent", metadata=checked(_one_of(STALE_POLICIES))
     )  # or "predict" (extrapolate the last plan)
+    # a robot stands still until it has heard once from every neighbour its config or fleet file lists (a
+    # discovered robot is not expected); one lost later follows stale_policy
+    require_neighbours: bool = field(default=True, metadata=checked(_bool))
     clock_sync_period: float = field(default=5.0, metadata=checked(_positive()))  # s between `time` calls
     # announce this robot over mDNS (_steinswarm._tcp) and take every robot found so as a neighbour
     discover: bool = field(default=False, metadata=checked(_bool))

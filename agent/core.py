@@ -83,6 +83,7 @@ class Link:
     distance: float | None = None  # m, closest approach of its mean plan to ours over the horizon (last update)
     joined: int = 0  # times it entered the neighbourhood
     left: int = 0  # times it left
+    expected: bool = False  # listed by the config or the fleet file (not discovered): comm.require_neighbours
 
     def add_clock_sample(self, rtt: float, offset: float) -> None:
         """One `time` call: round trip and offset estimate; the lowest-RTT sample of the last 8 is kept, since it
@@ -138,7 +139,7 @@ class AgentCore:
             self.check_goal(*config.goal)  # a config whose goal lies outside its own arena is refused at start
         self.goal: Point | None = config.goal
         self.enabled = config.autostart
-        self.links = [Link(nb.id, nb.url) for nb in config.neighbours]
+        self.links = [Link(nb.id, nb.url, expected=True) for nb in config.neighbours]
         self.near: frozenset[int] = frozenset()  # the neighbourhood: ids of the links with full-rate summaries
         self.state: PlanState | None = None
         self.state_ids: list[int] = []  # neighbour ids of state.log_in's rows
@@ -198,14 +199,32 @@ class AgentCore:
 
     @property
     def mode(self) -> str:
-        """stopped | no goal | initializing | running | arrived."""
+        """stopped | no goal | initializing | waiting (for an expected neighbour) | running | arrived."""
         if not self.enabled:
             return "stopped"
         if self.goal is None:
             return "no goal"
         if self.plan is None:
             return "initializing"
+        if self.missing_neighbours():
+            return "waiting"
         return "arrived" if self.arrived_at is not None else "running"
+
+    def missing_neighbours(self) -> list[int]:
+        """Expected neighbours never heard from (no belief summary and no answer to a clock-sync call: an idle
+        neighbour without a goal answers the latter), while `comm.require_neighbours` holds the robot still."""
+        if not self.config.comm.require_neighbours:
+            return []
+        return [ln.id for ln in self.links if ln.expected and ln.received == 0 and ln.rtt is None]
+
+    def stand_reason(self) -> str:
+        """Why `command` returns None (for the robot's stop reason)."""
+        if not self.enabled:
+            return "stopped"
+        missing = self.missing_neighbours()
+        if missing:
+            return f"waiting for neighbour(s) {', '.join(map(str, missing))} (never heard; comm.require_neighbours)"
+        return "no plan"
 
     # ------------------------------------------------------------------ neighbours
 
@@ -383,8 +402,10 @@ class AgentCore:
 
     def command(self, now: float, position: Point | None) -> np.ndarray | None:
         """The tracker's world-frame velocity `(2,)` at `now`, or None when the robot must stand still (stopped,
-        no goal, no plan, no pose)."""
+        no goal, no plan, no pose, an expected neighbour never heard)."""
         if not self.enabled or self.plan is None or position is None or self.goal is None:
+            return None
+        if self.missing_neighbours():
             return None
         plan, t0 = self.plan
         v = self.tracker.command(plan, t0, self.mpc_config.dt, now, position, self.goal)
@@ -402,6 +423,7 @@ class AgentCore:
         return {
             "robot_id": self.config.robot_id,
             "mode": self.mode,
+            "missing_neighbours": self.missing_neighbours(),
             "goal": None if self.goal is None else list(self.goal),
             "distance_to_goal": dist,
             "seq": self.seq,

@@ -150,7 +150,7 @@ def test_finish_step_counts_missed_deadlines_and_updates_the_plan():
 
 def test_command_tracks_the_plan_or_stands_still():
     """No command when stopped or without a plan; otherwise the tracker's velocity, within the speed limit."""
-    core = make_core()
+    core = make_core(require_neighbours=False)
     assert core.command(0.0, (0.0, 0.0)) is None  # no plan yet
     core.initialize(0.0, (0.0, 0.0))
     plan = np.stack([np.linspace(0, 0.5, T + 1), np.zeros(T + 1)], -1)  # 0.4 m/s along x
@@ -243,3 +243,23 @@ def test_goal_checks_known_answers():
     assert AgentCore(AgentConfig(robot_id=0, goal=(5.0, 5.0))).goal == (5.0, 5.0)  # no arena: no bound
     with pytest.raises(AgentError, match="outside the arena"):
         AgentCore(AgentConfig(robot_id=0, goal=(5.0, 5.0), arena=(-1.5, 1.5, -1.5, 1.5)))
+
+
+def test_require_neighbours_holds_the_robot_until_every_expected_neighbour_was_heard():
+    """With comm.require_neighbours (the default) a robot whose configured neighbours were never heard from stands
+    still in mode "waiting", and says which are missing; once each was heard it drives, and a discovered robot is
+    never waited for."""
+    core = make_core()
+    core.initialize(0.0, (0.0, 0.0))
+    core.plan = (np.stack([np.linspace(0, 0.5, T + 1), np.zeros(T + 1)], -1), 0.0)
+    core.add_link(7, "ws://127.0.0.1:7")  # discovered: not expected
+    assert core.mode == "waiting" and core.missing_neighbours() == [1, 2]
+    assert core.command(0.0, (0.0, 0.0)) is None
+    assert core.stand_reason().startswith("waiting for neighbour(s) 1, 2")
+    assert core.status(0.0, (0.0, 0.0))["missing_neighbours"] == [1, 2]
+    assert core.accept(core.links[0], summary_msg(1, 0.0, (2.0, 2.0)), 0.0)
+    assert core.missing_neighbours() == [2] and core.command(0.0, (0.0, 0.0)) is None
+    core.links[1].add_clock_sample(0.01, 0.0)  # it answered the `time` service: present, if idle (no goal)
+    assert core.mode == "running" and core.missing_neighbours() == []
+    np.testing.assert_allclose(core.command(0.0, (0.0, 0.0)), [0.4, 0.0], atol=1e-9)
+    assert make_core(require_neighbours=False).missing_neighbours() == []
