@@ -73,7 +73,7 @@ class MPCConfig(SteinOptions):
     OPTIMIZERS: ClassVar[tuple[str, ...]] = ("adam",)
 
     weighting: str = "uniform"
-    step_size: float = 0.01  # Adam's learning rate
+    step_size: float = 0.02  # Adam's learning rate (0.01 in the paper's code; 0.02: the same success, shorter paths)
     particles: int = 50
     iterations: int = 30  # SVBP iterations per control step
     init_iterations: int = 0  # extra iterations before the first control (the real robots use 15)

@@ -45,7 +45,7 @@ def test_default_infer_matches_the_ground_truth_on_cluttered_shapes(shape, clutt
 
 
 def test_svbp_defaults_and_the_planners_are_separate():
-    """infer's SVBP defaults changed (density, Adam 0.1, resets every 20); the planner's MPCConfig kept its own."""
+    """infer's SVBP defaults changed (density, Adam 0.1, resets every 20); the planner's MPCConfig has its own."""
     from runtime.mpc import MPCConfig
     from runtime.svbp import SVBPOptions
 
@@ -58,6 +58,6 @@ def test_svbp_defaults_and_the_planners_are_separate():
         0.01,
     )
     m = MPCConfig()
-    assert (m.weighting, m.optimizer, m.step_size) == ("uniform", "adam", 0.01)
+    assert (m.weighting, m.optimizer, m.step_size) == ("uniform", "adam", 0.02)  # its own, set from planning runs
     used = infer(build_graph(generate(ProblemSettings(shape="chain", clutter=2), 0)), iterations=1).info["options"]
     assert used == {**used, "weighting": "density", "step_size": 0.1, "reset_every": 20}
