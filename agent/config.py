@@ -403,19 +403,25 @@ def config_from_dict(d: dict[str, Any], env: dict[str, str] | None = None) -> Ag
     return AgentConfig(**out)
 
 
-def load_config(path: str | os.PathLike[str], env: dict[str, str] | None = None) -> AgentConfig:
-    """Read and check a TOML agent config; errors name the file and the key."""
+def read_toml(path: str | os.PathLike[str], error: type[Exception], what: str, parse: Callable[[dict], Any]) -> Any:
+    """`parse` of a TOML file's table; an unreadable file, bad TOML or `parse`'s own `error` become `error`
+    naming the file (`what`: "config", "fleet file")."""
     p = Path(path)
     try:
         raw = tomllib.loads(p.read_text())
     except OSError as exc:
-        raise ConfigError(f"cannot read config {p}: {exc.strerror or exc}") from exc
+        raise error(f"cannot read {what} {p}: {exc.strerror or exc}") from exc
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+        raise error(f"{p}: not valid TOML: {exc}") from exc
     try:
-        return config_from_dict(raw, env)
-    except ConfigError as exc:
-        raise ConfigError(f"{p}: {exc}") from exc
+        return parse(raw)
+    except error as exc:
+        raise error(f"{p}: {exc}") from exc
+
+
+def load_config(path: str | os.PathLike[str], env: dict[str, str] | None = None) -> AgentConfig:
+    """Read and check a TOML agent config; errors name the file and the key."""
+    return read_toml(path, ConfigError, "config", lambda raw: config_from_dict(raw, env))
 
 
 def _toml_value(v: Any) -> str:

@@ -170,14 +170,12 @@ class AgentCore:
                     f"goal ({x:g}, {y:g}) is outside the arena: the robot's centre must stay within x {x0 + r:.2f} "
                     f"to {x1 - r:.2f} and y {y0 + r:.2f} to {y1 - r:.2f} m"
                 )
-        for o in self.config.obstacles:
-            dx, dy = abs(x - o.center[0]), abs(y - o.center[1])
-            if o.shape == "circle":
-                inside = math.hypot(dx, dy) < o.radius + r
-            else:
-                qx, qy = dx - o.size[0] / 2, dy - o.size[1] / 2
-                inside = math.hypot(max(qx, 0.0), max(qy, 0.0)) + min(max(qx, qy), 0.0) < r
-            if inside:
+        if self.config.obstacles:
+            # in `Obstacles.from_specs`'s order (rectangles, then circles), to name the one hit
+            specs = sorted(self.config.obstacles, key=lambda o: o.shape != "rectangle")
+            sd = Obstacles.from_specs(specs, np.float64).signed_distance((x, y))  # O
+            if (sd < r).any():
+                o = specs[int(np.argmin(sd))]
                 raise AgentError(
                     f"goal ({x:g}, {y:g}) is within the robot's radius ({r} m) of the {o.shape} at "
                     f"({o.center[0]:g}, {o.center[1]:g})"

@@ -23,13 +23,11 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
 from dataclasses import dataclass, replace
-from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
-from agent.config import AgentConfig, ConfigError, Neighbour
+from agent.config import AgentConfig, ConfigError, Neighbour, read_toml
 
 ROBOT_KEYS = ("id", "url", "start")
 TOP_KEYS = ("robot", "arena")
@@ -145,17 +143,7 @@ def fleet_from_dict(d: Any) -> Fleet:
 
 def read_fleet(path: str | os.PathLike[str]) -> Fleet:
     """Read and check a fleet file (robots and arena); errors name the file and the entry."""
-    p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-    except OSError as exc:
-        raise FleetError(f"cannot read fleet file {p}: {exc.strerror or exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise FleetError(f"{p}: not valid TOML: {exc}") from exc
-    try:
-        return fleet_from_dict(raw)
-    except FleetError as exc:
-        raise FleetError(f"{p}: {exc}") from exc
+    return read_toml(path, FleetError, "fleet file", fleet_from_dict)
 
 
 def load_fleet(path: str | os.PathLike[str]) -> list[FleetEntry]:

@@ -123,6 +123,14 @@ class Obstacles(NamedTuple):
         circles = [(s.center, s.radius) for s in specs if s.shape == "circle"]
         return Obstacles.make(rects, circles, dtype)
 
+    def signed_distance(self, points) -> np.ndarray:
+        """Signed distance of every point to every obstacle, positive outside: `(..., 2) -> (..., O)` (numpy; the
+        torch form `runtime.costs.signed_distance` is the one the planner's cost is tested against)."""
+        d = np.asarray(points, dtype=np.float64)[..., None, :] - self.center  # ... O 2
+        q = np.abs(d) - self.half
+        outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+        return outside + np.minimum(q.max(-1), 0.0) - self.radius
+
     def astype(self, dtype) -> Obstacles:
         return Obstacles(*(np.ascontiguousarray(x, dtype=dtype) for x in self))
 
@@ -144,8 +152,13 @@ class StepModel(NamedTuple):
     state_dim: int  # S: 4 (double integrator: px, py, vx, vy) or 2 (single integrator: px, py)
 
 
-DYNAMICS = {"double": "double", "double_integrator": "double", "single": "single", "single_integrator": "single"}
-DYNAMICS["velocity"] = "single"
+DYNAMICS = {  # accepted names -> the canonical one
+    "double": "double",
+    "double_integrator": "double",
+    "single": "single",
+    "single_integrator": "single",
+    "velocity": "single",
+}
 
 
 def dynamics_kind(name: str) -> str:

@@ -39,3 +39,15 @@ def run_in_netns(script: str, *args: str, timeout: float) -> subprocess.Complete
         env=env,
         cwd=REPO_ROOT,
     )
+
+
+async def until(cond, timeout: float = 10.0) -> None:
+    """Poll `cond()` every 20 ms on the running loop until it holds; AssertionError after `timeout` s."""
+    import asyncio
+
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout
+    while not cond():
+        if loop.time() > end:
+            raise AssertionError("condition not met in time")
+        await asyncio.sleep(0.02)

@@ -18,6 +18,7 @@ from hw.lcm_adapter import LcmAdapter
 from hw.robot import MBotInterface, RobotConfig
 from sim_hw.mbot import SimMBot
 from sim_hw.world import World
+from tests.hwtest_util import until
 
 _bus = itertools.count()
 
@@ -43,15 +44,6 @@ async def _run_agent(cfg: AgentConfig, start=(0.0, 0.0, 0.0)):
     return agent, sim, close
 
 
-async def _until(cond, timeout=10.0):
-    loop = asyncio.get_running_loop()
-    end = loop.time() + timeout
-    while not cond():
-        if loop.time() > end:
-            raise AssertionError("condition not met in time")
-        await asyncio.sleep(0.02)
-
-
 async def test_commands_need_the_token():
     """goal/stop/resume without the token are refused; with it they work; status and belief stay readable."""
     cfg = AgentConfig(robot_id=0, bridge_port=0, token="s3cret", goal=None, lcm_url="memq://x")
@@ -66,12 +58,12 @@ async def test_commands_need_the_token():
             assert agent.goal is None
         async with BridgeClient(agent.server.url, token="s3cret") as op:
             assert await op.call("goal", {"x": 0.5, "y": 0.0}) == {"goal": [0.5, 0.0]}
-            await _until(lambda: agent.summary is not None and agent.plan is not None)
+            await until(lambda: agent.summary is not None and agent.plan is not None)
             belief = sm.decode(await op.call("belief"), cfg.planner.particles)
             assert belief.robot_id == 0 and belief.positions.shape == (50, 11, 2)
             plan = await op.call("plan")
             assert plan["positions"].shape == (11, 2)
-            await _until(lambda: sim.true_pose[0] > 0.3)  # drives towards the goal
+            await until(lambda: sim.true_pose[0] > 0.3)  # drives towards the goal
             assert (await op.call("stop"))["mode"] == "stopped"
             await asyncio.sleep(0.3)
             x = sim.true_pose[0]
@@ -79,7 +71,7 @@ async def test_commands_need_the_token():
             assert abs(sim.true_pose[0] - x) < 1e-6  # stopped means stopped
             assert tuple(agent.robot.last_command) == (0.0, 0.0, 0.0)
             await op.call("resume")
-            await _until(lambda: agent.mode == "arrived")
+            await until(lambda: agent.mode == "arrived")
             assert abs(sim.true_pose[0] - 0.5) < 0.1
             st = await op.call("status")
             assert st["mode"] == "arrived" and st["loop"]["steps"] > 0
@@ -105,7 +97,7 @@ async def test_bad_beliefs_are_dropped_and_counted():
     )
     agent, _, close = await _run_agent(cfg)
     try:
-        await _until(lambda: agent.clients.get(1) is not None)
+        await until(lambda: agent.clients.get(1) is not None)
         await asyncio.sleep(0.1)
         pos = np.zeros((50, 11, 2), np.float32) + np.array([0.5, 0.0], np.float32)  # 0.5 m ahead
         good = sm.BeliefSummary(
@@ -119,12 +111,12 @@ async def test_bad_beliefs_are_dropped_and_counted():
         fake.publish("belief", dict(sm.encode(good), robot_id=2))
         await asyncio.sleep(0.05)
         link = agent.links[0]
-        await _until(lambda: link.invalid == 4)
+        await until(lambda: link.invalid == 4)
         assert "claims robot id 2" in link.last_error
         assert link.latest is None
         fake.publish("belief", sm.encode(good))
-        await _until(lambda: link.latest is not None)
-        await _until(lambda: link.used)  # fresh and within the comm radius: planned with
+        await until(lambda: link.latest is not None)
+        await until(lambda: link.used)  # fresh and within the comm radius: planned with
         assert agent.status()["neighbours"][0]["invalid"] == 4
     finally:
         await close()

@@ -67,6 +67,7 @@ def test_signed_distance_known_points():
     expected_rect = torch.tensor([-0.5, 1.5, math.hypot(1.0, 1.0), 0.5, -0.3, math.hypot(1.5, 0.0)], dtype=F64)
     torch.testing.assert_close(sd[:6, 0], expected_rect)
     torch.testing.assert_close(sd[:, 1], pts.norm(dim=1) - 1.0)
+    np.testing.assert_allclose(obs.signed_distance(pts.numpy()), sd.numpy(), atol=1e-12)  # the numpy form agrees
 
 
 def _random_problem(seed: int, b: int = 2, n: int = 6, t: int = 8):

@@ -26,6 +26,7 @@ from hw.robot import MBotInterface, RobotConfig
 from sim_hw.mbot import SimMBot
 from sim_hw.world import World
 from tests.bridge_helpers import raw_connect
+from tests.hwtest_util import until
 
 BOUNDS = (-1.5, 1.5, -1.5, 1.5)
 
@@ -209,15 +210,6 @@ async def _agents(n: int, token: str | None = None):
     return agents, close_all
 
 
-async def _until(cond, timeout=10.0):
-    loop = asyncio.get_running_loop()
-    end = loop.time() + timeout
-    while not cond():
-        if loop.time() > end:
-            raise AssertionError("condition not met in time")
-        await asyncio.sleep(0.02)
-
-
 class Page:
     """A page's side of the protocol, over a raw websocket in JSON: what view.js does."""
 
@@ -285,16 +277,16 @@ async def test_live_agents_fleet_frames_one_subscription_and_commands():
         scene = await pages[0].call("scene")
         assert scene["result"] and scene["values"]["bounds"] == list(BOUNDS)
         assert scene["values"]["auth_required"] is True
-        await _until(lambda: all(r["connected"] for r in _state(pages[0])["robots"]))
+        await until(lambda: all(r["connected"] for r in _state(pages[0])["robots"]))
         state = pages[0].latest["fleet/state"]
         assert [r["id"] for r in state["robots"]] == [0, 1]
         assert state["robots"][1]["x"] == pytest.approx(0.5, abs=0.05) and state["robots"][0]["radius"] == 0.1025
         # five pages, one subscriber per robot topic; no beliefs asked while no page shows particles
-        await _until(lambda: all(len(a.clients) == 1 for a in agents))  # the agents hear each other
+        await until(lambda: all(len(a.clients) == 1 for a in agents))  # the agents hear each other
         for a in agents:
             assert _robot_subscribers(a) == {"pose": 1, "plan": 1, "belief": 1}  # belief: the other agent
         await pages[1].subscribe("fleet/particles")
-        await _until(lambda: all(_robot_subscribers(a)["belief"] == 2 for a in agents), 5)
+        await until(lambda: all(_robot_subscribers(a)["belief"] == 2 for a in agents), 5)
 
         # commands need the token on the view; then they reach the robot
         refused = await pages[0].call("goal", {"robot": 0, "x": 0.0, "y": 0.5})
@@ -307,8 +299,8 @@ async def test_live_agents_fleet_frames_one_subscription_and_commands():
         assert outside["result"] is False and "outside the arena" in outside["values"]["error"]
         assert agents[1].goal is None
         await pages[0].call("resume", {"robot": "all"})
-        await _until(lambda: agents[0].mode == "running", 15)
-        await _until(lambda: pages[1].latest.get("fleet/particles", {}).get("robots"), 5)
+        await until(lambda: agents[0].mode == "running", 15)
+        await until(lambda: pages[1].latest.get("fleet/particles", {}).get("robots"), 5)
         (parts,) = [r for r in pages[1].latest["fleet/particles"]["robots"] if r["id"] == 0]
         assert np.asarray(parts["mm"]).shape == (50, 11, 2)
         stopped = await pages[0].call("stop", {"robot": 0})
@@ -334,7 +326,7 @@ async def test_live_agents_fleet_frames_one_subscription_and_commands():
         # robots that went away: shown as disconnected, and a command to one fails with the reason
         await close_agents()
         agents = []
-        await _until(lambda: not any(r["connected"] for r in pages[0].latest["fleet/state"]["robots"]), 10)
+        await until(lambda: not any(r["connected"] for r in pages[0].latest["fleet/state"]["robots"]), 10)
         gone = await pages[0].call("goal", {"robot": 1, "x": 0.0, "y": 0.0})
         assert gone["result"] is False and "robot 1" in gone["values"]["error"]
         assert pages[0].latest["fleet/state"]["robots"][1]["mode"] == "disconnected"
@@ -359,7 +351,7 @@ async def test_unreachable_robot_is_retried_and_a_hundred_pages_leak_nothing():
     try:
         page = await Page.open(view.server.url)
         await page.subscribe("fleet/state", "fleet/status")
-        await _until(lambda: page.latest.get("fleet/status", {}).get("robots", [{}])[0].get("link_error"), 5)
+        await until(lambda: page.latest.get("fleet/status", {}).get("robots", [{}])[0].get("link_error"), 5)
         st = page.latest["fleet/status"]["robots"][0]
         assert st["connected"] is False and "cannot connect" in st["link_error"] and st["mode"] == "disconnected"
         robot = BridgeServer("127.0.0.1", port, info={"robot_id": 3})
@@ -367,12 +359,12 @@ async def test_unreachable_robot_is_retried_and_a_hundred_pages_leak_nothing():
             robot.add_topic(topic, "x")
         robot.add_service("status", lambda a: {"mode": "running", "goal": [0.2, 0.1]})
         await robot.start()
-        await _until(lambda: page.latest["fleet/state"]["robots"][0]["connected"], 10)
+        await until(lambda: page.latest["fleet/state"]["robots"][0]["connected"], 10)
         robot.publish("pose", {"t": 0, "x": 0.3, "y": 0.2, "theta": 0.1})
-        await _until(lambda: page.latest["fleet/state"]["robots"][0]["x"] == 0.3, 5)
+        await until(lambda: page.latest["fleet/state"]["robots"][0]["x"] == 0.3, 5)
         assert page.latest["fleet/state"]["robots"][0]["goal"] == [0.2, 0.1]
         robot.publish("pose", {"t": 0, "x": "nan?", "y": 0.2, "theta": 0.1})  # a bad message: counted, shown
-        await _until(lambda: (page.latest["fleet/status"]["robots"][0]["invalid"] or 0) >= 1, 5)
+        await until(lambda: (page.latest["fleet/status"]["robots"][0]["invalid"] or 0) >= 1, 5)
         await page.close()
 
         for _ in range(100):
@@ -380,7 +372,7 @@ async def test_unreachable_robot_is_retried_and_a_hundred_pages_leak_nothing():
             await pg.subscribe("fleet/state", "fleet/particles", "fleet/status")
             await pg.call("scene")
             await pg.close()
-        await _until(lambda: view.server.clients == 0, 5)
+        await until(lambda: view.server.clients == 0, 5)
         assert view.server.stats()["total_queued_bytes"] == 0
         assert robot.subscribers("pose") == 1  # still one subscriber at the robot
     finally:
