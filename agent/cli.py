@@ -82,6 +82,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sw.add_argument("--timeout", type=float, default=40.0, help="s per run before giving up (default 40)")
     sw.add_argument("--iterations", type=int, default=None, help="SVBP iterations per control step")
     sw.add_argument("--particles", type=int, default=None, help="particles per robot (default 50)")
+    sw.add_argument(
+        "--swirl",
+        type=float,
+        default=None,
+        metavar="RAD",
+        help="turn the robot-robot repulsion counter-clockwise by RAD, so robots meeting head-on both pass on "
+        "their right (default 0.5; 0 = the paper's plain repulsion)",
+    )
     sw.add_argument("--stale-policy", choices=("absent", "predict"), default=None)
     sw.add_argument(
         "--backend",
@@ -165,6 +173,7 @@ SWARM_FLAGS = {
     "--drop": ("comm", "inject_drop"),
     "--stale-policy": ("comm", "stale_policy"),
     "--backend": ("planner", "backend"),
+    "--swirl": ("planner", "swirl"),
 }
 
 

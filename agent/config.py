@@ -200,6 +200,9 @@ class PlannerSettings:
     # weight of ||u_k - u_{k-1}||^2 (the change of velocity between plan steps): smooth commands on a real robot
     control_rate: float = field(default=0.0, metadata=checked(_nonneg()))
     obstacle_margin: float = field(default=0.25, metadata=checked(_nonneg()))
+    # rad: the robot-robot repulsion turned counter-clockwise, so that robots meeting head-on both veer to their
+    # right instead of dodging the same way on each other's step-old plans (`CostWeights.collision_swirl`)
+    swirl: float = field(default=0.5, metadata=checked(_nonneg(hi=1.5)))
 
     def __post_init__(self) -> None:
         _check_fields(self)

@@ -47,6 +47,7 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
         max_control=cfg.max_speed,
         collision_radius=p.collision_radius,
         obstacle_margin=p.obstacle_margin,
+        collision_swirl=p.swirl,
     )
     return MPCConfig(
         particles=p.particles,

@@ -20,6 +20,7 @@ No I/O.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -148,7 +149,8 @@ def collision_messages(
     for b -> a. alpha `(T,)`.
 
     log m_{a->b}(x_b^i) = logsumexp_j [c_ab^j + log psi(x_a^j, x_b^i)], and its gradient in x_b^i is
-    sum_j softmax_j(.) grad log psi; both directions share one evaluation of log psi per pair.
+    sum_j softmax_j(.) grad log psi; both directions share one evaluation of log psi per pair. With
+    `w.collision_swirl` each gradient 2-vector is turned counter-clockwise by that angle (the messages are not).
     """
     dt = _np(pb).dtype
     want_a = c_ba is not None
@@ -163,6 +165,8 @@ def collision_messages(
         float(w.collision_radius**2),
         float(w.collision_beta),
         want_a,
+        math.cos(w.collision_swirl),
+        math.sin(w.collision_swirl),
     )
     t = torch.from_numpy
     return PairResult(t(log_m_b), t(grad_b), t(log_m_a) if want_a else None, t(grad_a) if want_a else None, slabs, near)

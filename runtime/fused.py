@@ -107,6 +107,8 @@ class Collision(NamedTuple):
     alpha: np.ndarray  # T: alpha_k of k = 1..T
     r2: float  # collision radius squared
     beta: float
+    swirl_cos: float  # cos and sin of the swirl angle: the repulsion's gradient turned counter-clockwise by it
+    swirl_sin: float  # (0 and 1 for none; see `runtime.problem.CostWeights.collision_swirl`)
 
 
 class Particles(NamedTuple):
@@ -447,14 +449,14 @@ def _messages(c, lp, hit, uj, ui, n_hit, by_col, out, w):
 
 
 @njit(**_OPTS)
-def collision_kernel(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a):
+def collision_kernel(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a, swirl_cos=1.0, swirl_sin=0.0):
     """PBP messages through the collision factor and their gradients; see `runtime.costs.collision_messages`.
 
     pa `(Ra, Na, T+1, 2)`, pb `(Rb, Nb, T+1, 2)`: particle trajectories (k = 0 is the shared start and is not
     evaluated), ia/ib `(P,)`, c_ab `(P, Na)`, c_ba `(P, Nb)` (read only when `want_a`), alpha `(T,)` for k = 1..T.
     Returns log_m_b `(P, Nb)`, grad_b `(Rb, Nb, T, 2)`, log_m_a `(P, Na)` and grad_a `(Ra, Na, T, 2)` (zeros when
     not `want_a`), the number of (pair, time) slabs whose bounding boxes come within r, and the number of particle
-    pairs within r.
+    pairs within r. With a swirl (cos, sin of its angle) each gradient term is turned counter-clockwise by it.
     """
     horizon = pa.shape[2] - 1
     n_pairs = ia.shape[0]
@@ -462,7 +464,9 @@ def collision_kernel(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a):
     grad_b = np.zeros((pb.shape[0], pb.shape[1], horizon, 2), pb.dtype)
     log_m_a = np.zeros((n_pairs, pa.shape[1]), pa.dtype)
     grad_a = np.zeros((pa.shape[0] if want_a else 0, pa.shape[1], horizon, 2), pa.dtype)
-    slabs, near = _collide(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a, log_m_b, grad_b, log_m_a, grad_a)
+    slabs, near = _collide(
+        pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, swirl_cos, swirl_sin, want_a, log_m_b, grad_b, log_m_a, grad_a
+    )
     return log_m_b, grad_b, log_m_a, grad_a, slabs, near
 
 
@@ -509,7 +513,22 @@ def swarm_messages(pos, log_phi, log_in, ia, ib, coll):
     log_m_a = np.empty((n_pairs, n_particles), pos.dtype)
     grad = np.zeros((n_robots, n_particles, pos.shape[2] - 1, 2), pos.dtype)
     slabs, near = _collide(
-        pos, pos, ia, ib, c_ab, c_ba, coll.alpha, coll.r2, coll.beta, True, log_m_b, grad, log_m_a, grad
+        pos,
+        pos,
+        ia,
+        ib,
+        c_ab,
+        c_ba,
+        coll.alpha,
+        coll.r2,
+        coll.beta,
+        coll.swirl_cos,
+        coll.swirl_sin,
+        True,
+        log_m_b,
+        grad,
+        log_m_a,
+        grad,
     )
     new_in = np.zeros_like(log_in)
     for q in range(n_pairs):
@@ -544,16 +563,33 @@ def robot_messages(pos, nb_pos, nb_total, nb_from, coll):
     no_log_m_a = np.empty((0, n_sender), pos.dtype)
     no_grad_a = np.empty((0, n_sender, horizon, 2), pos.dtype)
     slabs, near = _collide(
-        nb_pos, pos, ia, ib, c, c, coll.alpha, coll.r2, coll.beta, False, log_in[0], grad, no_log_m_a, no_grad_a
+        nb_pos,
+        pos,
+        ia,
+        ib,
+        c,
+        c,
+        coll.alpha,
+        coll.r2,
+        coll.beta,
+        coll.swirl_cos,
+        coll.swirl_sin,
+        False,
+        log_in[0],
+        grad,
+        no_log_m_a,
+        no_grad_a,
     )
     return log_in, grad, slabs, near
 
 
 @njit(**_OPTS)
-def _collide(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a, log_m_b, grad_b, log_m_a, grad_a):
+def _collide(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, cs, sn, want_a, log_m_b, grad_b, log_m_a, grad_a):
     """The pair loop of the collision messages: writes log_m_b, log_m_a (rows per pair) and adds into grad_b,
     grad_a (which may be the same array when pa is pb); returns (slabs, near). Pair q is robot ra = ia[q] of pa
-    (the "a" side, particles j) and robot rb = ib[q] of pb (the "b" side, particles i).
+    (the "a" side, particles j) and robot rb = ib[q] of pb (the "b" side, particles i). Each gradient term
+    (along p_b - p_a for b, p_a - p_b for a) is turned counter-clockwise by the swirl angle (cs, sn = its cos,
+    sin): equal and opposite for the two robots of a pair, so two robots meeting head-on both veer to their right.
 
     Work beyond the distance test is proportional to the particle pairs within r: only their factor values, exps
     and gradient terms are computed (a list of them is kept); far pairs enter the messages through plain sums.
@@ -582,12 +618,14 @@ def _collide(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a, log_m_b, grad_
     cand = np.empty(n_b + 1, np.int64)
     inside = np.empty(n_b + 1, np.int64)
     d2s = np.empty(n_b, pb.dtype)
-    consts = np.empty(4, pb.dtype)
+    consts = np.empty(6, pb.dtype)
     consts[0] = 1.0 / r2
     consts[1] = 0.5 * beta
     consts[2] = 1e-12 * r2
     consts[3] = beta
-    inv_r2, half_beta, d2_floor, beta_t = consts[0], consts[1], consts[2], consts[3]
+    consts[4] = cs
+    consts[5] = sn
+    inv_r2, half_beta, d2_floor, beta_t, cs_t, sn_t = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5]
     r = math.sqrt(r2)
     slabs = 0
     near = 0
@@ -647,8 +685,10 @@ def _collide(pa, pb, ia, ib, c_ab, c_ba, alpha, r2, beta, want_a, log_m_b, grad_
                     rj[n_rec] = j
                     ri[n_rec] = i
                     rs[n_rec] = al * beta_t * pw / d2  # grad_{p_b} log psi = rs (p_b - p_a)
-                    rdx[n_rec] = xa - pb[rb, i, k + 1, 0]
-                    rdy[n_rec] = ya - pb[rb, i, k + 1, 1]
+                    dx = xa - pb[rb, i, k + 1, 0]
+                    dy = ya - pb[rb, i, k + 1, 1]
+                    rdx[n_rec] = cs_t * dx - sn_t * dy  # p_a - p_b, turned by the swirl
+                    rdy[n_rec] = sn_t * dx + cs_t * dy
                     n_rec += 1
         near += n_rec
         _messages(c_ab[q], lp, hit, uj, ui, n_hit, True, log_m_b[q], w_ab)

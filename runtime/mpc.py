@@ -192,7 +192,14 @@ class Planner:
         self._start_cache: tuple = (None, None)
         self._pairs_cache: tuple = (None, None, None)
         w = config.costs
-        self._coll = Collision(self._belief, self.sch.alpha, float(w.collision_radius**2), float(w.collision_beta))
+        self._coll = Collision(
+            self._belief,
+            self.sch.alpha,
+            float(w.collision_radius**2),
+            float(w.collision_beta),
+            math.cos(w.collision_swirl),
+            math.sin(w.collision_swirl),
+        )
         self._coll_args = as_args(self._coll)
         h = -1.0 if self.bandwidth is None else self.bandwidth  # <= 0: the kernels' median heuristic
         self._stein_args = as_args(SteinStep(h, float(config.step_size), *config.betas, float(config.eps)))

@@ -20,6 +20,7 @@ costs with autograd doing the gradients, and for checking the kernels. Importing
 
 from __future__ import annotations
 
+import math
 from typing import ClassVar
 
 import numpy as np
@@ -96,9 +97,20 @@ class TorchPlanner(Planner):
         c = coefficients(self._t(nb.log_total), self._t(nb.log_from_receiver), self.config.weighting)  # K M
         lp = self._log_psi(nb_pos, pos)  # K M N
         log_m = torch.logsumexp(c[:, :, None] + lp, 1)  # K N
-        (grad,) = torch.autograd.grad(log_m.sum(), u)
+        grad = self._through_rollout(log_m.sum(), pos, u)
         counts = self._counts(nb_pos, pos.detach().expand(nb_pos.shape[0], -1, -1, -1))
         return log_m.detach()[None], grad, counts
+
+    def _through_rollout(self, log_m: torch.Tensor, pos: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """d log_m / d u: the gradient in the positions `(..., N, T+1, 2)`, each 2-vector turned counter-clockwise
+        by the swirl angle (`CostWeights.collision_swirl`), then carried back through the rollout to u."""
+        (g,) = torch.autograd.grad(log_m, pos, retain_graph=True)
+        a = self.config.costs.collision_swirl
+        if a:
+            cs, sn = math.cos(a), math.sin(a)
+            g = torch.stack((cs * g[..., 0] - sn * g[..., 1], sn * g[..., 0] + cs * g[..., 1]), -1)
+        (grad,) = torch.autograd.grad(pos, u, grad_outputs=g)
+        return grad
 
     def _swarm_messages(self, u, start, log_phi, log_in, ia, ib) -> tuple[torch.Tensor, torch.Tensor, dict]:
         """All messages of a centralized iteration for the robot pairs (ia < ib): the new log_in `(B, B, N)` and
@@ -112,7 +124,7 @@ class TorchPlanner(Planner):
         # each message is differentiated in its receiver's positions only: the sender's are constants
         into_b = torch.logsumexp(c_ab[:, :, None] + self._log_psi(pos[ia].detach(), pos[ib]), 1)  # P N_b
         into_a = torch.logsumexp(c_ba[:, None, :] + self._log_psi(pos[ia], pos[ib].detach()), 2)  # P N_a
-        (grad,) = torch.autograd.grad(into_b.sum() + into_a.sum(), u)
+        grad = self._through_rollout(into_b.sum() + into_a.sum(), pos, u)
         new_in = torch.zeros_like(log_in)
         new_in[ib, ia] = into_b.detach()
         new_in[ia, ib] = into_a.detach()

@@ -13,6 +13,7 @@ half size 0, so one code path serves both. Flattened trajectories are time-major
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -40,6 +41,11 @@ class CostWeights:
     collision_alpha: tuple[float, float] = (500.0, 50.0)  # alpha_k, linearly from first to last step
     collision_beta: float = 0.3
     collision_radius: float = 0.7  # r; the paper states 0.5, its code used 0.7 (2 x 0.2 robot radius + 0.3)
+    # rad: the robot-robot repulsion's gradient turned counter-clockwise by this angle (not in the paper; 0 there).
+    # Equal and opposite for the two robots of a pair, so two robots meeting head-on both veer to their right (a
+    # traffic rule). Decentralized robots plan on each other's belief of a step ago; without a rule, two robots
+    # that start to dodge the same way each see the other's older plan on the far side and keep dodging together.
+    collision_swirl: float = 0.0
 
     def __post_init__(self) -> None:
         if not (0 < self.collision_beta <= 1):
@@ -48,6 +54,8 @@ class CostWeights:
             raise GraphError(f"collision_radius must be > 0, got {self.collision_radius!r}")
         if not self.obstacle_power >= 1:
             raise GraphError(f"obstacle_power must be >= 1, got {self.obstacle_power!r}")
+        if not abs(self.collision_swirl) < math.pi / 2:
+            raise GraphError(f"collision_swirl must be in (-pi/2, pi/2) rad, got {self.collision_swirl!r}")
         if not self.control_rate >= 0:
             raise GraphError(f"control_rate must be >= 0, got {self.control_rate!r}")
 

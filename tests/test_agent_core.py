@@ -263,3 +263,67 @@ def test_require_neighbours_holds_the_robot_until_every_expected_neighbour_was_h
     assert core.mode == "running" and core.missing_neighbours() == []
     np.testing.assert_allclose(core.command(0.0, (0.0, 0.0)), [0.4, 0.0], atol=1e-9)
     assert make_core(require_neighbours=False).missing_neighbours() == []
+
+
+def _head_on(seed: int, swirl: float, late_steps: int) -> tuple[float, float]:
+    """Two cores drive at each other from 4 m apart (the agent's default planner), each planning on the other's
+    summary `late_steps` control steps old; point robots follow the tracker's commands at 20 Hz. Returns (the
+    smallest centre distance, the larger final distance to goal)."""
+    goals = [np.array([0.0, -2.0]), np.array([0.0, 2.0])]
+    cores = [
+        AgentCore(
+            AgentConfig(
+                robot_id=i,
+                goal=tuple(goals[i]),
+                neighbours=(Neighbour(1 - i, "ws://127.0.0.1:1"),),
+                planner=PlannerSettings(seed=seed, swirl=swirl),
+                comm=CommSettings(require_neighbours=False),
+            )
+        )
+        for i in range(2)
+    ]
+    pos = [-goals[0], -goals[1]]
+    inbox: list[list] = [[], []]  # per receiver: (deliver at step, encoded summary)
+    now, dt, sub, closest = 0.0, 0.25, 5, np.inf
+    for i, c in enumerate(cores):
+        c.initialize(now, tuple(pos[i]))
+        for _ in range(15):
+            c.iterate(now, tuple(pos[i]))
+        c.update_plan()
+        inbox[1 - i].append((0, sm.encode(c.summary)))
+    for step in range(60):
+        for i, c in enumerate(cores):
+            for _, msg in [m for m in inbox[i] if m[0] <= step]:
+                c.accept(c.links[0], msg, now)
+            inbox[i] = [m for m in inbox[i] if m[0] > step]
+        for i, c in enumerate(cores):
+            c.control_step(now, tuple(pos[i]))
+            for _ in range(3):
+                c.iterate(now, tuple(pos[i]))
+            c.finish_step(1.0, now, tuple(pos[i]))
+            inbox[1 - i].append((step + late_steps, sm.encode(c.summary)))
+        for k in range(sub):
+            for i, c in enumerate(cores):
+                v = c.command(now + k * dt / sub, tuple(pos[i]))
+                pos[i] = pos[i] + (0 if v is None else np.asarray(v) * dt / sub)
+            closest = min(closest, float(np.hypot(*(pos[0] - pos[1]))))
+        now += dt
+    return closest, max(float(np.hypot(*(pos[i] - goals[i]))) for i in range(2))
+
+
+def test_late_summaries_make_head_on_robots_dodge_the_same_way_without_the_swirl():
+    """The failure the swirl is for: planning on each other's belief of two steps ago, two robots that begin to
+    dodge the same way each see the other's older plan on the far side and keep dodging together, into each
+    other (in some of 20 seeds)."""
+    closest = [_head_on(seed, 0.0, 2)[0] for seed in range(20)]
+    assert min(closest) < 0.2, closest
+
+
+@pytest.mark.parametrize("late_steps", [1, 2, 3])
+def test_with_the_default_swirl_head_on_robots_pass_and_arrive(late_steps):
+    """With the default `planner.swirl` both robots veer to their right: no collision in 10 seeds, at any summary
+    delay up to three control steps, and both reach their goals."""
+    assert PlannerSettings().swirl > 0
+    for seed in range(10):
+        closest, left = _head_on(seed, PlannerSettings().swirl, late_steps)
+        assert closest > 0.35 and left < 0.15, (seed, closest, left)

@@ -165,3 +165,45 @@ def test_plan_command_with_the_torch_backend(tmp_path):
     assert run["method"] == "svbp" and run["step_ms_median"] > 0 and len(run["robots"]) >= 2
     bad = subprocess.run([*cmd[:4], "--backend", "cuda"], env=env, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "invalid choice: 'cuda'" in bad.stderr
+
+
+def test_swirl_turns_each_collision_gradient_and_leaves_the_messages():
+    """Known answer: with `collision_swirl` = a, every robot's collision gradient (per particle and step) is the
+    plain one turned counter-clockwise by a; the messages themselves do not change. Equal and opposite for the two
+    robots of a pair, so for two robots meeting head-on both push to their own right."""
+    import torch
+
+    from runtime.costs import collision_messages
+
+    gen = torch.Generator().manual_seed(0)
+    pa = 0.3 * torch.randn(1, 9, 5, 2, generator=gen, dtype=torch.float64)
+    pb = 0.3 * torch.randn(1, 7, 5, 2, generator=gen, dtype=torch.float64) + 0.1
+    ia, ib = torch.tensor([0]), torch.tensor([0])
+    c_ab, c_ba = torch.full((1, 9), -math.log(9), dtype=torch.float64), torch.full((1, 7), -math.log(7.0))
+    alpha = torch.linspace(500.0, 50.0, 4, dtype=torch.float64)
+    plain = collision_messages(pa, pb, ia, ib, c_ab, c_ba, CostWeights(), alpha)
+    a = 0.4
+    turned = collision_messages(pa, pb, ia, ib, c_ab, c_ba, CostWeights(collision_swirl=a), alpha)
+    rot = torch.tensor([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]], dtype=torch.float64)
+    assert plain.near > 0 and plain.grad_b.abs().max() > 1.0
+    torch.testing.assert_close(turned.log_m_b, plain.log_m_b)
+    torch.testing.assert_close(turned.log_m_a, plain.log_m_a)
+    torch.testing.assert_close(turned.grad_b, plain.grad_b @ rot.T)
+    torch.testing.assert_close(turned.grad_a, plain.grad_a @ rot.T)
+    with pytest.raises(GraphError, match=r"collision_swirl must be in \(-pi/2, pi/2\)"):
+        CostWeights(collision_swirl=2.0)
+
+
+def test_backends_agree_with_a_swirl():
+    """The torch backend turns the position gradient before carrying it through the rollout, as the kernels do."""
+    costs = CostWeights(collision_swirl=0.4)
+    cfg = MPCConfig(particles=12, horizon=6, dynamics="single", dt=0.2, costs=costs)
+    fast, readable = make_planner(cfg, None, "numba", np.float64), make_planner(cfg, None, "torch", np.float64)
+    start, goal = _start(fast)
+    state = fast.init(start, goal, np.random.default_rng(0))
+    (a, info_a), (b, info_b) = fast.swarm_steps(state, 3), readable.swarm_steps(state, 3)
+    assert info_a == info_b and info_a["near"] > 0
+    assert_states_close(a, b)
+    one = PlanState(*(x[:1] for x in a[:7]), a.log_in[:1, 1:], None)
+    nb = fast.neighbour_data(a, 0, [1, 2])
+    assert_states_close(fast.robot_step(one, nb)[0], readable.robot_step(one, nb)[0])
