@@ -19,7 +19,9 @@ bytes and time around it. One asyncio process per robot:
   process).
 
 Fault injection for loopback experiments (`comm.inject_latency`, `comm.inject_drop`) delays or drops received
-beliefs here, before the core sees them. Torch runs on one thread (a Raspberry Pi 4 has four small cores, and the
+beliefs here, before the core sees them; `comm.inject_clock_offset` offsets this agent's clock, and with
+`comm.allow_faults` the commanding `fault` service partitions the robot (no belief in or out) for a while.
+Torch runs on one thread (a Raspberry Pi 4 has four small cores, and the
 bridge and LCM need the loop).
 """
 
@@ -28,6 +30,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import random
 import time
 from collections.abc import Callable
@@ -65,7 +68,10 @@ class Agent:
     ) -> None:
         self.config = config
         self.robot = robot
-        self.clock = clock
+        skew = config.comm.inject_clock_offset
+        self.clock = clock if skew == 0 else (lambda: clock() + skew)
+        self.partitioned_until = -math.inf  # time.monotonic(): no belief in or out before then (`fault` service)
+        self.partition_drops = 0  # summaries not published because of a partition
         self.rng = rng or random.Random(config.planner.seed * 1000 + config.robot_id)
         self.core = AgentCore(config)
         self.clients: dict[int, BridgeClient] = {}  # neighbour id -> connected client
@@ -83,6 +89,7 @@ class Agent:
             token=config.token,
             public_read=config.public_read,
             info={"robot_id": config.robot_id, "role": "steinswarm agent", **scene_info(config)},
+            clock=self.clock,
         )
         self._register()
 
@@ -103,7 +110,7 @@ class Agent:
 
     def _register(self) -> None:
         s = self.server
-        s.add_topic("belief", "steinswarm/BeliefSummary", description="belief summary after every SVBP iteration")
+        s.add_topic("belief", "steinswarm/BeliefSummary", description="belief summary once per control step")
         s.add_topic("pose", "steinswarm/Pose", description="the robot's pose estimate {t, x, y, theta}, tracker rate")
         s.add_topic("plan", "steinswarm/Plan", description="the tracked trajectory after every control step")
         s.add_service(
@@ -114,6 +121,26 @@ class Agent:
         s.add_service("belief", self._svc_belief, description="the latest belief summary")
         s.add_service("plan", self._svc_plan, description="the tracked trajectory (t0, dt, positions)")
         s.add_service("status", lambda args: self.status(), description="mode, neighbours, loop timing")
+        if self.config.comm.allow_faults:
+            s.add_service(
+                "fault",
+                self._svc_fault,
+                commanding=True,
+                args=Schema({"partition_s": float}),
+                description="fault injection (comm.allow_faults): drop every belief to and from this robot for a while",
+            )
+
+    def _svc_fault(self, args: dict[str, Any]) -> dict[str, Any]:
+        d = args["partition_s"]
+        if not (math.isfinite(d) and 0 <= d <= 3600):
+            raise ServiceError(f"partition_s must be a number of seconds in [0, 3600], got {d!r}")
+        self.partitioned_until = time.monotonic() + d
+        log.warning("fault injected: partitioned for %.1f s (no belief in or out)", d)
+        return {"partitioned_s": d}
+
+    @property
+    def partitioned(self) -> bool:
+        return time.monotonic() < self.partitioned_until
 
     def _svc_goal(self, args: dict[str, Any]) -> dict[str, Any]:
         try:
@@ -176,6 +203,8 @@ class Agent:
                 {"id": r.id, "url": r.url, "version": r.version, "auth": r.auth, "usable": r.compatible}
                 for r in sorted(self.discovered.values(), key=lambda r: r.id)
             ]
+        if self.config.comm.allow_faults:
+            out["faults"] = {"partitioned": self.partitioned, "unpublished": self.partition_drops}
         out["last_command"] = list(self.robot.last_command)
         out["stop_reason"] = self.robot.stop_reason
         return out
@@ -184,7 +213,7 @@ class Agent:
 
     def _on_belief(self, link: Link, msg: Any) -> None:
         c = self.config.comm
-        if c.inject_drop > 0 and self.rng.random() < c.inject_drop:
+        if self.partitioned or (c.inject_drop > 0 and self.rng.random() < c.inject_drop):
             link.injected_drops += 1
             return
         if c.inject_latency > 0:
@@ -338,7 +367,9 @@ class Agent:
     def iterate(self, publish: bool = True) -> None:
         """One SVBP iteration with the neighbours at hand, then publish the summary (unless `publish` is False)."""
         summary = self.core.iterate(self.clock(), self._position())
-        if publish:
+        if publish and self.partitioned:
+            self.partition_drops += 1
+        elif publish:
             self.server.publish("belief", sm.encode(summary))
             self.published += 1
 

@@ -90,7 +90,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="turn the robot-robot repulsion counter-clockwise by RAD, so robots meeting head-on both pass on "
         "their right (default 0.5; 0 = the paper's plain repulsion)",
     )
-    sw.add_argument("--stale-policy", choices=("absent", "predict"), default=None)
+    sw.add_argument(
+        "--stale-policy",
+        choices=("absent", "hold", "predict"),
+        default=None,
+        help="a neighbour whose summary is stale: absent (default), hold (avoided as standing where it went "
+        "silent) or predict (its last plan extrapolated)",
+    )
     sw.add_argument(
         "--backend",
         choices=("numba", "torch"),
@@ -104,6 +110,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "after the robots arrived, for new goals from the page, until Ctrl-C",
     )
     sw.add_argument("--view-port", type=int, default=8080, metavar="P", help="port of the view (default 8080, 0 = any)")
+    faults = sw.add_argument_group(
+        "faults", "injected during the run and written into metrics.json under 'faults' (T: s after the start)"
+    )
+    faults.add_argument(
+        "--kill",
+        action="append",
+        metavar="ID@T[+R]",
+        help="SIGKILL robot ID's agent at T s; with +R start it again R s later from where its robot stopped "
+        "(repeatable)",
+    )
+    faults.add_argument(
+        "--partition",
+        action="append",
+        metavar="ID@T+D",
+        help="drop every belief summary to and from robot ID for D s from T s on (repeatable)",
+    )
+    faults.add_argument(
+        "--clock-skew", action="append", metavar="ID=S", help="run robot ID's clock S s off (repeatable)"
+    )
+    faults.add_argument(
+        "--slow-client", action="store_true", help="attach a subscriber that never reads to every robot"
+    )
     sw.add_argument("--no-plots", action="store_true", help="skip the plots")
     sw.add_argument("--quiet", action="store_true", help="no progress lines")
     sw.set_defaults(handler=_swarm)
@@ -134,10 +162,15 @@ def _agent(args: argparse.Namespace) -> int:
 def _swarm(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from agent.faults import FaultError, parse_faults
     from agent.launcher import run_swarms
     from agent.scene import load_swarm_scene
 
     planner, comm = swarm_settings(args)
+    try:
+        faults = parse_faults(args.kill, args.partition, args.clock_skew, args.slow_client)
+    except FaultError as exc:
+        raise CommandLineError(str(exc)) from None
     if args.runs < 1:
         raise CommandLineError(f"--runs must be >= 1, got {args.runs}")
     if not args.timeout > 0:
@@ -149,6 +182,10 @@ def _swarm(args: argparse.Namespace) -> int:
     if args.robots is not None and args.robots < 1:
         raise CommandLineError(f"--robots must be >= 1, got {args.robots}")
     scene = load_swarm_scene(args.scene, args.robots, args.obstacle)
+    try:
+        faults.check(len(scene.starts))
+    except FaultError as exc:
+        raise CommandLineError(str(exc)) from None
     return run_swarms(
         scene,
         Path(args.out),
@@ -161,6 +198,7 @@ def _swarm(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         plots=not args.no_plots,
         view_port=args.view_port if args.view else None,
+        faults=faults,
     )
 
 

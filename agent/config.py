@@ -43,7 +43,7 @@ from typing import Any, ClassVar
 from agent.errors import ConfigError
 
 DEFAULT_LCM_URL = "udpm://239.255.76.67:7667?ttl=0"
-STALE_POLICIES = ("absent", "predict")
+STALE_POLICIES = ("absent", "hold", "predict")
 PLANNER_BACKENDS = ("numba", "torch")  # = runtime.mpc.BACKENDS (not imported: the config loads without numba)
 PUBLISH_MODES = ("iteration", "step")
 OBSTACLE_SHAPES = ("rectangle", "circle")
@@ -141,6 +141,10 @@ def _nonneg(hi: float | None = None) -> Check:
     return lambda v, k: _float(v, k, nonneg=True, hi=hi)
 
 
+def _finite(hi: float | None = None) -> Check:
+    return lambda v, k: _float(v, k, hi=hi)
+
+
 def _one_of(choices: tuple[str, ...]) -> Check:
     return lambda v, k: _str(v, k, choices)
 
@@ -226,7 +230,10 @@ class CommSettings:
     max_summary_age: float = field(default=1.0, metadata=checked(_positive()))  # s: older summaries are stale
     stale_policy: str = field(
         default="absent", metadata=checked(_one_of(STALE_POLICIES))
-    )  # or "predict" (extrapolate the last plan)
+    )  # or "hold" (a silent robot is avoided as standing still), "predict" (extrapolate the last plan)
+    # s: under stale_policy "hold", a neighbourhood robot silent this long (two missed summaries and some delay)
+    # is taken to have stopped where its last summary began
+    hold_after: float = field(default=0.6, metadata=checked(_positive()))
     # a robot stands still until it has heard once from every neighbour its config or fleet file lists (a
     # discovered robot is not expected); one lost later follows stale_policy
     require_neighbours: bool = field(default=True, metadata=checked(_bool))
@@ -236,6 +243,10 @@ class CommSettings:
     # Fault injection on received beliefs (loopback experiments only): extra delay (s) and drop probability.
     inject_latency: float = field(default=0.0, metadata=checked(_nonneg()))
     inject_drop: float = field(default=0.0, metadata=checked(_nonneg(hi=1.0)))
+    # s added to this agent's clock (the summaries' stamps, the `time` service): a robot whose clock is off
+    inject_clock_offset: float = field(default=0.0, metadata=checked(_finite()))
+    # accept the commanding `fault` service (partition this robot for a while): loopback fault campaigns only
+    allow_faults: bool = field(default=False, metadata=checked(_bool))
 
     def __post_init__(self) -> None:
         _check_fields(self)

@@ -131,7 +131,9 @@ class AgentCore:
     def __init__(self, config: AgentConfig) -> None:
         self.config = config
         self.mpc_config = mpc_config(config)
-        self.planner = make_planner(self.mpc_config, Obstacles.from_specs(config.obstacles), config.planner.backend)
+        self.obstacles = Obstacles.from_specs(config.obstacles)  # the config's (the arena's)
+        self.planner = make_planner(self.mpc_config, self.obstacles, config.planner.backend)
+        self._held: list[tuple[tuple[float, float], float]] = []  # held robots the planner avoids as obstacles
         self.rng = np.random.default_rng(config.planner.seed * 1000 + config.robot_id)
         self.tracker = Tracker(
             gain=config.tracker.gain, max_speed=config.max_speed, goal_tolerance=config.tracker.goal_tolerance
@@ -248,9 +250,10 @@ class AgentCore:
     def select_neighbours(
         self, now: float, position: Point | None
     ) -> tuple[list[sm.BeliefSummary], list[float], list[bool]]:
-        """The neighbours to plan with: fresh (or, with stale_policy "predict", predictable) summaries of the robots
-        in the neighbourhood (`update_neighbourhood`, once per control step), nearest first: (summaries, their
-        clock offsets, which are stale and to be predicted). With `position` None (unknown) every usable summary
+        """The neighbours to plan with through the collision factor: the robots in the neighbourhood
+        (`update_neighbourhood`, once per control step) whose summary is fresh or, when stale, predictable
+        (`_stale_use`), nearest first: (summaries, their clock offsets, which are to be extrapolated). A held
+        neighbour is an obstacle instead (`held_obstacles`). With `position` None (unknown) every usable summary
         is taken (at most `comm.max_neighbours`). Marks each link's `used`."""
         c = self.config.comm
         chosen = []
@@ -259,17 +262,56 @@ class AgentCore:
             s = ln.latest
             if s is None or (position is not None and not ln.near):
                 continue
-            age = now - (s.t0 - ln.offset)
-            stale = age > c.max_summary_age
-            if stale and (c.stale_policy == "absent" or age > self._predict_window(s)):
+            use = self._stale_use(ln, now)
+            if use is None or use == "hold":
                 continue
-            chosen.append((0.0 if position is None else ln.distance, ln.id, ln, stale))
+            chosen.append((0.0 if position is None else ln.distance, ln.id, ln, use))
         chosen.sort(key=lambda x: x[:2])
         if position is None and c.max_neighbours:
             chosen = chosen[: c.max_neighbours]
         for *_, ln, _ in chosen:
             ln.used = True
-        return [ln.latest for *_, ln, _ in chosen], [ln.offset for *_, ln, _ in chosen], [x[3] for x in chosen]
+        sums = [ln.latest for *_, ln, _ in chosen]
+        return sums, [ln.offset for *_, ln, _ in chosen], [use == "predict" for *_, use in chosen]
+
+    def held_obstacles(self, now: float) -> list[tuple[tuple[float, float], float]]:
+        """The neighbourhood's silent robots under `stale_policy = "hold"`, as circles (center, radius) for the
+        planner's obstacle cost: each stands where its last summary began (the start its particles share: its
+        measured position then), with twice the robot radius (its body and this robot's; the obstacle margin adds
+        the clearance). A stopped robot does not dodge, so it
+        is avoided as an obstacle rather than shared through the collision factor."""
+        out = []
+        radius = 2 * ROBOT_RADIUS
+        for ln in self.links:
+            if ln.near and self._stale_use(ln, now) == "hold":
+                x, y = ln.latest.positions[0, 0].tolist()
+                out.append(((x, y), radius))
+        return out
+
+    def _stale_use(self, ln: Link, now: float) -> str | None:
+        """How a link's latest summary is used: "fresh" (at most `comm.max_summary_age` old), or once stale, by
+        `comm.stale_policy`: "hold" (stale already after `comm.hold_after`, about two missed summaries: the robot
+        is taken to stand where its last summary began, `held_obstacles`; a silent robot is most likely a
+        stopped one, its watchdog having zeroed its motors), "predict" (extrapolated, for `_predict_window`), or
+        None (absent: not planned with)."""
+        s, c = ln.latest, self.config.comm
+        if s is None or s.horizon != self.mpc_config.horizon:
+            return None
+        age = now - (s.t0 - ln.offset)
+        if c.stale_policy == "hold":
+            return "fresh" if age <= min(c.max_summary_age, c.hold_after) else "hold"
+        if age <= c.max_summary_age:
+            return "fresh"
+        if c.stale_policy == "predict" and age <= self._predict_window(s):
+            return "predict"
+        return None
+
+    def _update_obstacles(self, now: float) -> None:
+        """The planner's obstacles: the config's and the held robots' (re-prepared only when they change)."""
+        held = self.held_obstacles(now)
+        if held != self._held:
+            self._held = held
+            self.planner.set_obstacles(self.obstacles.with_circles(held))
 
     def _predict_window(self, s: sm.BeliefSummary) -> float:
         """s: how old a summary may get and still be extrapolated (3 x max age + its horizon)."""
@@ -287,17 +329,26 @@ class AgentCore:
             ours = sm.interp_path(self.plan[0], self.plan[1], mc.dt, times)  # T+1 2
         else:
             ours = np.broadcast_to(np.asarray(position, dtype=np.float64), (len(times), 2))
-        known = []
+        known, holds = [], []
         for ln in self.links:
             s, ln.distance = ln.latest, None
-            if s is not None and now - (s.t0 - ln.offset) <= self._predict_window(s) and s.horizon == mc.horizon:
+            if s is None or s.horizon != mc.horizon:
+                continue
+            within = now - (s.t0 - ln.offset) <= self._predict_window(s)
+            held = c.stale_policy == "hold" and self._stale_use(ln, now) == "hold"
+            if within or held:
                 known.append(ln)
+                holds.append(held)
         distances = {}
         if known:  # all at once: their mean plans on our grid (L T+1 2), closest approach to ours
             paths = np.stack([ln.latest.mean_path for ln in known])[:, None]  # L 1 J 2
             t0s = np.array([ln.latest.t0 - ln.offset for ln in known])  # L, our clock
             dts = np.array([ln.latest.dt for ln in known])  # L
-            gap = sm.align(paths, t0s, dts, now, mc.dt, mc.horizon + 1)[:, 0] - ours  # L T+1 2
+            theirs = sm.align(paths, t0s, dts, now, mc.dt, mc.horizon + 1)[:, 0]  # L T+1 2
+            for i, held in enumerate(holds):
+                if held:  # a robot taken to stand still where its last summary began
+                    theirs[i] = known[i].latest.positions[0, 0]
+            gap = theirs - ours  # L T+1 2
             for ln, d in zip(known, np.sqrt((gap**2).sum(-1).min(-1)).tolist(), strict=True):
                 ln.distance = distances[ln.id] = d
         new = select_neighbourhood(distances, self.near, c.radius, c.hysteresis, c.max_neighbours, c.rank_margin)
@@ -371,6 +422,7 @@ class AgentCore:
         the horizon), re-roll from `position` (and towards a new goal), and update the neighbourhood; returns the
         steps shifted."""
         self.update_neighbourhood(now, position)
+        self._update_obstacles(now)
         c = self.mpc_config
         steps = min(max(round((now - self.t0) / c.dt), 0), c.horizon)
         goal = self._row(self.goal) if self._goal_changed else None
@@ -428,12 +480,14 @@ class AgentCore:
             "seq": self.seq,
             "initialized": self.plan is not None,
             "neighbourhood": sorted(self.near),
+            "held_obstacles": [[*c, r] for c, r in self._held],
             "neighbours": [
                 {
                     "id": ln.id,
                     "url": ln.url,
                     "summary_age_s": None if ln.latest is None else now - (ln.latest.t0 - ln.offset),
                     "used": ln.used,
+                    "held": ln.near and self._stale_use(ln, now) == "hold",  # avoided as a stopped robot
                     "near": ln.near,
                     "distance": ln.distance,
                     "joined": ln.joined,

@@ -30,6 +30,7 @@ import numpy as np
 
 from agent.config import AgentConfig, CommSettings, PlannerSettings, config_to_toml
 from agent.errors import AgentError
+from agent.faults import FaultRunner, Faults
 from agent.fleet import Fleet, FleetEntry, fleet_to_toml
 from agent.metrics import GOAL_TOLERANCE, metrics, run_line
 from agent.monitor import Monitor
@@ -185,9 +186,10 @@ def agent_report(i: int, first: dict[str, Any], last: dict[str, Any], usage: tup
             "sent_kB_per_s": (b["sent_bytes"] - a["sent_bytes"]) / seconds / 1000,
             "received_per_s": (b["received"] - a["received"]) / seconds,
         }
-    u0, u1 = usage
+    u0, u1 = usage  # u0 None: the process was restarted during the run (no CPU share over the whole of it)
     if u0 is not None and u1 is not None and seconds > 0:
         out["cpu_fraction"] = (u1[0] - u0[0]) / seconds  # of one core
+    if u1 is not None:
         out["rss_mb"], out["peak_rss_mb"] = u1[1], u1[2]
     return out
 
@@ -217,6 +219,7 @@ async def run_swarm(
     plots: bool = True,
     chaos: Any = None,
     view_port: int | None = None,
+    faults: Faults | None = None,
 ) -> dict[str, Any]:
     """One run of the loopback swarm; returns the metrics object (and writes metrics.json, plots, logs).
 
@@ -224,6 +227,8 @@ async def run_swarm(
     after the robots arrived, until Ctrl-C (then the metrics are written as usual).
 
     `planner` and `comm` (defaults: the config defaults) are every agent's settings; `seed` is the planner seed.
+    `faults` (`agent.faults`): agents to kill and restart, robots to partition, clocks to skew, slow subscribers;
+    what happened goes into the metrics under "faults". A robot killed for good is not expected to arrive.
     `chaos(procs, monitor, t)` (tests): called every monitor tick, may kill and restart agents."""
     run_dir.mkdir(parents=True, exist_ok=True)
     n = len(scene.starts)
@@ -231,7 +236,14 @@ async def run_swarm(
     ports = free_ports(n)
     planner = replace(planner or PlannerSettings(), seed=seed)
     comm = comm or CommSettings()
+    faults = faults or Faults()
+    faults.check(n)
     cfgs = agent_configs(scene, ports, token, planner, comm)
+    if faults:
+        cfgs = [
+            replace(c, comm=replace(c.comm, allow_faults=True, inject_clock_offset=faults.skew(c.robot_id)))
+            for c in cfgs
+        ]
     starts = []
     for s, g in zip(scene.starts, scene.goals, strict=True):
         starts.append((s[0], s[1], math.atan2(g[1] - s[1], g[0] - s[0])))
@@ -242,9 +254,13 @@ async def run_swarm(
     monitor = Monitor({i: f"ws://127.0.0.1:{ports[i]}" for i in range(n)}, token)
     (run_dir / "scene.json").write_text(json.dumps(_scene_doc(scene)))
     view = None
+    runner = FaultRunner(faults, lambda p, pose: respawn_agent(p, pose, run_dir), goals, progress) if faults else None
+    expected = [i for i in range(n) if i not in faults.dead_for_good]
     t0 = time.time()
     try:
         await monitor.connect(startup_timeout, procs)
+        if faults.slow_client:
+            await runner.attach_slow_clients(monitor.urls)
         if view_port is not None:
             view = await _start_view(scene, ports, token, view_port)
         # Start together once every agent is initialized and has heard every neighbour.
@@ -265,6 +281,7 @@ async def run_swarm(
         await monitor.call_all("resume")
         t_start = time.time()
         first, usage0 = dict(st), [proc_usage(p.popen.pid) for p in procs]  # poll() refills the same dict
+        pids0 = [p.popen.pid for p in procs]
         if progress:
             print(f"[{scene.name}] {n} robots started ({t_start - t0:.1f} s to bring up); timeout {timeout:.0f} s")
         last_print, announced = 0.0, False
@@ -272,15 +289,18 @@ async def run_swarm(
             while True:
                 now = time.time() - t_start
                 dists = [monitor.distance(i, goals[i]) for i in range(n)]
+                if runner is not None:
+                    await runner.tick(procs, monitor, now)
                 if chaos is not None:
                     await chaos(procs, monitor, now)
-                else:  # an agent that dies mid-run is an error, not a robot that merely did not arrive
+                else:  # an agent that dies mid-run (not killed on purpose) is an error, not a robot that is late
                     for p in procs:
-                        if p.popen.poll() is not None:
+                        if p.popen.poll() is not None and (runner is None or p.id not in runner.dead):
                             raise AgentError(
                                 f"agent {p.id} exited with {p.popen.returncode} at t={now:.1f} s; see {p.log_path}"
                             )
-                done = all(d < GOAL_TOLERANCE for d in dists) or now > timeout
+                arrived = all(dists[i] < GOAL_TOLERANCE for i in expected)
+                done = (arrived and (runner is None or runner.done)) or now > timeout
                 if done and view is None:
                     break
                 if done and not announced:  # with the view: keep watching, for new goals, until Ctrl-C
@@ -302,13 +322,18 @@ async def run_swarm(
         await asyncio.sleep(0.1)
         status = await monitor.poll()
         usage1 = [proc_usage(p.popen.pid) for p in procs]
+        usage0 = [u if p.popen.pid == pid else None for u, p, pid in zip(usage0, procs, pids0, strict=True)]
     finally:
+        if runner is not None:
+            await runner.close()
         if view is not None:
             await view.stop()
         await monitor.close()
         stop_agents(procs)
     tracks = {i: np.array(monitor.tracks[i], dtype=np.float64).reshape(-1, 3) for i in range(n)}
     robots, grid, pos = metrics(tracks, goals, t_start, t_end)
+    for r in robots:
+        r["expected"] = r["id"] in expected  # False: killed for good, not expected to arrive
     agents = [
         agent_report(i, first.get(i, {}), status.get(i, {}), (usage0[i], usage1[i]), t_end - t_start) for i in range(n)
     ]
@@ -318,11 +343,13 @@ async def run_swarm(
         "latency": comm.inject_latency,
         "drop": comm.inject_drop,
         "duration": t_end - t_start,
-        "all_reached": all(r["reached"] for r in robots),
+        "all_reached": all(r["reached"] for r in robots if r["expected"]),
         "any_collision": any(r["collided"] for r in robots),
         "robots": robots,
         "agents": agents,
     }
+    if runner is not None:
+        result["faults"] = runner.report()
     (run_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     if plots:
         from agent.plots import plot_run

@@ -24,6 +24,7 @@ import contextlib
 import itertools
 import logging
 import socket
+import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -69,6 +70,7 @@ class BridgeServer:
     info: extra fields for the `info` service (e.g. {"robot_id": 3}).
     process_request: websockets' hook `(connection, request) -> Response | None`, called before each handshake:
         a Response answers a plain HTTP request (the view server serves its page so), None goes on to the websocket.
+    clock: the time (s since the epoch) that the `time` service answers; an agent passes its own.
     """
 
     def __init__(
@@ -86,6 +88,7 @@ class BridgeServer:
         write_limit: int = 32 * 1024,
         close_timeout: float = 5.0,
         process_request: Callable[[ServerConnection, Any], Any] | None = None,
+        clock: Callable[[], float] = time.time,
     ) -> None:
         if token is not None and not (isinstance(token, str) and token):
             raise p.UsageError("token must be a non-empty string or None")
@@ -99,6 +102,7 @@ class BridgeServer:
         self.ping_interval, self.ping_timeout, self.write_limit = ping_interval, ping_timeout, write_limit
         self.close_timeout = close_timeout
         self.process_request = process_request
+        self.clock = clock  # s, what the `time` service answers (an agent's clock)
         self.info = {"hostname": socket.gethostname(), **(info or {})}
         self.endpoint = Endpoint(token, public_read)
         self._conns: dict[str, _Connection] = {}

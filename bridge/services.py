@@ -8,7 +8,6 @@ with their leading `/`; types are our schema names (`steinswarm/BeliefSummary`, 
 
 from __future__ import annotations
 
-import time
 from typing import TYPE_CHECKING, Any
 
 from bridge import protocol as p
@@ -49,7 +48,7 @@ def register(server: BridgeServer) -> None:
         }
 
     def time_(args: dict) -> dict[str, Any]:
-        return {"utime": time.time_ns() // 1000}
+        return {"utime": round(server.clock() * 1e6)}
 
     def topics(args: dict) -> dict[str, Any]:
         return {
@@ -73,7 +72,7 @@ def register(server: BridgeServer) -> None:
         return {"type": service.type}
 
     def get_time(args: dict) -> dict[str, Any]:
-        secs, nsecs = divmod(time.time_ns(), 1_000_000_000)
+        secs, nsecs = divmod(round(server.clock() * 1e9), 1_000_000_000)
         return {"time": {"secs": secs, "nsecs": nsecs}}
 
     def nodes(args: dict) -> dict[str, Any]:

@@ -183,11 +183,10 @@ class Planner:
         t = config.horizon
         # both models have T velocities in the cost: v_1..v_T (double integrator) or the controls (single)
         self.sch = schedule(config.costs, t, t, self.dtype)
-        self.obstacles = (obstacles or Obstacles.make()).astype(self.dtype)
         self.bandwidth = config.fixed_bandwidth
         self._step = (model.a, model.b)  # A, B of x' = A x + B u, on 4 states
         self._vel_is_state = model.vel_is_state
-        self._unary_args = as_args(prepare_unary(self.obstacles, config.costs, self.sch, self.dtype))
+        self.set_obstacles(obstacles)
         self._belief = config.weighting == "belief"
         self._start_cache: tuple = (None, None)
         self._pairs_cache: tuple = (None, None, None)
@@ -236,6 +235,12 @@ class Planner:
             ia, ib = np.nonzero(np.triu(mask, 1))  # P, P
             self._pairs_cache = (mask.copy(), ia.astype(np.int64), ib.astype(np.int64))
         return self._pairs_cache[1:]
+
+    def set_obstacles(self, obstacles: Obstacles | None) -> None:
+        """Replace the obstacles of the unary cost (paper Eq. 11), e.g. to add a stopped robot; the next `shift` or
+        `evaluate` uses them (the kernels take them as arrays: no recompilation)."""
+        self.obstacles = (obstacles or Obstacles.make()).astype(self.dtype)
+        self._unary_args = as_args(prepare_unary(self.obstacles, self.config.costs, self.sch, self.dtype))
 
     def evaluate(self, controls, start: np.ndarray, goal: np.ndarray):
         """Rollout and unary at the particles: `(pos (B, N, 2(T+1)), vel (B, N, 2Tv), log_phi (B, N),

@@ -117,6 +117,13 @@ class Obstacles(NamedTuple):
         arr = lambda x, shape: np.array(x, dtype=dtype).reshape(shape)  # noqa: E731
         return Obstacles(arr(c, (-1, 2)), arr(h, (-1, 2)), arr(r, (-1,)))
 
+    def with_circles(self, circles: Sequence[tuple[Sequence[float], float]]) -> Obstacles:
+        """These obstacles and `circles` (center, radius) after them, in this dtype."""
+        if not circles:
+            return self
+        more = Obstacles.make((), circles, self.center.dtype)
+        return Obstacles(*(np.concatenate([a, b]) for a, b in zip(self, more, strict=True)))
+
     @staticmethod
     def from_specs(specs: Sequence[Any], dtype=np.float32) -> Obstacles:
         """Obstacles from rectangle / circle specs: objects with `shape` ("rectangle" or "circle"), `center`, and
