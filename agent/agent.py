@@ -400,6 +400,9 @@ class Agent:
                 core.missed_deadlines += 1
                 next_tick = loop.time()
             start = time.perf_counter()
+            for ln in self.links:  # a neighbour whose connection closed (its agent died) is known lost at once
+                client = self.clients.get(ln.id)
+                ln.lost = ln.latest is not None and (client is None or not client.connected)
             core.control_step(self.clock(), self._position())
             every = self.config.comm.publish == "iteration"
             for i in range(c.iterations):

@@ -92,10 +92,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     sw.add_argument(
         "--stale-policy",
-        choices=("absent", "hold", "predict"),
+        choices=("hold", "absent", "predict"),
         default=None,
-        help="a neighbour whose summary is stale: absent (default), hold (avoided as standing where it went "
-        "silent) or predict (its last plan extrapolated)",
+        help="a neighbour gone silent: hold (default: avoided as a robot standing where it went silent), absent "
+        "or predict (its last plan extrapolated)",
     )
     sw.add_argument(
         "--backend",

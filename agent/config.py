@@ -17,7 +17,7 @@
 
     [limits]      max_speed = 0.5                 # m/s, planner bound and tracker clamp
     [planner]     particles = 50, horizon = 10, dt = 0.25, init_iterations = 15, iterations = 3, lr = 0.05, ...
-    [comm]        radius = 3.0, max_neighbours = 0, max_summary_age = 1.0, stale_policy = "absent"
+    [comm]        radius = 3.0, max_neighbours = 0, max_summary_age = 1.0, stale_policy = "hold"
     [tracker]     rate_hz = 20.0, gain = 2.0, goal_tolerance = 0.1
     [robot]       kinematics = "omni", pose_source = "slam"
     [[obstacles]] shape = "rectangle", center = [0, 0], size = [0.4, 0.4]   (or shape = "circle", radius = r)
@@ -43,7 +43,7 @@ from typing import Any, ClassVar
 from agent.errors import ConfigError
 
 DEFAULT_LCM_URL = "udpm://239.255.76.67:7667?ttl=0"
-STALE_POLICIES = ("absent", "hold", "predict")
+STALE_POLICIES = ("hold", "absent", "predict")
 PLANNER_BACKENDS = ("numba", "torch")  # = runtime.mpc.BACKENDS (not imported: the config loads without numba)
 PUBLISH_MODES = ("iteration", "step")
 OBSTACLE_SHAPES = ("rectangle", "circle")
@@ -228,12 +228,10 @@ class CommSettings:
     # (3x the messages; the neighbours plan on their own clocks, so most intermediate summaries were never used)
     publish: str = field(default="step", metadata=checked(_one_of(PUBLISH_MODES)))
     max_summary_age: float = field(default=1.0, metadata=checked(_positive()))  # s: older summaries are stale
-    stale_policy: str = field(
-        default="absent", metadata=checked(_one_of(STALE_POLICIES))
-    )  # or "hold" (a silent robot is avoided as standing still), "predict" (extrapolate the last plan)
-    # s: under stale_policy "hold", a neighbourhood robot silent this long (two missed summaries and some delay)
-    # is taken to have stopped where its last summary began
-    hold_after: float = field(default=0.6, metadata=checked(_positive()))
+    # a neighbourhood robot gone silent (summary stale, or its connection closed): "hold" (avoided as a robot
+    # standing where its last summary began: a dead agent's robot is stopped by its watchdog), "absent" (no
+    # longer planned with) or "predict" (its last plan extrapolated for a while)
+    stale_policy: str = field(default="hold", metadata=checked(_one_of(STALE_POLICIES)))
     # a robot stands still until it has heard once from every neighbour its config or fleet file lists (a
     # discovered robot is not expected); one lost later follows stale_policy
     require_neighbours: bool = field(default=True, metadata=checked(_bool))

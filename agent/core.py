@@ -85,6 +85,7 @@ class Link:
     joined: int = 0  # times it entered the neighbourhood
     left: int = 0  # times it left
     expected: bool = False  # listed by the config or the fleet file (not discovered): comm.require_neighbours
+    lost: bool = False  # its connection closed (set by the shell): under stale_policy "hold", held at once
 
     def add_clock_sample(self, rtt: float, offset: float) -> None:
         """One `time` call: round trip and offset estimate; the lowest-RTT sample of the last 8 is kept, since it
@@ -290,21 +291,21 @@ class AgentCore:
 
     def _stale_use(self, ln: Link, now: float) -> str | None:
         """How a link's latest summary is used: "fresh" (at most `comm.max_summary_age` old), or once stale, by
-        `comm.stale_policy`: "hold" (stale already after `comm.hold_after`, about two missed summaries: the robot
-        is taken to stand where its last summary began, `held_obstacles`; a silent robot is most likely a
-        stopped one, its watchdog having zeroed its motors), "predict" (extrapolated, for `_predict_window`), or
-        None (absent: not planned with)."""
+        `comm.stale_policy`: "hold" (also at once when its connection closed: the robot is taken to stand where
+        its last summary began, `held_obstacles`; a silent robot is most likely a stopped one, its watchdog
+        having zeroed its motors), "predict" (extrapolated, for `_predict_window`), or None (absent: not planned
+        with)."""
         s, c = ln.latest, self.config.comm
         if s is None or s.horizon != self.mpc_config.horizon:
             return None
         age = now - (s.t0 - ln.offset)
-        if c.stale_policy == "hold":
-            return "fresh" if age <= min(c.max_summary_age, c.hold_after) else "hold"
+        if c.stale_policy == "hold" and ln.lost:  # its connection closed (a dead agent's socket): not waited for
+            return "hold"
         if age <= c.max_summary_age:
             return "fresh"
         if c.stale_policy == "predict" and age <= self._predict_window(s):
             return "predict"
-        return None
+        return "hold" if c.stale_policy == "hold" else None
 
     def _update_obstacles(self, now: float) -> None:
         """The planner's obstacles: the config's and the held robots' (re-prepared only when they change)."""
@@ -335,7 +336,9 @@ class AgentCore:
             if s is None or s.horizon != mc.horizon:
                 continue
             within = now - (s.t0 - ln.offset) <= self._predict_window(s)
-            held = c.stale_policy == "hold" and self._stale_use(ln, now) == "hold"
+            # held: a neighbourhood robot gone silent, or any whose connection closed (a far robot's throttled
+            # summaries are old by design: their plans place it)
+            held = (ln.near or ln.lost) and self._stale_use(ln, now) == "hold"
             if within or held:
                 known.append(ln)
                 holds.append(held)

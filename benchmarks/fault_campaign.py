@@ -4,9 +4,8 @@ Rows (T in s after the start; robot 1 is the one hit):
 
 - none: no fault (the baseline);
 - kill + restart: `--kill 1@1.5+2` (SIGKILL, started again 2 s later where its robot stopped); also with
-  `comm.stale_policy = "hold"`;
-- kill: `--kill 1@1.5` (dead for good; the others must get past its stopped robot); also with
-  `comm.stale_policy = "hold"` (a silent robot is avoided as standing still);
+  `comm.stale_policy = "absent"` (the others forget a silent robot instead of avoiding it where it stopped);
+- kill: `--kill 1@1.5` (dead for good; the others must get past its stopped robot); also with "absent";
 - partition: `--partition 1@1.5+2` (no belief to or from robot 1 for 2 s);
 - clock skew: `--clock-skew 1=0.5` (robot 1's clock 0.5 s ahead the whole run);
 - slow client: `--slow-client` (a subscriber that never reads, on every robot).
@@ -38,9 +37,9 @@ from agent.scene import load_swarm_scene
 ROWS = {
     "none": ({}, {}),
     "kill-restart": ({"kills": ["1@1.5+2"]}, {}),
-    "kill-restart-hold": ({"kills": ["1@1.5+2"]}, {"stale_policy": "hold"}),
+    "kill-restart-absent": ({"kills": ["1@1.5+2"]}, {"stale_policy": "absent"}),
     "kill": ({"kills": ["1@1.5"]}, {}),
-    "kill-hold": ({"kills": ["1@1.5"]}, {"stale_policy": "hold"}),
+    "kill-absent": ({"kills": ["1@1.5"]}, {"stale_policy": "absent"}),
     "partition": ({"partitions": ["1@1.5+2"]}, {}),
     "clock-skew": ({"skews": ["1=0.5"]}, {}),
     "slow-client": ({"slow_client": True}, {}),

@@ -54,7 +54,7 @@ def test_load_good_config_and_round_trip(tmp_path):
         ({"robot_id": 1, "colour": 3}, "unknown key colour"),
         ({"robot_id": 1, "planner": {"particles": 1}}, "planner.particles must be in [2, 10000], got 1"),
         ({"robot_id": 1, "planner": {"speed": 1}}, "unknown key planner.speed"),
-        ({"robot_id": 1, "comm": {"stale_policy": "guess"}}, "comm.stale_policy must be one of absent, hold, predict"),
+        ({"robot_id": 1, "comm": {"stale_policy": "guess"}}, "comm.stale_policy must be one of hold, absent, predict"),
         ({"robot_id": 1, "goal": [1.0]}, "goal must be a list of two numbers"),
         ({"robot_id": 1, "goal": [1.0, float("nan")]}, "goal[1] must be a finite number"),
         ({"robot_id": 1, "bridge": {"port": 70000}}, "bridge.port must be in [0, 65535]"),
@@ -92,7 +92,7 @@ def test_dataclasses_check_their_fields():
         PlannerSettings(particles=1)
     with pytest.raises(ConfigError, match=r"inject_drop must be <= 1\.0, got 1\.5"):
         replace(CommSettings(), inject_drop=1.5)
-    with pytest.raises(ConfigError, match="stale_policy must be one of absent, hold, predict"):
+    with pytest.raises(ConfigError, match="stale_policy must be one of hold, absent, predict"):
         CommSettings(stale_policy="guess")
     with pytest.raises(ConfigError, match=r"bridge.port must be in \[0, 65535\]"):
         AgentConfig(robot_id=0, bridge_port=70000)
