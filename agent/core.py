@@ -145,6 +145,7 @@ class AgentCore:
         self.enabled = config.autostart
         self.links = [Link(nb.id, nb.url, expected=True) for nb in config.neighbours]
         self.near: frozenset[int] = frozenset()  # the neighbourhood: ids of the links with full-rate summaries
+        self.lost_near: list[int] = []  # neighbourhood robots gone silent under stale_policy "absent": stand
         self.state: PlanState | None = None
         self.state_ids: list[int] = []  # neighbour ids of state.log_in's rows
         self.t0 = 0.0  # time of the state's first position (our clock)
@@ -208,7 +209,7 @@ class AgentCore:
             return "no goal"
         if self.plan is None:
             return "initializing"
-        if self.missing_neighbours():
+        if self.missing_neighbours() or self.lost_near:
             return "waiting"
         return "arrived" if self.arrived_at is not None else "running"
 
@@ -226,6 +227,9 @@ class AgentCore:
         missing = self.missing_neighbours()
         if missing:
             return f"waiting for neighbour(s) {', '.join(map(str, missing))} (never heard; comm.require_neighbours)"
+        if self.lost_near:
+            ids = ", ".join(map(str, self.lost_near))
+            return f"waiting: neighbour(s) {ids} nearby went silent (stale_policy absent)"
         return "no plan"
 
     # ------------------------------------------------------------------ neighbours
@@ -357,6 +361,13 @@ class AgentCore:
         new = select_neighbourhood(distances, self.near, c.radius, c.hysteresis, c.max_neighbours, c.rank_margin)
         joined, left = changes(self.near, new)
         self.near = new
+        # under "absent" a robot does not drive on blind next to a silent one: it waits until it is heard again
+        # or has left the neighbourhood (its last plan too old to place it: `_predict_window`)
+        self.lost_near = sorted(
+            ln.id
+            for ln in self.links
+            if c.stale_policy == "absent" and ln.id in new and (ln.lost or self._stale_use(ln, now) is None)
+        )
         for ln in self.links:
             ln.near = ln.id in new
             ln.joined += ln.id in joined
@@ -459,7 +470,7 @@ class AgentCore:
         no goal, no plan, no pose, an expected neighbour never heard)."""
         if not self.enabled or self.plan is None or position is None or self.goal is None:
             return None
-        if self.missing_neighbours():
+        if self.missing_neighbours() or self.lost_near:
             return None
         plan, t0 = self.plan
         v = self.tracker.command(plan, t0, self.mpc_config.dt, now, position, self.goal)
@@ -478,6 +489,7 @@ class AgentCore:
             "robot_id": self.config.robot_id,
             "mode": self.mode,
             "missing_neighbours": self.missing_neighbours(),
+            "lost_neighbours": self.lost_near,
             "goal": None if self.goal is None else list(self.goal),
             "distance_to_goal": dist,
             "seq": self.seq,

@@ -9,6 +9,7 @@ from agent import summary as sm
 from agent.config import AgentConfig, CommSettings, Neighbour, PlannerSettings, TrackerSettings
 from agent.core import AgentCore, Link
 from agent.errors import AgentError
+from agent.metrics import ROBOT_RADIUS
 
 N, T, DT = 8, 5, 0.25
 
@@ -327,3 +328,77 @@ def test_with_the_default_swirl_head_on_robots_pass_and_arrive(late_steps):
     for seed in range(10):
         closest, left = _head_on(seed, PlannerSettings().swirl, late_steps)
         assert closest > 0.35 and left < 0.15, (seed, closest, left)
+
+
+def test_a_silent_or_lost_neighbour_is_held_as_a_standing_robot():
+    """stale_policy "hold" (the default): a neighbourhood robot whose summary went stale, or whose connection
+    closed, leaves the collision factor and becomes an obstacle of twice the robot radius where its last summary
+    began; the planner's obstacles follow (added, then removed once it is heard again). "absent" forgets it."""
+    assert CommSettings().stale_policy == "hold"
+    core = make_core(max_summary_age=1.0)
+    a, b = core.links
+    core.accept(a, summary_msg(1, 10.0, (1.0, 0.5)), 10.0)
+    core.accept(b, summary_msg(2, 10.0, (-1.0, 0.0)), 10.0)
+    core.initialize(10.0, (0.0, 0.0))
+    core.control_step(10.2, (0.0, 0.0))
+    assert len(core.planner.obstacles) == 0 and core.held_obstacles(10.2) == []
+    a.lost = True  # its socket closed: held at once, though its summary is 0.2 s old
+    assert [s.robot_id for s in core.select_neighbours(10.2, (0.0, 0.0))[0]] == [2]
+    core.control_step(10.25, (0.0, 0.0))
+    assert core.held_obstacles(10.25) == [((1.0, 0.5), 2 * ROBOT_RADIUS)]
+    np.testing.assert_allclose(core.planner.obstacles.center, [[1.0, 0.5]])
+    np.testing.assert_allclose(core.planner.obstacles.radius, [2 * ROBOT_RADIUS], rtol=1e-6)
+    st = core.status(10.25, (0.0, 0.0))
+    assert [nb["held"] for nb in st["neighbours"]] == [True, False] and st["held_obstacles"] == [
+        [1.0, 0.5, 2 * ROBOT_RADIUS]
+    ]
+    core.control_step(11.5, (0.0, 0.0))  # robot 2 silent for 1.5 s too: both held
+    assert sorted(c for c, _ in core.held_obstacles(11.5)) == [(-1.0, 0.0), (1.0, 0.5)]
+    assert core.select_neighbours(11.5, (0.0, 0.0))[0] == []
+    a.lost = False
+    core.accept(a, summary_msg(1, 11.5, (1.0, 0.5), seq=2), 11.5)
+    core.accept(b, summary_msg(2, 11.5, (-1.0, 0.0), seq=2), 11.5)
+    core.control_step(11.6, (0.0, 0.0))  # heard again: planned with, no obstacle
+    assert len(core.planner.obstacles) == 0 and len(core.select_neighbours(11.6, (0.0, 0.0))[0]) == 2
+
+    core = make_core(max_summary_age=1.0, stale_policy="absent")
+    core.accept(core.links[0], summary_msg(1, 10.0, (1.0, 0.5)), 10.0)
+    core.initialize(10.0, (0.0, 0.0))
+    core.links[0].lost = True
+    core.control_step(11.5, (0.0, 0.0))
+    assert core.held_obstacles(11.5) == [] and core.select_neighbours(11.5, (0.0, 0.0))[0] == []
+
+
+def test_a_far_robots_throttled_summary_is_not_held():
+    """Outside the neighbourhood a robot's summaries come every comm.far_period, so an old one is expected: its
+    plan, not a standing position, places it (it can still join)."""
+    core = make_core(max_summary_age=1.0, radius=1.0, hysteresis=0.0)
+    a = core.links[0]
+    pos = np.zeros((N, T + 1, 2), np.float32)
+    pos[:, :, 0] = np.linspace(3.0, 1.8, T + 1)  # driving towards us from 3 m
+    s = sm.BeliefSummary(1, 1, 10.0, DT, pos, np.zeros(N, np.float32), np.zeros((0, N), np.float32), np.zeros(0))
+    core.accept(a, sm.encode(s), 10.0)
+    core.update_neighbourhood(11.5, (0.0, 0.0))  # 1.5 s old, far
+    assert not a.near and core.held_obstacles(11.5) == []
+    assert a.distance is not None and a.distance < 2.0  # from its plan (held, it would be 3 m away)
+
+
+def test_with_stale_policy_absent_a_robot_stands_while_a_near_neighbour_is_silent():
+    """ "absent": the robot does not drive on blind next to a robot it no longer hears; it stands (mode waiting, the
+    stop reason names the neighbour) from the control step that finds the summary stale, and drives again once it
+    is heard again."""
+    core = make_core(max_summary_age=1.0, stale_policy="absent")
+    a = core.links[0]
+    core.accept(a, summary_msg(1, 10.0, (1.0, 0.5)), 10.0)
+    core.accept(core.links[1], summary_msg(2, 10.0, (9.0, 9.0)), 10.0)  # far: never in the neighbourhood
+    core.initialize(10.0, (0.0, 0.0))
+    core.update_plan()
+    core.control_step(10.5, (0.0, 0.0))
+    assert core.mode == "running" and core.command(10.5, (0.0, 0.0)) is not None
+    core.control_step(11.25, (0.0, 0.0))  # 1.25 s old
+    assert core.lost_near == [1] and core.mode == "waiting" and core.command(11.3, (0.0, 0.0)) is None
+    assert "neighbour(s) 1 nearby went silent" in core.stand_reason()
+    assert core.status(11.3, (0.0, 0.0))["lost_neighbours"] == [1]
+    core.accept(a, summary_msg(1, 11.3, (1.0, 0.5), seq=2), 11.3)
+    core.control_step(11.5, (0.0, 0.0))
+    assert core.lost_near == [] and core.mode == "running" and core.command(11.5, (0.0, 0.0)) is not None
