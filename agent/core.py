@@ -86,6 +86,7 @@ class Link:
     left: int = 0  # times it left
     expected: bool = False  # listed by the config or the fleet file (not discovered): comm.require_neighbours
     lost: bool = False  # its connection closed (set by the shell): under stale_policy "hold", held at once
+    near_since: float = -math.inf  # our clock: when it last joined the neighbourhood
 
     def add_clock_sample(self, rtt: float, offset: float) -> None:
         """One `time` call: round trip and offset estimate; the lowest-RTT sample of the last 8 is kept, since it
@@ -307,6 +308,8 @@ class AgentCore:
             return "hold"
         if age <= c.max_summary_age:
             return "fresh"
+        if c.stale_policy == "hold" and now - ln.near_since <= c.max_summary_age and age <= self._predict_window(s):
+            return "predict"  # just joined: its last summary is a throttled one, old by design; full rate is coming
         if c.stale_policy == "predict" and age <= self._predict_window(s):
             return "predict"
         return "hold" if c.stale_policy == "hold" else None
@@ -370,6 +373,8 @@ class AgentCore:
         )
         for ln in self.links:
             ln.near = ln.id in new
+            if ln.id in joined:
+                ln.near_since = now
             ln.joined += ln.id in joined
             ln.left += ln.id in left
         return joined, left

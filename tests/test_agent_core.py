@@ -75,7 +75,7 @@ def test_accept_keeps_the_newest_valid_summary_and_counts_bad_ones():
 def test_neighbour_selection_staleness_radius_and_nearest():
     """Age counts from the neighbour's first state in our clock; stale ones are absent or predicted; the comm
     radius and max_neighbours keep the nearest."""
-    core = make_core(max_summary_age=1.0, radius=3.0)
+    core = make_core(max_summary_age=1.0, radius=3.0, stale_policy="absent")
     a, b = core.links
     core.accept(a, summary_msg(1, 10.0, (2.0, 0.0)), 10.0)
     core.accept(b, summary_msg(2, 10.0, (1.0, 0.0)), 10.0)
@@ -367,6 +367,18 @@ def test_a_silent_or_lost_neighbour_is_held_as_a_standing_robot():
     core.links[0].lost = True
     core.control_step(11.5, (0.0, 0.0))
     assert core.held_obstacles(11.5) == [] and core.select_neighbours(11.5, (0.0, 0.0))[0] == []
+
+
+def test_a_just_joined_robots_throttled_summary_is_predicted_not_held():
+    """A robot that joins the neighbourhood arrives with a throttled summary (up to comm.far_period old): for
+    max_summary_age after joining its plan is extrapolated while the full-rate summaries come, not held."""
+    core = make_core(max_summary_age=1.0, radius=3.0)
+    a = core.links[0]
+    core.accept(a, summary_msg(1, 10.0, (2.0, 0.0)), 10.0)
+    core.update_neighbourhood(11.5, (0.0, 0.0))  # joins with a 1.5 s old summary
+    sums, _, predicted = core.select_neighbours(11.6, (0.0, 0.0))
+    assert [s.robot_id for s in sums] == [1] and predicted == [True] and core.held_obstacles(11.6) == []
+    assert core.held_obstacles(12.6) == [((2.0, 0.0), 2 * ROBOT_RADIUS)]  # nothing came in a second: held
 
 
 def test_a_far_robots_throttled_summary_is_not_held():
