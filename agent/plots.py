@@ -37,7 +37,11 @@ def plot_run(
         ax.plot(*goals[i], marker="x", color=c, markersize=10, mew=2)
     x0, x1, y0, y1 = scene.bounds
     ax.set(xlim=(x0, x1), ylim=(y0, y1), aspect="equal", xlabel="x [m]", ylabel="y [m]", title=scene.name)
-    ax.legend(loc="upper right", fontsize=7)
+    if len(pos) <= 8:
+        ax.legend(loc="upper right", fontsize=7)
+    else:  # a legend would cover the arena: each robot's id at its start instead
+        for i, p in pos.items():
+            ax.annotate(str(i), p[0], fontsize=6, ha="center", va="center", color=colors[i % len(colors)])
     fig.tight_layout()
     fig.savefig(out / "trajectories.png", dpi=120)
     plt.close(fig)
@@ -47,7 +51,8 @@ def plot_run(
         ax.plot(grid, d, color=colors[i % len(colors)], label=f"robot {i}")
     ax.axhline(GOAL_TOLERANCE, color="0.6", ls="--", lw=1)
     ax.set(xlabel="time [s]", ylabel="distance to goal [m]", title=f"{scene.name}: distance to goal")
-    ax.legend(fontsize=7)
+    if len(pos) <= 8:
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "distance_to_goal.png", dpi=120)
     plt.close(fig)

@@ -5,9 +5,9 @@ the robot k places further round the circle (k = 1, 2, ... in turn, so the cross
 agent's resident memory and open file descriptors (Linux /proc) and missed deadlines (its `status`) are sampled.
 
 Reported: goal rounds completed, robot-goals reached, collisions and the smallest centre distance over the whole
-run (from the simulators' ground truth), memory growth per agent after warm-up (the first sample after the first
-round against the last), open file descriptors (first against last), missed deadlines in all and the largest
-number in one 10 s window (a burst), and the control step's median.
+run (from the simulators' ground truth), memory growth per agent after warm-up (the first sample 30 s or more
+into the run against the last), open file descriptors (the same samples), missed deadlines in all and the
+largest number in one 10 s window (a burst), and the control step's median.
 
     PYTHONPATH=. python benchmarks/soak.py [--robots 8] [--minutes 10] [--out soak_out] [--json FILE]
 """
@@ -107,7 +107,7 @@ async def soak(n: int, minutes: float, out: Path) -> dict:
         stop_agents(procs)
     tracks = {i: np.array(monitor.tracks[i], dtype=np.float64).reshape(-1, 3) for i in range(n)}
     robots, _, _ = metrics(tracks, goals, t0, t_end)
-    warm = next((s for s in samples if s["t"] >= 30.0), samples[0])
+    warm = next((s for s in samples if s["t"] >= 30.0), samples[0])  # after warm-up: links up, first rounds done
     last = samples[-1]
     missed = [sum(m or 0 for m in s["missed"]) for s in samples]
     bursts = [b - a for a, b in itertools.pairwise(missed)]
@@ -122,7 +122,7 @@ async def soak(n: int, minutes: float, out: Path) -> dict:
         "rss_mb_after_warmup": warm["rss_mb"],
         "rss_mb_end": last["rss_mb"],
         "rss_growth_mb_max": max(b - a for a, b in zip(warm["rss_mb"], last["rss_mb"], strict=True)),
-        "fds_start": samples[0]["fds"],
+        "fds_after_warmup": warm["fds"],
         "fds_end": last["fds"],
         "missed_deadlines": missed[-1],
         "missed_in_one_window_max": max(bursts, default=0),
@@ -148,7 +148,7 @@ def main() -> int:
     print(
         f"{r['rounds']} rounds, {r['goals_reached']} of {r['goals_set']} goals reached, {r['collisions']} robots "
         f"collided (closest {r['min_separation']:.2f} m); memory growth after warm-up <= {r['rss_growth_mb_max']:.1f} "
-        f"MB per agent; fds {r['fds_start']} -> {r['fds_end']}; missed deadlines {r['missed_deadlines']} "
+        f"MB per agent; open fds {r['fds_after_warmup']} -> {r['fds_end']}; missed deadlines {r['missed_deadlines']} "
         f"(at most {r['missed_in_one_window_max']} in 10 s); step median {r['step_ms_median']:.1f} ms"
     )
     return 0 if r["collisions"] == 0 else 1

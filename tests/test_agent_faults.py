@@ -91,3 +91,41 @@ def test_partition_clock_skew_and_a_slow_client(tmp_path):
         assert result["agents"][i]["clock_offsets_s"][1] == pytest.approx(0.4, abs=0.05)
     assert result["agents"][1]["clock_offsets_s"][0] == pytest.approx(-0.4, abs=0.05)
     assert all(a["missed_deadlines"] == 0 for a in result["agents"])
+
+
+def test_with_stale_policy_absent_robots_stand_while_a_near_robot_is_partitioned(tmp_path):
+    """`stale_policy = "absent"`: from the control step that finds robot 1's summaries stale (1 s into its 2 s
+    partition) every robot near it stands, robot 1 too (it no longer hears the others), within 0.5 s, until it
+    is heard again; then all of them drive on and arrive without a collision."""
+    import time
+
+    import numpy as np
+
+    from agent.config import CommSettings
+
+    seen: dict = {}
+
+    async def watch(procs, monitor, t):  # keeps the monitor (true poses) and the run's start on the wall clock
+        seen.setdefault("monitor", monitor)
+        seen.setdefault("t0", time.time() - t)
+
+    faults = parse_faults(partitions=["1@1+2"])
+    comm = CommSettings(stale_policy="absent")
+    result = asyncio.run(
+        run_swarm(
+            circle_scene(3), tmp_path, comm=comm, timeout=40, progress=False, plots=False, faults=faults, chaos=watch
+        )
+    )
+    for r in result["robots"]:
+        assert r["reached"] and not r["collided"], r
+    (part,) = result["faults"]["events"]
+    # stale 1 s after the partition began, found within a control step (0.25 s), the robot stopped within 0.5 s
+    a, b = seen["t0"] + part["t"] + 1.0 + 0.25 + 0.5, seen["t0"] + part["end"]
+    for i in range(3):
+        tr = np.array(seen["monitor"].tracks[i])
+        inside = tr[(tr[:, 0] >= a) & (tr[:, 0] <= b)]
+        assert len(inside) > 5
+        moved = np.linalg.norm(inside[-1, 1:] - inside[0, 1:])
+        assert moved < 0.03, (i, moved)  # stood
+        before = tr[(tr[:, 0] >= seen["t0"]) & (tr[:, 0] <= seen["t0"] + part["t"])]
+        assert np.linalg.norm(before[-1, 1:] - before[0, 1:]) > 0.2  # and had been driving
