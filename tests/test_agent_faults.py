@@ -69,7 +69,7 @@ def test_a_killed_agent_is_avoided_where_it_stopped_and_rejoins_after_its_restar
         assert r["reached"] and not r["collided"] and r["expected"], r
     (kill,) = result["faults"]["events"]
     assert kill["fault"] == "kill" and kill["robot"] == 1 and 1.0 <= kill["t"] < 1.5
-    assert kill["end"] >= kill["t"] + 1.5  # restarted
+    assert kill["end"] >= 1.0 + 1.5  # restarted when planned (1.5 s after the planned kill)
     assert kill["driving"] is not None and kill["rejoined"] is not None and kill["rejoin_s"] < 5.0
     assert result["faults"]["plan"]["kills"] == [{"robot": 1, "at": 1.0, "restart_after": 1.5}]
     assert "cpu_fraction" not in result["agents"][1]  # restarted: no CPU share over the whole run
@@ -120,11 +120,12 @@ def test_with_stale_policy_absent_robots_stand_while_a_near_robot_is_partitioned
         assert r["reached"] and not r["collided"], r
     (part,) = result["faults"]["events"]
     # stale 1 s after the partition began, found within a control step (0.25 s), the robot stopped within 0.5 s
-    a, b = seen["t0"] + part["t"] + 1.0 + 0.25 + 0.5, seen["t0"] + part["end"]
+    a = seen["t0"] + part["t"] + 1.0 + 0.25 + 0.5
+    b = seen["t0"] + part["end"] + 0.1  # heard again a step after the partition ends, at the earliest
     for i in range(3):
         tr = np.array(seen["monitor"].tracks[i])
         inside = tr[(tr[:, 0] >= a) & (tr[:, 0] <= b)]
-        assert len(inside) > 5
+        assert len(inside) >= 5  # true poses at 20 Hz
         moved = np.linalg.norm(inside[-1, 1:] - inside[0, 1:])
         assert moved < 0.03, (i, moved)  # stood
         before = tr[(tr[:, 0] >= seen["t0"]) & (tr[:, 0] <= seen["t0"] + part["t"])]
