@@ -286,13 +286,15 @@ class AgentCore:
         measured position then), with twice the robot radius (its body and this robot's; the obstacle margin adds
         the clearance). A stopped robot does not dodge, so it
         is avoided as an obstacle rather than shared through the collision factor."""
-        out = []
-        radius = 2 * ROBOT_RADIUS
-        for ln in self.links:
-            if ln.near and self._stale_use(ln, now) == "hold":
-                x, y = ln.latest.positions[0, 0].tolist()
-                out.append(((x, y), radius))
-        return out
+        return [
+            (tuple(ln.latest.positions[0, 0].tolist()), 2 * ROBOT_RADIUS)
+            for ln in self.links
+            if self._standing(ln, now)
+        ]
+
+    def _standing(self, ln: Link, now: float) -> bool:
+        """A neighbourhood robot held as standing still (`stale_policy = "hold"`)."""
+        return ln.near and self._stale_use(ln, now) == "hold"
 
     def _stale_use(self, ln: Link, now: float) -> str | None:
         """How a link's latest summary is used: "fresh" (at most `comm.max_summary_age` old), or once stale, by
@@ -507,7 +509,7 @@ class AgentCore:
                     "url": ln.url,
                     "summary_age_s": None if ln.latest is None else now - (ln.latest.t0 - ln.offset),
                     "used": ln.used,
-                    "held": ln.near and self._stale_use(ln, now) == "hold",  # avoided as a stopped robot
+                    "held": self._standing(ln, now),  # avoided as a stopped robot
                     "near": ln.near,
                     "distance": ln.distance,
                     "joined": ln.joined,

@@ -162,6 +162,7 @@ class _Event:
     up: float | None = None  # restarted agent's bridge answered
     driving: float | None = None  # restarted agent resumed (initialized, heard its neighbours)
     rejoined: float | None = None  # every other robot had a summary of it from after `end`
+    failed: bool = False  # the restart or the partition could not be done (see detail["error"]): no rejoin
     detail: dict[str, Any] = field(default_factory=dict)
 
     def report(self) -> dict[str, Any]:
@@ -196,7 +197,7 @@ class FaultRunner:
     def done(self) -> bool:
         """Every fault was carried out and every restarted or partitioned robot rejoined (or cannot)."""
         return not (self._pending_kills or self._restarts or self._pending_parts) and all(
-            e.rejoined is not None or e.up == -1 for e in self.events if e.end is not None
+            e.rejoined is not None or e.failed for e in self.events if e.end is not None
         )
 
     def _say(self, t: float, what: str) -> None:
@@ -242,7 +243,7 @@ class FaultRunner:
             self._say(t, f"robot {part.robot} partitioned for {part.duration:g} s")
             self.events.append(ev)
             self._spawn(self._partition(monitor, part, ev))
-        waiting = [e for e in self.events if e.end is not None and e.end <= t and e.rejoined is None and e.up != -1]
+        waiting = [e for e in self.events if e.end is not None and e.end <= t and e.rejoined is None and not e.failed]
         if waiting and t - self._last_poll >= 0.2:
             self._last_poll = t
             await self._check_rejoined(monitor, waiting, t)
@@ -276,7 +277,7 @@ class FaultRunner:
                 return
             await asyncio.sleep(0.1)
         ev.detail["error"] = f"restarted agent exited with {proc.popen.returncode}; see {proc.log_path}"
-        ev.up = -1  # never: stop waiting for it to rejoin
+        ev.failed = True
 
     async def _partition(self, monitor: Any, part: Partition, ev: _Event) -> None:
         from bridge.protocol import BridgeError
@@ -285,7 +286,7 @@ class FaultRunner:
             await monitor.clients[part.robot].call("fault", {"partition_s": part.duration}, timeout=2.0)
         except BridgeError as exc:
             ev.detail["error"] = f"the fault service refused: {exc}"
-            ev.up = -1
+            ev.failed = True
 
     async def _check_rejoined(self, monitor: Any, waiting: list[_Event], t: float) -> None:
         """A robot rejoined when every other live robot holds a summary of it stamped after its restart (or the

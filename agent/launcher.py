@@ -206,6 +206,26 @@ def warm_kernels(progress: bool) -> None:
         print(f"planning kernels compiled in {took:.0f} s and cached for later runs", flush=True)
 
 
+async def start_together(monitor: Monitor, procs: list[Proc], timeout: float) -> dict[int, dict]:
+    """Resume every agent at once when all are initialized and have heard every neighbour; returns their status
+    then. An agent that exits meanwhile, or a swarm not ready within `timeout` s, raises AgentError."""
+    deadline = time.monotonic() + timeout
+    while True:
+        for p in procs:
+            if p.popen.poll() is not None:
+                raise AgentError(f"agent {p.id} exited with {p.popen.returncode}; see {p.log_path}")
+        st = await monitor.poll()
+        ready = len(st) == len(procs) and all(
+            s.get("initialized") and all(nb["received"] > 0 for nb in s["neighbours"]) for s in st.values()
+        )
+        if ready:
+            await monitor.call_all("resume")
+            return st
+        if time.monotonic() > deadline:
+            raise AgentError(f"agents not ready within {timeout} s: {st}")
+        await asyncio.sleep(0.1)
+
+
 async def run_swarm(
     scene: SwarmScene,
     run_dir: Path,
@@ -263,22 +283,7 @@ async def run_swarm(
             await runner.attach_slow_clients(monitor.urls)
         if view_port is not None:
             view = await _start_view(scene, ports, token, view_port)
-        # Start together once every agent is initialized and has heard every neighbour.
-        deadline = time.monotonic() + startup_timeout
-        while True:
-            for p in procs:
-                if p.popen.poll() is not None:
-                    raise AgentError(f"agent {p.id} exited with {p.popen.returncode}; see {p.log_path}")
-            st = await monitor.poll()
-            ready = len(st) == n and all(
-                s.get("initialized") and all(nb["received"] > 0 for nb in s["neighbours"]) for s in st.values()
-            )
-            if ready:
-                break
-            if time.monotonic() > deadline:
-                raise AgentError(f"agents not ready within {startup_timeout} s: {st}")
-            await asyncio.sleep(0.1)
-        await monitor.call_all("resume")
+        st = await start_together(monitor, procs, startup_timeout)
         t_start = time.time()
         first, usage0 = dict(st), [proc_usage(p.popen.pid) for p in procs]  # poll() refills the same dict
         pids0 = [p.popen.pid for p in procs]

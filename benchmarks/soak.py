@@ -29,7 +29,16 @@ import numpy as np
 
 from agent.config import CommSettings, PlannerSettings
 from agent.fleet import fleet_to_toml
-from agent.launcher import agent_configs, free_ports, proc_usage, spawn_agent, stop_agents, swarm_fleet, warm_kernels
+from agent.launcher import (
+    agent_configs,
+    free_ports,
+    proc_usage,
+    spawn_agent,
+    start_together,
+    stop_agents,
+    swarm_fleet,
+    warm_kernels,
+)
 from agent.metrics import GOAL_TOLERANCE, metrics
 from agent.monitor import Monitor
 from agent.scene import load_swarm_scene
@@ -58,12 +67,7 @@ async def soak(n: int, minutes: float, out: Path) -> dict:
     samples, rounds, reached, shift = [], 0, 0, n // 2
     try:
         await monitor.connect(60.0, procs)
-        while True:
-            st = await monitor.poll()
-            if len(st) == n and all(s.get("initialized") and s.get("mode") != "waiting" for s in st.values()):
-                break
-            await asyncio.sleep(0.2)
-        await monitor.call_all("resume")
+        await start_together(monitor, procs, 60.0)
         t0 = time.time()
         round_start, next_sample = t0, t0
         print(f"{n} robots driving; soak for {minutes:g} min", flush=True)
