@@ -91,6 +91,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "their right (default 0.5; 0 = the paper's plain repulsion)",
     )
     sw.add_argument(
+        "--reseed",
+        type=int,
+        default=None,
+        metavar="N",
+        help="particles per robot replaced each control step by fresh ones at a random heading and speed (ways "
+        "out of a local minimum; default 0)",
+    )
+    sw.add_argument(
         "--stale-policy",
         choices=("hold", "absent", "predict"),
         default=None,
@@ -212,6 +220,7 @@ SWARM_FLAGS = {
     "--stale-policy": ("comm", "stale_policy"),
     "--backend": ("planner", "backend"),
     "--swirl": ("planner", "swirl"),
+    "--reseed": ("planner", "reseed"),
 }
 
 

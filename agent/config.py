@@ -207,9 +207,14 @@ class PlannerSettings:
     # rad: the robot-robot repulsion turned counter-clockwise, so that robots meeting head-on both veer to their
     # right instead of dodging the same way on each other's step-old plans (`CostWeights.collision_swirl`)
     swirl: float = field(default=0.5, metadata=checked(_nonneg(hi=1.5)))
+    # particles replaced each control step by fresh ones driving at a random heading and speed (the lowest-weight
+    # ones; `runtime.mpc.Planner.seed_controls`): ways out of a local minimum, e.g. behind a stopped robot
+    reseed: int = field(default=0, metadata=checked(_int_in(0, 10_000)))
 
     def __post_init__(self) -> None:
         _check_fields(self)
+        if self.reseed >= self.particles:
+            raise ConfigError(f"reseed must be below particles ({self.particles}), got {self.reseed}")
 
 
 @dataclass(frozen=True)

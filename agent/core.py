@@ -60,6 +60,7 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
         estimate=p.estimate,
         estimate_bandwidth=p.estimate_bandwidth,
         init_std=p.init_std,
+        reseed=p.reseed,
         costs=costs,
     )
 
@@ -448,7 +449,7 @@ class AgentCore:
         steps = min(max(round((now - self.t0) / c.dt), 0), c.horizon)
         goal = self._row(self.goal) if self._goal_changed else None
         self._goal_changed = False
-        self.state = self.planner.shift(self.state, self._row(position), goal, steps=steps)
+        self.state = self.planner.shift(self.state, self._row(position), goal, steps=steps, rng=self.rng)
         self.t0 = now
         return steps
 

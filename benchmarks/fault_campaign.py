@@ -16,7 +16,7 @@ partitioned robot from after its restart / the partition's end; from the restart
 the restarted agent's time from process start to driving, and the largest resident memory of any agent.
 
     PYTHONPATH=. python benchmarks/fault_campaign.py [--seeds 5] [--rows none kill-restart ...]
-        [--scenes crossing circle8] [--out fault_campaign_out] [--json FILE]
+        [--scenes crossing circle8] [--out fault_campaign_out] [--json FILE] [--reseed N]
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import statistics
 import time
 from pathlib import Path
 
-from agent.config import CommSettings
+from agent.config import CommSettings, PlannerSettings
 from agent.faults import parse_faults
 from agent.launcher import run_swarm, warm_kernels
 from agent.scene import load_swarm_scene
@@ -104,7 +104,9 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=40.0, help="s per run (default 40)")
     ap.add_argument("--out", type=Path, default=Path("fault_campaign_out"))
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--reseed", type=int, default=None, help="planner.reseed of every agent (default: the config's)")
     args = ap.parse_args()
+    planner = PlannerSettings() if args.reseed is None else PlannerSettings(reseed=args.reseed)
     if args.seeds < 1:
         ap.error("--seeds must be >= 1")
     warm_kernels(progress=True)
@@ -122,6 +124,7 @@ def main() -> int:
                         SCENES[scene_name](),
                         run_dir,
                         seed=seed,
+                        planner=planner,
                         comm=CommSettings(**comm),
                         timeout=args.timeout,
                         progress=False,

@@ -82,6 +82,10 @@ class MPCConfig(SteinOptions):
     dynamics: str = "double"  # "double" (acceleration control) or "single" (velocity control)
     init_std: float = 0.5  # initial controls ~ N(0, init_std^2)
     shift_fill: str = "zero"  # the control appended when shifting: "zero" or "last"
+    # exploration (not in the paper): at each warm start the `reseed` lowest-weight particles are replaced by fresh
+    # ones that drive at a random heading and speed (`Planner.seed_controls`), so a robot held in a local minimum
+    # (a wall between it and its goal) keeps trying ways out; the Stein iterations of the step then refine them
+    reseed: int = 0
     # what is executed: "best" (the highest-weight particle, the paper) or "mode_mean" (the weighted mean of the
     # particles near it, kernel exp(-d^2 / (estimate_bandwidth * median d^2)) on the trajectories: the mean of the
     # best mode, without the sampling wiggle of a single particle and without averaging across modes)
@@ -98,7 +102,9 @@ class MPCConfig(SteinOptions):
                 raise GraphError(f"{name} must be an integer >= 1, got {v!r}")
         if self.particles < 2:
             raise GraphError(f"particles must be >= 2 (SVGD needs a set), got {self.particles}")
-        for name in ("iterations", "init_iterations"):
+        if isinstance(self.reseed, int) and self.reseed >= self.particles:
+            raise GraphError(f"reseed must be below particles ({self.particles}), got {self.reseed}")
+        for name in ("iterations", "init_iterations", "reseed"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise GraphError(f"{name} must be an integer >= 0, got {v!r}")
@@ -259,9 +265,32 @@ class Planner:
         log_in = np.zeros((n_robots, n_slots, c.particles), self.dtype)
         return PlanState(u, start, goal, pos, vel, log_phi, score, log_in, None)
 
-    def shift(self, state: PlanState, start, goal=None, steps: int = 1) -> PlanState:
+    def seed_controls(self, start: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+        """n exploratory control sequences per robot `(B, n, 2T)`: each drives at a heading ~ U[0, 2 pi) and a
+        speed ~ U[0.25, 1] x max_speed, reached from the start velocity within the control limit (the double
+        integrator's accelerations) or held from the first step (the single integrator's velocities)."""
+        c, w = self.config, self.config.costs
+        b = start.shape[0]
+        heading = rng.uniform(0.0, 2.0 * math.pi, (b, n))
+        speed = rng.uniform(0.25, 1.0, (b, n)) * w.max_speed
+        v_goal = np.stack([np.cos(heading), np.sin(heading)], -1) * speed[..., None]  # B n 2
+        if not self._vel_is_state:  # the controls are the velocities
+            return np.tile(v_goal, c.horizon).astype(self.dtype)
+        v = np.broadcast_to(np.asarray(start, np.float64)[:, None, 2:4], v_goal.shape).copy()
+        u = np.empty((b, n, c.horizon, 2))
+        for k in range(c.horizon):  # T steps of a (B, n, 2) update
+            a = (v_goal - v) / c.dt
+            a *= np.minimum(1.0, w.max_control / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12))
+            u[:, :, k] = a
+            v += a * c.dt
+        return u.reshape(b, n, -1).astype(self.dtype)
+
+    def shift(
+        self, state: PlanState, start, goal=None, steps: int = 1, rng: np.random.Generator | None = None
+    ) -> PlanState:
         """Warm start: drop the executed control(s), append `steps` fill controls, re-roll from the new start
-        states (`steps=0` only re-rolls, e.g. for a new goal)."""
+        states (`steps=0` only re-rolls, e.g. for a new goal). With `rng` and `config.reseed` > 0 (and steps > 0)
+        the lowest-weight particles are replaced by `seed_controls`, their Adam moments zeroed."""
         goal = state.goal if goal is None else goal
         start, goal = self._check_states(start, goal)
         if not (isinstance(steps, int) and 0 <= steps <= self.config.horizon):
@@ -277,6 +306,14 @@ class Planner:
         opt = state.opt
         if opt is not None:
             opt = Adam(sh(opt.m, False), sh(opt.v, False), opt.t)
+        n_new = self.config.reseed
+        if rng is not None and n_new > 0 and steps > 0:
+            worst = np.argsort(self.log_weights(state), -1)[:, :n_new]  # B n: the lowest weights
+            rows = np.arange(u.shape[0])[:, None]
+            u[rows, worst] = self.seed_controls(start, n_new, rng)
+            if opt is not None:
+                opt.m[rows, worst] = 0.0  # (sh made new arrays)
+                opt.v[rows, worst] = 0.0
         pos, vel, log_phi, score = self.evaluate(u, start, goal)
         return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt)
 
@@ -536,7 +573,7 @@ class SVBPMPC:
         if self.state is None:
             raise GraphError("call reset(starts, goals) before planning")
         p = self.planner
-        state = p.shift(self.state, np.asarray(states), steps=0 if self._first else 1)
+        state = p.shift(self.state, np.asarray(states), steps=0 if self._first else 1, rng=self.rng)
         iters = self.config.iterations + (self.config.init_iterations if self._first else 0)
         self._first = False
         if iters:

@@ -498,3 +498,73 @@ def test_mode_mean_estimate_averages_the_best_mode_only():
         MPCConfig(estimate="mean")
     with pytest.raises(GraphError, match="estimate_bandwidth must be a finite number > 0"):
         MPCConfig(estimate_bandwidth=0.0)
+
+
+@pytest.mark.parametrize("dynamics", ["double", "single"])
+def test_seed_controls_drive_at_a_heading_within_the_limits(dynamics):
+    """Exploration seeds: single integrator, every control is the same velocity of speed 0.25..1 x max_speed;
+    double integrator, the accelerations stay within max_control and the rolled-out velocity reaches one such
+    velocity (from the start's own velocity) and then holds it."""
+    cfg = MPCConfig(particles=8, horizon=20, dt=0.1, dynamics=dynamics)
+    p = Planner(cfg, None, NF64)
+    w = cfg.costs
+    start = np.array([[0.0, 0.0, 1.5, -1.0], [1.0, 1.0, 0.0, 0.0]])[:, : p.state_dim]
+    u = p.seed_controls(start, 7, rng(3)).reshape(2, 7, cfg.horizon, 2)
+    if dynamics == "single":
+        v = u
+    else:
+        assert (np.linalg.norm(u, axis=-1) <= w.max_control + 1e-9).all()
+        v = start[:, None, None, 2:4] + np.cumsum(u, 2) * cfg.dt  # B n T 2
+    final = v[:, :, -1]
+    speed = np.linalg.norm(final, axis=-1)
+    assert ((speed >= 0.25 * w.max_speed - 1e-9) & (speed <= w.max_speed + 1e-9)).all()
+    np.testing.assert_allclose(v[:, :, -5:], np.broadcast_to(final[:, :, None], v[:, :, -5:].shape), atol=1e-9)
+    headings = np.arctan2(final[..., 1], final[..., 0])
+    assert np.ptp(headings) > 2.0  # spread round the circle, not one direction
+
+
+def test_reseed_replaces_only_the_lowest_weight_particles():
+    cfg = MPCConfig(particles=10, horizon=6, reseed=3)
+    p = Planner(cfg, None, NF64)
+    start = np.zeros((2, 4))
+    goal = np.array([[3.0, 0.0], [0.0, 3.0]])
+    state = p.init(start, goal, rng(0))
+    state, _ = p.swarm_step(state)  # Adam moments present
+    worst = np.argsort(p.log_weights(state), -1)[:, :3]
+    plain = p.shift(state, start, steps=1)
+    new = p.shift(state, start, steps=1, rng=rng(1))
+    changed = (new.controls != plain.controls).any(-1)  # B N
+    expect = np.zeros_like(changed)
+    np.put_along_axis(expect, worst, True, -1)
+    np.testing.assert_array_equal(changed, expect)
+    assert (new.opt.m[expect] == 0).all() and (new.opt.v[expect] == 0).all()
+    np.testing.assert_array_equal(new.opt.m[~expect], plain.opt.m[~expect])
+    # rolled out again at the new controls, and nothing re-seeded without a generator or on a re-roll
+    np.testing.assert_allclose(new.pos, p.evaluate(new.controls, start, goal)[0])
+    np.testing.assert_array_equal(p.shift(state, start, steps=0, rng=rng(1)).controls, state.controls)
+    with pytest.raises(GraphError, match="reseed must be below particles"):
+        MPCConfig(particles=4, reseed=4)
+
+
+def test_reseeding_leads_a_robot_out_from_behind_a_wall():
+    """The local minimum of the planning scenes: a robot stopped in front of a wall face with its goal straight
+    behind the wall (swap_rooms' upper wall, goal 4.3 m away through it). The plain warm-started particles stay
+    in front of the wall; two re-seeded particles per step find the gap and the robot arrives."""
+    from experiments.planning.scenes import load_scene
+    from experiments.planning.sim import step_double_integrator
+
+    obstacles = Obstacles.from_specs(load_scene("swap_rooms").obstacles)
+    goal = np.array([[2.0, 6.5]])
+    final = {}
+    for reseed in (0, 2):
+        dist = []
+        for seed in range(3):
+            mpc = SVBPMPC(MPCConfig(particles=24, iterations=15, reseed=reseed), obstacles, seed=seed)
+            x = np.array([[6.3, 6.5, 0.0, 0.0]])
+            mpc.reset(x, goal)
+            for _ in range(100):  # 10 s
+                x = step_double_integrator(x, mpc(x).astype(np.float64), 0.1)
+            dist.append(float(np.linalg.norm(x[0, :2] - goal[0])))
+        final[reseed] = dist
+    assert min(final[0]) > 4.0, final  # stuck in front of the wall
+    assert max(final[2]) < 0.3, final  # through the gap and at the goal

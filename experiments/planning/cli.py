@@ -36,6 +36,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--weighting", choices=("uniform", "belief"), default="uniform", help="SVBP message weights")
     p.add_argument("--radius", type=float, default=0.7, help="collision factor radius r in m (default 0.7)")
     p.add_argument(
+        "--swirl",
+        type=float,
+        default=0.0,
+        help="turn each robot-robot repulsion gradient counter-clockwise by this many rad, so robots meeting "
+        "head-on both veer right (beyond the paper; default 0)",
+    )
+    p.add_argument(
         "--estimate",
         choices=("best", "mode_mean"),
         default="best",
@@ -47,6 +54,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="numba",
         help="SVBP planner backend: numba (default, fused kernels) or torch (readable, autograd, slower)",
     )
+    p.add_argument("--reseed", type=int, default=0, help="SVBP particles re-seeded per step (default 0)")
     p.add_argument("--time-limit", type=float, default=None, help="simulated seconds per run (default: scene's, 60)")
     p.add_argument("--out", default="results/planning", help="output folder (default results/planning)")
     p.add_argument("--json", default=None, help="also write the results JSON here")
@@ -96,9 +104,13 @@ def run(args: argparse.Namespace) -> int:
                 seed = args.seed + r
                 options = {}
                 if method in ("svbp", "stein"):
-                    options = {"weighting": args.weighting, "costs": {"collision_radius": args.radius}}
+                    options = {
+                        "weighting": args.weighting,
+                        "costs": {"collision_radius": args.radius, "collision_swirl": args.swirl},
+                    }
                     options["backend"] = args.backend
                     options["estimate"] = args.estimate
+                    options["reseed"] = args.reseed
                 ctrl = make_controller(method, args.particles, args.iterations, **options)
                 t0 = time.time()
 
