@@ -27,7 +27,7 @@ from agent.controller import Tracker
 from agent.errors import AgentError, SummaryError
 from agent.metrics import ROBOT_RADIUS
 from agent.neighbourhood import changes, select_neighbourhood
-from runtime.mpc import MPCConfig, NeighbourData, PlanState, make_planner
+from runtime.mpc import MPCConfig, NeighbourData, PlanState, StallWatch, make_planner
 from runtime.problem import CostWeights, Obstacles
 
 Point = tuple[float, float]
@@ -413,6 +413,7 @@ class AgentCore:
             raise AgentError("cannot initialize the planner without a goal")
         self.t0 = now
         self.state = self.planner.init(self._row(position), self._row(self.goal), self.rng, neighbour_slots=0)
+        self.stall = StallWatch.of(self.mpc_config)
         self.state_ids = []
         self.update_neighbourhood(now, position)
 
@@ -449,7 +450,8 @@ class AgentCore:
         steps = min(max(round((now - self.t0) / c.dt), 0), c.horizon)
         goal = self._row(self.goal) if self._goal_changed else None
         self._goal_changed = False
-        self.state = self.planner.shift(self.state, self._row(position), goal, steps=steps, rng=self.rng)
+        stalled = self.stall.update(self._row(position), self._row(self.goal), now - self.t0)
+        self.state = self.planner.shift(self.state, self._row(position), goal, steps, self.rng, stalled)
         self.t0 = now
         return steps
 

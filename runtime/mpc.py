@@ -82,10 +82,16 @@ class MPCConfig(SteinOptions):
     dynamics: str = "double"  # "double" (acceleration control) or "single" (velocity control)
     init_std: float = 0.5  # initial controls ~ N(0, init_std^2)
     shift_fill: str = "zero"  # the control appended when shifting: "zero" or "last"
-    # exploration (not in the paper): at each warm start the `reseed` lowest-weight particles are replaced by fresh
-    # ones that drive at a random heading and speed (`Planner.seed_controls`), so a robot held in a local minimum
-    # (a wall between it and its goal) keeps trying ways out; the Stein iterations of the step then refine them
+    # exploration (not in the paper): at each warm start of a stalled robot (`StallWatch`: farther than
+    # stall_distance from its goal, and within stall_radius of where it stood for stall_time s) the `reseed`
+    # lowest-weight particles are replaced by fresh ones that drive at a random heading and speed
+    # (`Planner.seed_controls`), so a robot held in a local minimum (a wall between it and its goal) keeps trying
+    # ways out; the Stein iterations of the step refine them. Moving robots keep their particles (and their
+    # neighbours see no stray particles in their messages).
     reseed: int = 0
+    stall_distance: float = 0.5  # m
+    stall_radius: float = 0.3  # m
+    stall_time: float = 1.0  # s
     # what is executed: "best" (the highest-weight particle, the paper) or "mode_mean" (the weighted mean of the
     # particles near it, kernel exp(-d^2 / (estimate_bandwidth * median d^2)) on the trajectories: the mean of the
     # best mode, without the sampling wiggle of a single particle and without averaging across modes)
@@ -108,7 +114,7 @@ class MPCConfig(SteinOptions):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise GraphError(f"{name} must be an integer >= 0, got {v!r}")
-        for name in ("dt", "init_std", "comm_radius"):
+        for name in ("dt", "init_std", "comm_radius", "stall_distance", "stall_radius", "stall_time"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise GraphError(f"{name} must be a finite number > 0, got {v!r}")
@@ -140,6 +146,35 @@ class PlanState(NamedTuple):
     score_phi: np.ndarray  # B N 2T: grad_U log phi
     log_in: np.ndarray  # B K N: log m_{t->s} at s's particles, from the last iteration
     opt: Adam | None
+
+
+@dataclass
+class StallWatch:
+    """Which robots are stalled (for `Planner.shift`'s re-seeding): farther than `distance` m from their goals and
+    within `radius` m of where they stood for `time` s. A robot that slides along a wall, round to a gap, is on
+    its way even while its distance to the goal does not shrink; one pressed against a wall, or standing in a
+    crowd, is not. Update once per control step with the robots' positions and the seconds since the last."""
+
+    radius: float = 0.3
+    time: float = 1.0
+    distance: float = 0.5
+    anchor: np.ndarray | None = None  # B 2: where each robot stood when its stay began
+    stay: np.ndarray | None = None  # B: s since then
+
+    @classmethod
+    def of(cls, config: MPCConfig) -> StallWatch:
+        return cls(config.stall_radius, config.stall_time, config.stall_distance)
+
+    def update(self, positions: np.ndarray, goals: np.ndarray, elapsed: float) -> np.ndarray:
+        """positions, goals `(B, 2)`; returns the stalled mask `(B,)`."""
+        p = np.asarray(positions, np.float64)[:, :2]
+        if self.anchor is None or self.anchor.shape != p.shape:
+            self.anchor, self.stay = p.copy(), np.zeros(len(p))
+        left = np.linalg.norm(p - self.anchor, axis=-1) > self.radius
+        self.anchor[left] = p[left]
+        self.stay = np.where(left, 0.0, self.stay + elapsed)
+        far = np.linalg.norm(p - np.asarray(goals, np.float64), axis=-1) > self.distance
+        return far & (self.stay >= self.time - 1e-9)  # (a sum of steps: 10 x 0.1 < 1.0)
 
 
 class NeighbourData(NamedTuple):
@@ -286,11 +321,18 @@ class Planner:
         return u.reshape(b, n, -1).astype(self.dtype)
 
     def shift(
-        self, state: PlanState, start, goal=None, steps: int = 1, rng: np.random.Generator | None = None
+        self,
+        state: PlanState,
+        start,
+        goal=None,
+        steps: int = 1,
+        rng: np.random.Generator | None = None,
+        reseed: np.ndarray | None = None,
     ) -> PlanState:
         """Warm start: drop the executed control(s), append `steps` fill controls, re-roll from the new start
-        states (`steps=0` only re-rolls, e.g. for a new goal). With `rng` and `config.reseed` > 0 (and steps > 0)
-        the lowest-weight particles are replaced by `seed_controls`, their Adam moments zeroed."""
+        states (`steps=0` only re-rolls, e.g. for a new goal). With `rng`, `config.reseed` > 0 and steps > 0, the
+        `config.reseed` lowest-weight particles of each robot of the mask `reseed` `(B,)` (a `StallWatch`'s) are
+        replaced by `seed_controls`, their Adam moments zeroed."""
         goal = state.goal if goal is None else goal
         start, goal = self._check_states(start, goal)
         if not (isinstance(steps, int) and 0 <= steps <= self.config.horizon):
@@ -307,13 +349,16 @@ class Planner:
         if opt is not None:
             opt = Adam(sh(opt.m, False), sh(opt.v, False), opt.t)
         n_new = self.config.reseed
-        if rng is not None and n_new > 0 and steps > 0:
-            worst = np.argsort(self.log_weights(state), -1)[:, :n_new]  # B n: the lowest weights
-            rows = np.arange(u.shape[0])[:, None]
-            u[rows, worst] = self.seed_controls(start, n_new, rng)
-            if opt is not None:
-                opt.m[rows, worst] = 0.0  # (sh made new arrays)
-                opt.v[rows, worst] = 0.0
+        if rng is not None and reseed is not None and n_new > 0 and steps > 0:
+            stuck = np.nonzero(reseed)[0]  # R: the robots re-seeded
+            seeds = self.seed_controls(start, n_new, rng)  # drawn for every robot: the stream does not depend on R
+            if len(stuck):
+                worst = np.argsort(self.log_weights(state)[stuck], -1)[:, :n_new]  # R n: the lowest weights
+                rows = stuck[:, None]
+                u[rows, worst] = seeds[stuck]
+                if opt is not None:
+                    opt.m[rows, worst] = 0.0  # (sh made new arrays)
+                    opt.v[rows, worst] = 0.0
         pos, vel, log_phi, score = self.evaluate(u, start, goal)
         return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt)
 
@@ -564,16 +609,21 @@ class SVBPMPC:
         self.rng = np.random.default_rng(seed)
         self.state: PlanState | None = None
         self.last_info: dict = {}
+        self.stall = StallWatch.of(config)
 
     def reset(self, starts, goals) -> None:
         self.state = self.planner.init(starts, goals, self.rng)
+        self.stall = StallWatch.of(self.config)
         self._first = True
 
     def __call__(self, states) -> np.ndarray:
         if self.state is None:
             raise GraphError("call reset(starts, goals) before planning")
         p = self.planner
-        state = p.shift(self.state, np.asarray(states), steps=0 if self._first else 1, rng=self.rng)
+        states = np.asarray(states)
+        steps = 0 if self._first else 1
+        stalled = self.stall.update(states[:, :2], self.state.goal, steps * self.config.dt)
+        state = p.shift(self.state, states, steps=steps, rng=self.rng, reseed=stalled)
         iters = self.config.iterations + (self.config.init_iterations if self._first else 0)
         self._first = False
         if iters:

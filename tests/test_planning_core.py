@@ -10,7 +10,7 @@ import torch
 
 from runtime.costs import CostWeights, Obstacles, collision_messages, schedule, unary_value_and_grad
 from runtime.errors import GraphError
-from runtime.mpc import SVBPMPC, Adam, MPCConfig, NeighbourData, Planner
+from runtime.mpc import SVBPMPC, Adam, MPCConfig, NeighbourData, Planner, StallWatch
 from runtime.reference import (
     DoubleIntegrator,
     SingleIntegrator,
@@ -523,25 +523,44 @@ def test_seed_controls_drive_at_a_heading_within_the_limits(dynamics):
     assert np.ptp(headings) > 2.0  # spread round the circle, not one direction
 
 
-def test_reseed_replaces_only_the_lowest_weight_particles():
+def test_stall_watch_flags_robots_that_stay_put_far_from_their_goals():
+    """`StallWatch` (radius 0.3 m, 1 s, 0.5 m from the goal), 0.1 s steps: a robot standing far from its goal is
+    stalled from its 10th step on; one sliding sideways at 0.5 m/s (its goal distance unchanged) never is; one
+    standing at its goal never is; a robot that stops after sliding is stalled 1 s later."""
+    watch = StallWatch(radius=0.3, time=1.0, distance=0.5)
+    goals = np.array([[3.0, 0.0], [3.0, 0.0], [0.2, 0.0]])
+    flags = []
+    for k in range(25):
+        side = 0.05 * k if k < 15 else 0.7  # robot 1 slides, then stops at y = 0.7 (k >= 15)
+        pos = np.array([[0.0, 0.0], [0.0, side], [0.0, 0.0]])
+        flags.append(watch.update(pos, goals, 0.1 if k else 0.0))
+    flags = np.array(flags)  # K B
+    np.testing.assert_array_equal(flags[:, 0], np.arange(25) >= 10)
+    assert not flags[:, 2].any()
+    assert not flags[:15, 1].any() and flags[24, 1]  # stalled 1 s after it stopped
+
+
+def test_reseed_replaces_only_the_lowest_weight_particles_of_stalled_robots():
     cfg = MPCConfig(particles=10, horizon=6, reseed=3)
     p = Planner(cfg, None, NF64)
-    start = np.zeros((2, 4))
-    goal = np.array([[3.0, 0.0], [0.0, 3.0]])
+    start = np.zeros((3, 4))
+    goal = np.array([[3.0, 0.0], [0.0, 3.0], [0.1, 0.0]])
     state = p.init(start, goal, rng(0))
     state, _ = p.swarm_step(state)  # Adam moments present
     worst = np.argsort(p.log_weights(state), -1)[:, :3]
     plain = p.shift(state, start, steps=1)
-    new = p.shift(state, start, steps=1, rng=rng(1))
+    new = p.shift(state, start, steps=1, rng=rng(1), reseed=np.array([True, True, False]))
     changed = (new.controls != plain.controls).any(-1)  # B N
     expect = np.zeros_like(changed)
     np.put_along_axis(expect, worst, True, -1)
+    expect[2] = False
     np.testing.assert_array_equal(changed, expect)
     assert (new.opt.m[expect] == 0).all() and (new.opt.v[expect] == 0).all()
     np.testing.assert_array_equal(new.opt.m[~expect], plain.opt.m[~expect])
     # rolled out again at the new controls, and nothing re-seeded without a generator or on a re-roll
     np.testing.assert_allclose(new.pos, p.evaluate(new.controls, start, goal)[0])
-    np.testing.assert_array_equal(p.shift(state, start, steps=0, rng=rng(1)).controls, state.controls)
+    np.testing.assert_array_equal(p.shift(state, start, steps=0, rng=rng(1), reseed=None).controls, state.controls)
+    np.testing.assert_array_equal(p.shift(state, start, steps=1).controls, plain.controls)
     with pytest.raises(GraphError, match="reseed must be below particles"):
         MPCConfig(particles=4, reseed=4)
 
@@ -549,7 +568,8 @@ def test_reseed_replaces_only_the_lowest_weight_particles():
 def test_reseeding_leads_a_robot_out_from_behind_a_wall():
     """The local minimum of the planning scenes: a robot stopped in front of a wall face with its goal straight
     behind the wall (swap_rooms' upper wall, goal 4.3 m away through it). The plain warm-started particles stay
-    in front of the wall; two re-seeded particles per step find the gap and the robot arrives."""
+    in front of the wall; two re-seeded particles per step (once it stood for 1 s) find the gap and the robot
+    arrives."""
     from experiments.planning.scenes import load_scene
     from experiments.planning.sim import step_double_integrator
 

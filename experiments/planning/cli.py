@@ -55,6 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="SVBP planner backend: numba (default, fused kernels) or torch (readable, autograd, slower)",
     )
     p.add_argument("--reseed", type=int, default=0, help="SVBP particles re-seeded per step (default 0)")
+    p.add_argument("--step-size", type=float, default=None, help="SVBP's Adam step (default 0.02)")
     p.add_argument("--time-limit", type=float, default=None, help="simulated seconds per run (default: scene's, 60)")
     p.add_argument("--out", default="results/planning", help="output folder (default results/planning)")
     p.add_argument("--json", default=None, help="also write the results JSON here")
@@ -111,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
                     options["backend"] = args.backend
                     options["estimate"] = args.estimate
                     options["reseed"] = args.reseed
+                    if args.step_size is not None:
+                        options["step_size"] = args.step_size
                 ctrl = make_controller(method, args.particles, args.iterations, **options)
                 t0 = time.time()
 
