@@ -140,6 +140,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     faults.add_argument(
         "--slow-client", action="store_true", help="attach a subscriber that never reads to every robot"
     )
+    sw.add_argument(
+        "--watchdog",
+        action="store_true",
+        help="run each robot as on a real MBot: its simulator and a `steinswarm watchdog` as processes of their "
+        "own beside its agent, on a udpm LCM bus per robot, so that a killed agent's robot is stopped by its "
+        "watchdog (metrics: faults.events[].stopped_s). Multicast stays inside a private network namespace that "
+        "the swarm makes for itself (unshare; root or user namespaces); no --view there",
+    )
     sw.add_argument("--no-plots", action="store_true", help="skip the plots")
     sw.add_argument("--quiet", action="store_true", help="no progress lines")
     sw.set_defaults(handler=_swarm)
@@ -171,7 +179,7 @@ def _swarm(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from agent.faults import FaultError, parse_faults
-    from agent.launcher import run_swarms
+    from agent.launcher import in_private_netns, netns_command, run_swarms
     from agent.scene import load_swarm_scene
 
     planner, comm = swarm_settings(args)
@@ -189,11 +197,25 @@ def _swarm(args: argparse.Namespace) -> int:
         raise CommandLineError(f"--view-port must be 0 to 65535, got {args.view_port}")
     if args.robots is not None and args.robots < 1:
         raise CommandLineError(f"--robots must be >= 1, got {args.robots}")
+    if args.watchdog and args.view:
+        raise CommandLineError("--view cannot watch a --watchdog swarm: it runs in a private network namespace")
     scene = load_swarm_scene(args.scene, args.robots, args.obstacle)
     try:
         faults.check(len(scene.starts))
     except FaultError as exc:
         raise CommandLineError(str(exc)) from None
+    if args.watchdog and not in_private_netns():  # the same command again, inside a namespace of its own
+        import subprocess
+
+        from agent.errors import AgentError
+
+        try:
+            cmd = netns_command(args.argv)
+        except AgentError as exc:
+            raise CommandLineError(str(exc)) from None
+        if not args.quiet:
+            print("running the swarm in a private network namespace (its robots' LCM is multicast)", flush=True)
+        return subprocess.call(cmd)
     return run_swarms(
         scene,
         Path(args.out),
@@ -207,6 +229,7 @@ def _swarm(args: argparse.Namespace) -> int:
         plots=not args.no_plots,
         view_port=args.view_port if args.view else None,
         faults=faults,
+        watchdog=args.watchdog,
     )
 
 

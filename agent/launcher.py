@@ -32,7 +32,7 @@ from agent.config import AgentConfig, CommSettings, PlannerSettings, config_to_t
 from agent.errors import AgentError
 from agent.faults import FaultRunner, Faults
 from agent.fleet import Fleet, FleetEntry, fleet_to_toml
-from agent.metrics import GOAL_TOLERANCE, metrics, run_line
+from agent.metrics import GOAL_TOLERANCE, metrics, run_line, stopped_after
 from agent.monitor import Monitor
 from agent.scene import SwarmScene
 
@@ -58,19 +58,31 @@ def swarm_fleet(scene: SwarmScene, ports: list[int], starts: list[tuple[float, f
     return Fleet(robots, tuple(scene.bounds))
 
 
+def robot_bus(i: int, watchdog: bool) -> str:
+    """Robot i's LCM bus: in-process `memq://` (its simulated MBot lives in its agent's process), or with the
+    watchdog a `udpm://` port of its own, shared by its agent, simulator and watchdog processes (multicast: only
+    inside the private network namespace that `--watchdog` runs in, `in_private_netns`)."""
+    return f"udpm://239.255.76.67:{7700 + i}?ttl=0" if watchdog else f"memq://robot-{i}"
+
+
 def agent_configs(
-    scene: SwarmScene, ports: list[int], token: str, planner: PlannerSettings, comm: CommSettings
+    scene: SwarmScene,
+    ports: list[int],
+    token: str,
+    planner: PlannerSettings,
+    comm: CommSettings,
+    watchdog: bool = False,
 ) -> list[AgentConfig]:
-    """Every robot's config: its simulated bus, goal and loopback port, and the shared planner and comm settings
-    (checked like a TOML config: the dataclasses check their fields). No neighbours: the agents read them from
-    the fleet file (`swarm_fleet`)."""
+    """Every robot's config: its bus (`robot_bus`), goal and loopback port, and the shared planner and comm
+    settings (checked like a TOML config: the dataclasses check their fields). No neighbours: the agents read
+    them from the fleet file (`swarm_fleet`)."""
     n = len(scene.starts)
     out = []
     for i in range(n):
         out.append(
             AgentConfig(
                 robot_id=i,
-                lcm_url=f"memq://robot-{i}",
+                lcm_url=robot_bus(i, watchdog),
                 goal=tuple(scene.goals[i]),
                 token=token,
                 autostart=False,
@@ -94,55 +106,128 @@ class Proc:
     start: tuple[float, float, float]
 
 
-def spawn_agent(cfg: AgentConfig, start: tuple[float, float, float], run_dir: Path) -> Proc:
-    """Start `steinswarm agent --sim` for `cfg` (its config written to run_dir, with run_dir/fleet.toml)."""
+def _steinswarm(args: list[str], log_path: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
+    """`python -m steinswarm ARGS` from this checkout, in a session of its own, its output in log_path."""
+    env = dict(env or os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    with open(log_path, "w") as logf:
+        return subprocess.Popen(
+            [sys.executable, "-m", "steinswarm", *args],
+            stdout=logf,
+            stderr=subprocess.STDOUT,
+            env=env,
+            start_new_session=True,
+        )
+
+
+def spawn_agent(cfg: AgentConfig, start: tuple[float, float, float], run_dir: Path, sim: bool = True) -> Proc:
+    """Start `steinswarm agent` for `cfg` (its config written to run_dir, with run_dir/fleet.toml): with its
+    simulated MBot in-process (`--sim`, the default) or, `sim=False`, on the bus of a `spawn_robot` robot."""
     i = cfg.robot_id
     cfg_path = run_dir / f"robot{i}.toml"
     cfg_path.write_text(config_to_toml(cfg))
     ready = run_dir / f"robot{i}.ready"
     ready.unlink(missing_ok=True)
     log_path = run_dir / f"robot{i}.log"
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    cmd = [
-        sys.executable,
-        "-m",
-        "steinswarm",
-        "agent",
-        "--config",
-        str(cfg_path),
-        "--fleet",
-        str(run_dir / "fleet.toml"),
-        "--sim=" + ",".join(f"{v:.6f}" for v in start),  # "=": a start may begin with "-"
-        "--sim-seed",
-        str(i),
-        "--record",
-        str(run_dir / f"robot{i}.lcmlog"),
-        "--ready-file",
-        str(ready),
-    ]
-    with open(log_path, "w") as logf:
-        popen = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=env, start_new_session=True)
-    return Proc(i, popen, cfg_path, ready, log_path, start)
+    args = ["agent", "--config", str(cfg_path), "--fleet", str(run_dir / "fleet.toml")]
+    if sim:  # "=": a start may begin with "-"
+        args += ["--sim=" + ",".join(f"{v:.6f}" for v in start), "--sim-seed", str(i)]
+    args += ["--record", str(run_dir / f"robot{i}.lcmlog"), "--ready-file", str(ready)]
+    return Proc(i, _steinswarm(args, log_path), cfg_path, ready, log_path, start)
 
 
-def respawn_agent(proc: Proc, start: tuple[float, float, float], run_dir: Path) -> Proc:
-    """Start a killed agent again from its config file (same id and port), its robot at `start`."""
+def respawn_agent(proc: Proc, start: tuple[float, float, float], run_dir: Path, sim: bool = True) -> Proc:
+    """Start a killed agent again from its config file (same id and port); with `sim` its in-process robot at
+    `start` (without, the robot is where its own simulator process holds it)."""
     from agent.config import load_config
 
-    return spawn_agent(load_config(proc.config_path), start, run_dir)
+    return spawn_agent(load_config(proc.config_path), start, run_dir, sim)
+
+
+# s without a heartbeat (10 Hz) before the watchdog zeroes the command: with the simulator's 25 Hz tick a robot
+# stands within 0.5 s of its agent's death
+WATCHDOG_TIMEOUT = 0.4
+
+
+def spawn_robot(
+    i: int, start: tuple[float, float, float], truth_port: int, token: str, run_dir: Path
+) -> list[subprocess.Popen]:
+    """Robot i as on a real MBot, for `--watchdog`: `steinswarm sim` (the board and SLAM, with its ground truth on
+    a loopback bridge at truth_port) and `steinswarm watchdog` (zeroes the latched command `WATCHDOG_TIMEOUT` s after
+    the agent's last heartbeat), both on `robot_bus(i, True)`; they outlive the robot's agent."""
+    bus = robot_bus(i, True)
+    x, y, th = (f"{v:.6f}" for v in start)
+    sim = ["sim", "--lcm", bus, "--id", str(i), "--start", x, y, th, "--seed", str(i), "--truth-port", str(truth_port)]
+    env = dict(os.environ, STEINSWARM_TOKEN=token)  # the truth bridge's token, not on a command line
+    return [
+        _steinswarm(sim, run_dir / f"robot{i}.sim.log", env),
+        _steinswarm(["watchdog", "--lcm", bus, "--timeout", str(WATCHDOG_TIMEOUT)], run_dir / f"robot{i}.watchdog.log"),
+    ]
+
+
+def _netns() -> int | None:
+    """The inode of this process's network namespace (Linux), None where /proc cannot tell."""
+    try:
+        return os.stat("/proc/self/ns/net").st_ino
+    except OSError:
+        return None
+
+
+def in_private_netns() -> bool:
+    """True in a network namespace other than the one `netns_command` was called in (or than pid 1's), where
+    `--watchdog`'s multicast LCM buses stay (Linux; False where /proc cannot tell)."""
+    here = _netns()
+    outer = os.environ.get("STEINSWARM_OUTER_NETNS")
+    if here is None:
+        return False
+    if outer is not None:
+        return str(here) != outer
+    try:
+        return here != os.stat("/proc/1/ns/net").st_ino
+    except OSError:
+        return False
+
+
+NETNS_SETUP = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
+
+
+def netns_command(argv: list[str]) -> list[str]:
+    """`python -m steinswarm ARGV` in a new private network namespace with multicast on its loopback (as root
+    `unshare -n`, else a user namespace `unshare -rn`); AgentError when this machine cannot make one."""
+    import shutil
+
+    if "STEINSWARM_OUTER_NETNS" in os.environ:  # run again once already, and still not in a namespace of its own
+        raise AgentError("--watchdog: the private network namespace was not made (STEINSWARM_OUTER_NETNS is set)")
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        raise AgentError("--watchdog needs `unshare` (util-linux) and `ip` (iproute2) for a private network namespace")
+    for flags in (["-n"], ["-rn"]) if os.geteuid() == 0 else (["-rn"],):
+        probe = subprocess.run(["unshare", *flags, "sh", "-c", NETNS_SETUP], capture_output=True, text=True)
+        if probe.returncode == 0:
+            inner = NETNS_SETUP + ' && exec "$@"'
+            marker = f"STEINSWARM_OUTER_NETNS={_netns()}"  # how the command inside knows it is inside
+            command = [sys.executable, "-m", "steinswarm", *argv]
+            return ["unshare", *flags, "env", marker, "sh", "-c", inner, "sh", *command]
+    raise AgentError(
+        "--watchdog runs each robot's LCM bus as multicast inside a private network namespace, and this machine "
+        f"refused to make one ({probe.stderr.strip() or probe.returncode}); run as root or allow user namespaces"
+    )
 
 
 def stop_agents(procs: list[Proc], timeout: float = 5.0) -> None:
-    for p in procs:
-        if p.popen.poll() is None:
-            p.popen.send_signal(signal.SIGTERM)
+    stop_processes([p.popen for p in procs], timeout)
+
+
+def stop_processes(popens: list[subprocess.Popen], timeout: float = 5.0) -> None:
+    """SIGTERM each live process, then SIGKILL those not gone within `timeout` s."""
+    for p in popens:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
     deadline = time.monotonic() + timeout
-    for p in procs:
+    for p in popens:
         try:
-            p.popen.wait(max(0.1, deadline - time.monotonic()))
+            p.wait(max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            p.popen.kill()
-            p.popen.wait()
+            p.kill()
+            p.wait()
 
 
 def proc_usage(pid: int) -> tuple[float, float, float] | None:
@@ -240,6 +325,7 @@ async def run_swarm(
     chaos: Any = None,
     view_port: int | None = None,
     faults: Faults | None = None,
+    watchdog: bool = False,
 ) -> dict[str, Any]:
     """One run of the loopback swarm; returns the metrics object (and writes metrics.json, plots, logs).
 
@@ -249,16 +335,28 @@ async def run_swarm(
     `planner` and `comm` (defaults: the config defaults) are every agent's settings; `seed` is the planner seed.
     `faults` (`agent.faults`): agents to kill and restart, robots to partition, clocks to skew, slow subscribers;
     what happened goes into the metrics under "faults". A robot killed for good is not expected to arrive.
+    `watchdog`: each robot's simulator and watchdog run as processes of their own beside its agent
+    (`spawn_robot`), so that a killed agent's robot is stopped by its watchdog as on a real MBot (each kill event
+    then has `stopped_s`, from the kill until the robot stood); only inside a private network namespace
+    (`netns_command`), where the robots' multicast LCM buses stay.
     `chaos(procs, monitor, t)` (tests): called every monitor tick, may kill and restart agents."""
+    if watchdog and not in_private_netns():
+        raise AgentError(
+            "the watchdog swarm's robots talk udpm multicast LCM, which must stay inside a private network "
+            "namespace: run `steinswarm swarm --watchdog` (it makes one) or run this inside `unshare -n`"
+        )
+    if watchdog and view_port is not None:
+        raise AgentError("the watchdog swarm runs in a private network namespace, which no browser can reach")
     run_dir.mkdir(parents=True, exist_ok=True)
     n = len(scene.starts)
     token = secrets.token_hex(8)
-    ports = free_ports(n)
+    ports = free_ports(2 * n if watchdog else n)
+    truth_ports, ports = ports[n:], ports[:n]
     planner = replace(planner or PlannerSettings(), seed=seed)
     comm = comm or CommSettings()
     faults = faults or Faults()
     faults.check(n)
-    cfgs = agent_configs(scene, ports, token, planner, comm)
+    cfgs = agent_configs(scene, ports, token, planner, comm, watchdog)
     if faults:
         cfgs = [
             replace(c, comm=replace(c.comm, allow_faults=True, inject_clock_offset=faults.skew(c.robot_id)))
@@ -270,11 +368,15 @@ async def run_swarm(
     goals = {i: tuple(scene.goals[i]) for i in range(n)}
     (run_dir / "fleet.toml").write_text(fleet_to_toml(swarm_fleet(scene, ports, starts)))
     warm_kernels(progress)  # once here, so that the agents load the compiled kernels instead of each compiling them
-    procs = [spawn_agent(c, st, run_dir) for c, st in zip(cfgs, starts, strict=True)]
-    monitor = Monitor({i: f"ws://127.0.0.1:{ports[i]}" for i in range(n)}, token)
+    robots_hw = [spawn_robot(i, starts[i], truth_ports[i], token, run_dir) for i in range(n)] if watchdog else []
+    procs = [spawn_agent(c, st, run_dir, not watchdog) for c, st in zip(cfgs, starts, strict=True)]
+    truth = {i: f"ws://127.0.0.1:{truth_ports[i]}" for i in range(n)} if watchdog else None
+    monitor = Monitor({i: f"ws://127.0.0.1:{ports[i]}" for i in range(n)}, token, truth)
     (run_dir / "scene.json").write_text(json.dumps(_scene_doc(scene)))
     view = None
-    runner = FaultRunner(faults, lambda p, pose: respawn_agent(p, pose, run_dir), goals, progress) if faults else None
+    runner = None
+    if faults:
+        runner = FaultRunner(faults, lambda p, pose: respawn_agent(p, pose, run_dir, not watchdog), goals, progress)
     expected = [i for i in range(n) if i not in faults.dead_for_good]
     t0 = time.time()
     try:
@@ -335,6 +437,7 @@ async def run_swarm(
             await view.stop()
         await monitor.close()
         stop_agents(procs)
+        stop_processes([p for hw in robots_hw for p in hw])
     tracks = {i: np.array(monitor.tracks[i], dtype=np.float64).reshape(-1, 3) for i in range(n)}
     robots, grid, pos = metrics(tracks, goals, t_start, t_end)
     for r in robots:
@@ -355,6 +458,12 @@ async def run_swarm(
     }
     if runner is not None:
         result["faults"] = runner.report()
+        if watchdog:  # the robot's own simulator kept its track through the kill
+            for ev in result["faults"]["events"]:
+                if ev["fault"] == "kill":
+                    until = t_end if ev.get("end") is None else t_start + ev["end"]
+                    ev["stopped_s"] = stopped_after(tracks[ev["robot"]], t_start + ev["t"], until)
+    result["watchdog"] = watchdog
     (run_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     if plots:
         from agent.plots import plot_run

@@ -94,6 +94,20 @@ def metrics(
     return out, grid - t_start, pos
 
 
+def stopped_after(track: np.ndarray, t_from: float, t_to: float, tol: float = 0.01) -> float | None:
+    """Seconds from `t_from` until the robot of `track` (rows t, x, y) came to rest for the rest of (t_from, t_to]:
+    the first sample after which every position stays within `tol` m of the last one before t_to (0 when it
+    already stood at t_from); None without samples after t_from."""
+    seg = track[(track[:, 0] > t_from) & (track[:, 0] <= t_to)]
+    if len(seg) == 0:
+        return None
+    moved = np.hypot(seg[:, 1] - seg[-1, 1], seg[:, 2] - seg[-1, 2]) > tol
+    if not moved.any():
+        return 0.0
+    last_moving = int(np.nonzero(moved)[0][-1])
+    return round(float(seg[last_moving + 1, 0] - t_from) if last_moving + 1 < len(seg) else float(t_to - t_from), 3)
+
+
 def run_line(result: dict[str, Any]) -> str:
     """The one-line report of a run's metrics: min separation (inf with one robot) and the time to goal of the last
     robot (inf when one did not arrive); a 0.0 stays 0.0."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 DEFAULT_URL = "udpm://239.255.76.67:7667?ttl=0"
 
@@ -43,6 +44,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--status-every", type=float, default=0.0, help="print the true pose every S seconds")
     p.add_argument("--record", metavar="PATH", help="record this process's LCM traffic to an LCM log file")
     p.add_argument("--trajectory-out", metavar="CSV", help="write the true trajectory (t,x,y,theta) on exit")
+    p.add_argument(
+        "--truth-port",
+        type=int,
+        metavar="PORT",
+        help="also serve the ground truth as a `true_pose` topic (20 Hz) on a bridge at 127.0.0.1:PORT (0: any "
+        "free port), what the loopback swarm's monitor watches; it lives on when the robot's agent dies",
+    )
+    p.add_argument(
+        "--token",
+        default=os.environ.get("STEINSWARM_TOKEN"),
+        help="the truth bridge's token (default $STEINSWARM_TOKEN; none: anyone on the machine may read it)",
+    )
     p.set_defaults(handler=_sim)
 
 
@@ -96,10 +109,13 @@ def _sim(args: argparse.Namespace) -> int:
                 )
 
         reporter = asyncio.create_task(status())
+        truth = None if args.truth_port is None else await _truth_server(sim, args.truth_port, args.token)
         try:
             await sim.run(duration=args.duration, stop=stop)
         finally:
             reporter.cancel()
+            if truth is not None:
+                await truth()
             if recorder is not None:
                 recorder.close()
             if args.trajectory_out:
@@ -121,3 +137,32 @@ def _sim(args: argparse.Namespace) -> int:
         return 0
 
     return asyncio.run(main())
+
+
+async def _truth_server(sim, port: int, token: str | None):
+    """Serve `sim`'s true pose at 20 Hz as the `true_pose` topic of a bridge on 127.0.0.1:`port`; returns the
+    coroutine function that stops it."""
+    import asyncio
+    import time
+
+    from bridge.server import BridgeServer
+
+    server = BridgeServer("127.0.0.1", port, token=token, info={"role": "simulated MBot ground truth"})
+    server.add_topic("true_pose", "steinswarm/TruePose", description="simulator ground truth")
+    await server.start()
+    print(f"sim: ground truth on {server.url}", flush=True)
+
+    async def publish() -> None:
+        while True:
+            x, y, th = sim.true_pose
+            server.publish("true_pose", {"t": time.time(), "x": x, "y": y, "theta": th})
+            await asyncio.sleep(0.05)
+
+    task = asyncio.create_task(publish())
+
+    async def stop() -> None:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await server.stop()
+
+    return stop

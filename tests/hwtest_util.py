@@ -8,13 +8,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+from agent.launcher import NETNS_SETUP  # multicast only on the loopback of a fresh network namespace
+
 # Every timing in the hw tests is a multiple of this unit (seconds); raise it on a slow machine.
 UNIT = float(os.environ.get("STEINSWARM_TEST_UNIT", "1.0"))
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-
-# Multicast only on the loopback of a fresh network namespace: nothing reaches the host network.
-NETNS_SETUP = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
 
 
 def netns_unavailable() -> str | None:

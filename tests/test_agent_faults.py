@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import subprocess
 import sys
@@ -130,3 +131,52 @@ def test_with_stale_policy_absent_robots_stand_while_a_near_robot_is_partitioned
         assert moved < 0.03, (i, moved)  # stood
         before = tr[(tr[:, 0] >= seen["t0"]) & (tr[:, 0] <= seen["t0"] + part["t"])]
         assert np.linalg.norm(before[-1, 1:] - before[0, 1:]) > 0.2  # and had been driving
+
+
+def test_stopped_after_known_tracks():
+    import numpy as np
+
+    from agent.metrics import stopped_after
+
+    t = np.arange(0.0, 2.0, 0.05)
+    x = np.minimum(t, 1.0)  # 1 m/s until t = 1, then standing
+    track = np.stack([t, x, np.zeros_like(t)], 1)
+    assert stopped_after(track, 0.5, 1.9) == pytest.approx(0.5, abs=0.051)  # at rest from the sample after t = 1
+    assert stopped_after(track, 1.2, 1.9) == 0.0  # already standing
+    assert stopped_after(track, 0.5, 0.9) == pytest.approx(0.4)  # still moving at the end: the whole interval
+    assert stopped_after(track, 2.5, 3.0) is None  # no samples
+
+
+def test_the_watchdog_swarm_refuses_the_view():
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    cmd = [sys.executable, "-m", "steinswarm", "swarm", "--watchdog", "--view"]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--view cannot watch a --watchdog swarm" in proc.stderr
+
+
+def test_with_the_watchdog_a_killed_agents_robot_stops_within_half_a_second(tmp_path):
+    """`steinswarm swarm --watchdog`: each robot's simulator and watchdog are processes of their own on a udpm bus
+    per robot, in a private network namespace the swarm makes. Robot 1's agent is SIGKILLed while driving: its
+    simulator keeps the robot's track, the watchdog zeroes the latched command, the robot stands within 0.5 s,
+    and the restarted agent drives it on to its goal."""
+    from tests.hwtest_util import netns_unavailable
+
+    reason = netns_unavailable()
+    if reason:
+        pytest.skip(reason)
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    cmd = [sys.executable, "-m", "steinswarm", "swarm", "--watchdog", "--kill", "1@1.5+1.5", "--timeout", "40"]
+    cmd += ["--out", str(tmp_path), "--no-plots", "--quiet"]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    result = json.loads((tmp_path / "metrics.json").read_text())
+    assert result["watchdog"] is True
+    for r in result["robots"]:
+        assert r["reached"] and not r["collided"], r
+    (kill,) = result["faults"]["events"]
+    assert kill["fault"] == "kill" and kill["stopped_s"] is not None
+    assert kill["stopped_s"] <= 0.5, kill
+    assert kill["rejoined"] is not None, kill
+    watchdog_log = (tmp_path / "robot1.watchdog.log").read_text()
+    assert "heartbeat lost, zeroed MBOT_VEL_CMD" in watchdog_log
+    assert "udpm://239.255.76.67:7701" in (tmp_path / "robot1.sim.log").read_text()
