@@ -400,10 +400,11 @@ class Agent:
                 core.missed_deadlines += 1
                 next_tick = loop.time()
             start = time.perf_counter()
+            now = self.clock()
             for ln in self.links:  # a neighbour whose connection closed (its agent died) is known lost at once
                 client = self.clients.get(ln.id)
-                ln.lost = ln.latest is not None and (client is None or not client.connected)
-            core.control_step(self.clock(), self._position())
+                core.set_lost(ln, ln.latest is not None and (client is None or not client.connected), now)
+            core.control_step(now, self._position())
             every = self.config.comm.publish == "iteration"
             for i in range(c.iterations):
                 self.iterate(publish=every or i == c.iterations - 1)

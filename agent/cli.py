@@ -206,11 +206,12 @@ def _swarm(args: argparse.Namespace) -> int:
         raise CommandLineError(str(exc)) from None
     if args.watchdog and not in_private_netns():  # the same command again, inside a namespace of its own
         import subprocess
+        import sys
 
         from agent.errors import AgentError
 
         try:
-            cmd = netns_command(args.argv)
+            cmd = netns_command([sys.executable, "-m", "steinswarm", *args.argv])
         except AgentError as exc:
             raise CommandLineError(str(exc)) from None
         if not args.quiet:

@@ -65,6 +65,9 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
     )
 
 
+HELD_CLEARANCE = 0.15  # m between a held (standing) robot's body and ours where the obstacle cost begins
+
+
 @dataclass
 class Link:
     """What this robot knows about one neighbour (its connection is the shell's)."""
@@ -86,7 +89,8 @@ class Link:
     joined: int = 0  # times it entered the neighbourhood
     left: int = 0  # times it left
     expected: bool = False  # listed by the config or the fleet file (not discovered): comm.require_neighbours
-    lost: bool = False  # its connection closed (set by the shell): under stale_policy "hold", held at once
+    lost: bool = False  # its connection closed (`AgentCore.set_lost`): under stale_policy "hold", held at once
+    lost_at: float = math.inf  # our clock: when its connection was found closed
     near_since: float = -math.inf  # our clock: when it last joined the neighbourhood
 
     def add_clock_sample(self, rtt: float, offset: float) -> None:
@@ -284,14 +288,34 @@ class AgentCore:
     def held_obstacles(self, now: float) -> list[tuple[tuple[float, float], float]]:
         """The neighbourhood's silent robots under `stale_policy = "hold"`, as circles (center, radius) for the
         planner's obstacle cost: each stands where its last summary began (the start its particles share: its
-        measured position then), with twice the robot radius (its body and this robot's; the obstacle margin adds
-        the clearance). A stopped robot does not dodge, so it
-        is avoided as an obstacle rather than shared through the collision factor."""
-        return [
-            (tuple(ln.latest.positions[0, 0].tolist()), 2 * ROBOT_RADIUS)
-            for ln in self.links
-            if self._standing(ln, now)
-        ]
+        measured position then; `_held_at`), of `held_radius`. A stopped robot does not dodge, so it is avoided as
+        an obstacle rather than shared through the collision factor."""
+        r = self.held_radius
+        return [(self._held_at(ln), r) for ln in self.links if self._standing(ln, now)]
+
+    @property
+    def held_radius(self) -> float:
+        """The circle a held robot becomes: the obstacle cost begins `HELD_CLEARANCE` beyond touching it (centres
+        2 robot radii apart), so that a goal next to a stopped robot stays reachable."""
+        return max(2 * ROBOT_RADIUS + HELD_CLEARANCE - self.config.planner.obstacle_margin, 0.0)
+
+    @staticmethod
+    def _held_at(ln: Link) -> tuple[float, float]:
+        """Where a held robot stands: where its last summary began; or, when its connection closed, where that
+        summary's mean plan had taken it by then (a far robot's summaries come every `comm.far_period` s, so the
+        last one may be that much older than its death)."""
+        s = ln.latest
+        if ln.lost and math.isfinite(ln.lost_at):
+            return tuple(s.position_now(ln.lost_at + ln.offset).tolist())
+        return tuple(s.positions[0, 0].tolist())
+
+    def set_lost(self, ln: Link, lost: bool, now: float) -> None:
+        """The shell's word on a link's connection: closed (`lost`) or open, at `now` (our clock)."""
+        if lost and not ln.lost:
+            ln.lost_at = now
+        elif not lost:
+            ln.lost_at = math.inf
+        ln.lost = lost
 
     def _standing(self, ln: Link, now: float) -> bool:
         """A neighbourhood robot held as standing still (`stale_policy = "hold"`)."""

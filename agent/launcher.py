@@ -190,9 +190,9 @@ def in_private_netns() -> bool:
 NETNS_SETUP = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
 
 
-def netns_command(argv: list[str]) -> list[str]:
-    """`python -m steinswarm ARGV` in a new private network namespace with multicast on its loopback (as root
-    `unshare -n`, else a user namespace `unshare -rn`); AgentError when this machine cannot make one."""
+def netns_command(command: list[str]) -> list[str]:
+    """`command` run in a new private network namespace with multicast on its loopback (as root `unshare -n`,
+    else a user namespace `unshare -rn`); AgentError when this machine cannot make one."""
     import shutil
 
     if "STEINSWARM_OUTER_NETNS" in os.environ:  # run again once already, and still not in a namespace of its own
@@ -204,7 +204,6 @@ def netns_command(argv: list[str]) -> list[str]:
         if probe.returncode == 0:
             inner = NETNS_SETUP + ' && exec "$@"'
             marker = f"STEINSWARM_OUTER_NETNS={_netns()}"  # how the command inside knows it is inside
-            command = [sys.executable, "-m", "steinswarm", *argv]
             return ["unshare", *flags, "env", marker, "sh", "-c", inner, "sh", *command]
     raise AgentError(
         "--watchdog runs each robot's LCM bus as multicast inside a private network namespace, and this machine "

@@ -13,10 +13,11 @@ Rows (T in s after the start; robot 1 is the one hit):
 Per row: runs, robots reached (of those not killed for good), robot-runs with a collision, the smallest centre
 distance, missed control deadlines, the time to rejoin (every other robot has a summary of the restarted or
 partitioned robot from after its restart / the partition's end; from the restarted agent's bridge answering),
-the restarted agent's time from process start to driving, and the largest resident memory of any agent.
+the restarted agent's time from process start to driving, with `--watchdog` the time from a kill until the
+killed robot stood (its watchdog zeroed the latched command), and the largest resident memory of any agent.
 
     PYTHONPATH=. python benchmarks/fault_campaign.py [--seeds 5] [--rows none kill-restart ...]
-        [--scenes crossing circle8] [--out fault_campaign_out] [--json FILE] [--reseed N]
+        [--scenes crossing circle8] [--out fault_campaign_out] [--json FILE] [--reseed N] [--watchdog]
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from pathlib import Path
 
 from agent.config import CommSettings, PlannerSettings
 from agent.faults import parse_faults
-from agent.launcher import run_swarm, warm_kernels
+from agent.launcher import in_private_netns, netns_command, run_swarm, warm_kernels
 from agent.scene import load_swarm_scene
 
 ROWS = {
@@ -58,6 +59,7 @@ def summarize(results: list[dict]) -> dict:
     rejoin = [e["rejoin_s"] for e in events if e.get("rejoin_s") is not None]
     driving = [e["driving"] - e["end"] for e in events if e.get("driving") is not None]
     waiting = [e for e in events if e.get("end") is not None]
+    stopped = [e["stopped_s"] for e in events if e.get("stopped_s") is not None]
     return {
         "runs": len(results),
         "reached": sum(r["reached"] for r in expected),
@@ -71,6 +73,7 @@ def summarize(results: list[dict]) -> dict:
         "rejoin_s_max": max(rejoin) if rejoin else None,
         "restart_to_driving_s": max(driving) if driving else None,
         "max_rss_mb": max((a.get("peak_rss_mb") or 0 for a in agents), default=None),
+        "stopped_s_max": max(stopped) if stopped else None,  # watchdog runs: kill -> the robot stands
     }
 
 
@@ -86,13 +89,14 @@ def table_line(scene: str, row: str, s: dict) -> str:
     return (
         f"| {scene} | {row} | {s['runs']} | {s['reached']} / {s['expected']} | {s['collisions']} | "
         f"{s['min_separation']:.2f} m | {s['missed']} of {s['steps']} | {rejoin} | "
-        f"{f(s['restart_to_driving_s'], '.1f')} | {f(s['max_rss_mb'], '.0f')} MB |"
+        f"{f(s['restart_to_driving_s'], '.1f')} | {f(s['stopped_s_max'], '.2f')} | {f(s['max_rss_mb'], '.0f')} MB |"
     )
 
 
 HEADER = (
     "| scene | fault | runs | robots reached | collisions | min separation | missed deadlines | rejoined: median / max "
-    "| restart to driving, max [s] | max memory per agent |\n|---|---|---|---|---|---|---|---|---|---|"
+    "| restart to driving, max [s] | killed robot stood after, max [s] | max memory per agent |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|"
 )
 
 
@@ -105,7 +109,18 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("fault_campaign_out"))
     ap.add_argument("--json", type=Path)
     ap.add_argument("--reseed", type=int, default=None, help="planner.reseed of every agent (default: the config's)")
+    ap.add_argument(
+        "--watchdog",
+        action="store_true",
+        help="each robot's simulator and watchdog as processes of their own (`steinswarm swarm --watchdog`; the "
+        "campaign then runs in a private network namespace of its own)",
+    )
     args = ap.parse_args()
+    if args.watchdog and not in_private_netns():
+        import subprocess
+        import sys
+
+        return subprocess.call(netns_command([sys.executable, __file__, *sys.argv[1:]]))
     planner = PlannerSettings() if args.reseed is None else PlannerSettings(reseed=args.reseed)
     if args.seeds < 1:
         ap.error("--seeds must be >= 1")
@@ -130,6 +145,7 @@ def main() -> int:
                         progress=False,
                         plots=False,
                         faults=parse_faults(**fault_args),
+                        watchdog=args.watchdog,
                     )
                 )
                 results.append(res)

@@ -73,7 +73,9 @@ class MPCConfig(SteinOptions):
     OPTIMIZERS: ClassVar[tuple[str, ...]] = ("adam",)
 
     weighting: str = "uniform"
-    step_size: float = 0.02  # Adam's learning rate (0.01 in the paper's code; 0.02: the same success, shorter paths)
+    # Adam's learning rate (0.01 in the paper's code; 0.05 with re-seeding: every robot of the five scenes arrives,
+    # on shorter paths, docs/planning.md)
+    step_size: float = 0.05
     particles: int = 50
     iterations: int = 30  # SVBP iterations per control step
     init_iterations: int = 0  # extra iterations before the first control (the real robots use 15)
@@ -88,7 +90,7 @@ class MPCConfig(SteinOptions):
     # (`Planner.seed_controls`), so a robot held in a local minimum (a wall between it and its goal) keeps trying
     # ways out; the Stein iterations of the step refine them. Moving robots keep their particles (and their
     # neighbours see no stray particles in their messages).
-    reseed: int = 0
+    reseed: int = 3  # at most particles - 1 are re-drawn; 0: the paper's planner
     stall_distance: float = 0.5  # m
     stall_radius: float = 0.3  # m
     stall_time: float = 1.0  # s
@@ -108,8 +110,6 @@ class MPCConfig(SteinOptions):
                 raise GraphError(f"{name} must be an integer >= 1, got {v!r}")
         if self.particles < 2:
             raise GraphError(f"particles must be >= 2 (SVGD needs a set), got {self.particles}")
-        if isinstance(self.reseed, int) and self.reseed >= self.particles:
-            raise GraphError(f"reseed must be below particles ({self.particles}), got {self.reseed}")
         for name in ("iterations", "init_iterations", "reseed"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
@@ -348,7 +348,7 @@ class Planner:
         opt = state.opt
         if opt is not None:
             opt = Adam(sh(opt.m, False), sh(opt.v, False), opt.t)
-        n_new = self.config.reseed
+        n_new = min(self.config.reseed, self.config.particles - 1)  # the best particle always stays
         if rng is not None and reseed is not None and n_new > 0 and steps > 0:
             stuck = np.nonzero(reseed)[0]  # R: the robots re-seeded
             seeds = self.seed_controls(start, n_new, rng)  # drawn for every robot: the stream does not depend on R

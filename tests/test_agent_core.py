@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -345,12 +347,12 @@ def test_a_silent_or_lost_neighbour_is_held_as_a_standing_robot():
     a.lost = True  # its socket closed: held at once, though its summary is 0.2 s old
     assert [s.robot_id for s in core.select_neighbours(10.2, (0.0, 0.0))[0]] == [2]
     core.control_step(10.25, (0.0, 0.0))
-    assert core.held_obstacles(10.25) == [((1.0, 0.5), 2 * ROBOT_RADIUS)]
+    assert core.held_obstacles(10.25) == [((1.0, 0.5), core.held_radius)]
     np.testing.assert_allclose(core.planner.obstacles.center, [[1.0, 0.5]])
-    np.testing.assert_allclose(core.planner.obstacles.radius, [2 * ROBOT_RADIUS], rtol=1e-6)
+    np.testing.assert_allclose(core.planner.obstacles.radius, [core.held_radius], rtol=1e-6)
     st = core.status(10.25, (0.0, 0.0))
     assert [nb["held"] for nb in st["neighbours"]] == [True, False] and st["held_obstacles"] == [
-        [1.0, 0.5, 2 * ROBOT_RADIUS]
+        [1.0, 0.5, core.held_radius]
     ]
     core.control_step(11.5, (0.0, 0.0))  # robot 2 silent for 1.5 s too: both held
     assert sorted(c for c, _ in core.held_obstacles(11.5)) == [(-1.0, 0.0), (1.0, 0.5)]
@@ -378,7 +380,7 @@ def test_a_just_joined_robots_throttled_summary_is_predicted_not_held():
     core.update_neighbourhood(11.5, (0.0, 0.0))  # joins with a 1.5 s old summary
     sums, _, predicted = core.select_neighbours(11.6, (0.0, 0.0))
     assert [s.robot_id for s in sums] == [1] and predicted == [True] and core.held_obstacles(11.6) == []
-    assert core.held_obstacles(12.6) == [((2.0, 0.0), 2 * ROBOT_RADIUS)]  # nothing came in a second: held
+    assert core.held_obstacles(12.6) == [((2.0, 0.0), core.held_radius)]  # nothing came in a second: held
 
 
 def test_a_far_robots_throttled_summary_is_not_held():
@@ -414,3 +416,28 @@ def test_with_stale_policy_absent_a_robot_stands_while_a_near_neighbour_is_silen
     core.accept(a, summary_msg(1, 11.3, (1.0, 0.5), seq=2), 11.3)
     core.control_step(11.5, (0.0, 0.0))
     assert core.lost_near == [] and core.mode == "running" and core.command(11.5, (0.0, 0.0)) is not None
+
+
+def test_a_robot_lost_while_far_is_held_where_its_plan_had_taken_it():
+    """A far robot's last (throttled) summary can be seconds older than its death. When its connection closes, it
+    is held where that summary's mean plan had taken it by then, not where the summary began; the circle lets
+    the obstacle cost begin HELD_CLEARANCE beyond touching it."""
+    from agent.core import HELD_CLEARANCE
+
+    core = make_core(max_summary_age=1.0, radius=1.0, hysteresis=0.0)
+    a = core.links[0]
+    pos = np.zeros((N, T + 1, 2), np.float32)
+    pos[:, :, 0] = np.linspace(3.0, 3.0 - 0.4 * T * DT, T + 1)  # driving towards us at 0.4 m/s
+    s = sm.BeliefSummary(1, 1, 10.0, DT, pos, np.zeros(N, np.float32), np.zeros((0, N), np.float32), np.zeros(0))
+    core.accept(a, sm.encode(s), 10.0)
+    core.initialize(10.0, (0.0, 0.0))
+    core.set_lost(a, True, 11.0)  # its socket closed 1 s after that summary began, while it was far
+    assert not a.near and core.held_obstacles(11.0) == []  # far: not in the way yet
+    core.set_lost(a, True, 11.4)  # still closed: the time it was found lost stays
+    assert a.lost_at == 11.0
+    core.control_step(11.5, (2.2, 0.0))  # we came near it
+    ((center, radius),) = core.held_obstacles(11.5)
+    assert center[0] == pytest.approx(3.0 - 0.4 * 1.0, abs=1e-5) and center[1] == 0.0
+    assert radius == pytest.approx(2 * ROBOT_RADIUS + HELD_CLEARANCE - core.config.planner.obstacle_margin)
+    core.set_lost(a, False, 12.0)  # back (its agent restarted)
+    assert not a.lost and a.lost_at == math.inf

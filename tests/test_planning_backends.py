@@ -133,7 +133,9 @@ def test_closed_loop_runs_agree_between_backends():
     x0 = np.concatenate([starts, np.zeros_like(starts)], 1)
     runs = []
     for backend in ("numba", "torch"):
-        ctrl = make_controller("svbp", particles=16, iterations=5, backend=backend)
+        # Adam step 0.02, not the default 0.05: float32 rounding differences between the backends grow with the
+        # step over a closed loop (at 0.05 some controls differ by more than 1e-3 after 8 steps)
+        ctrl = make_controller("svbp", particles=16, iterations=5, backend=backend, step_size=0.02)
         ctrl.reset(scene, x0, goals, seed=3)
         x, applied = x0.copy(), []
         for _ in range(8):

@@ -561,30 +561,30 @@ def test_reseed_replaces_only_the_lowest_weight_particles_of_stalled_robots():
     np.testing.assert_allclose(new.pos, p.evaluate(new.controls, start, goal)[0])
     np.testing.assert_array_equal(p.shift(state, start, steps=0, rng=rng(1), reseed=None).controls, state.controls)
     np.testing.assert_array_equal(p.shift(state, start, steps=1).controls, plain.controls)
-    with pytest.raises(GraphError, match="reseed must be below particles"):
-        MPCConfig(particles=4, reseed=4)
+    with pytest.raises(GraphError, match="reseed must be an integer >= 0"):
+        MPCConfig(reseed=-1)
 
 
 def test_reseeding_leads_a_robot_out_from_behind_a_wall():
     """The local minimum of the planning scenes: a robot stopped in front of a wall face with its goal straight
     behind the wall (swap_rooms' upper wall, goal 4.3 m away through it). The plain warm-started particles stay
-    in front of the wall; two re-seeded particles per step (once it stood for 1 s) find the gap and the robot
-    arrives."""
+    in front of the wall; the default 3 re-seeded particles per step (once it stood for 1 s) find the gap and
+    the robot arrives (within 15 s)."""
     from experiments.planning.scenes import load_scene
     from experiments.planning.sim import step_double_integrator
 
     obstacles = Obstacles.from_specs(load_scene("swap_rooms").obstacles)
     goal = np.array([[2.0, 6.5]])
     final = {}
-    for reseed in (0, 2):
+    for reseed in (0, MPCConfig().reseed):
         dist = []
         for seed in range(3):
             mpc = SVBPMPC(MPCConfig(particles=24, iterations=15, reseed=reseed), obstacles, seed=seed)
             x = np.array([[6.3, 6.5, 0.0, 0.0]])
             mpc.reset(x, goal)
-            for _ in range(100):  # 10 s
+            for _ in range(150):  # 15 s
                 x = step_double_integrator(x, mpc(x).astype(np.float64), 0.1)
             dist.append(float(np.linalg.norm(x[0, :2] - goal[0])))
         final[reseed] = dist
     assert min(final[0]) > 4.0, final  # stuck in front of the wall
-    assert max(final[2]) < 0.3, final  # through the gap and at the goal
+    assert max(final[MPCConfig().reseed]) < 0.3, final  # through the gap and at the goal

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 DESCRIPTION = """\
@@ -54,8 +55,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="numba",
         help="SVBP planner backend: numba (default, fused kernels) or torch (readable, autograd, slower)",
     )
-    p.add_argument("--reseed", type=int, default=0, help="SVBP particles re-seeded per step (default 0)")
-    p.add_argument("--step-size", type=float, default=None, help="SVBP's Adam step (default 0.02)")
+    p.add_argument(
+        "--reseed",
+        type=int,
+        default=None,
+        help="particles of a stalled robot re-drawn per step (default 3; 0 = the paper's planner)",
+    )
+    p.add_argument("--step-size", type=float, default=None, help="SVBP's Adam step (default 0.05)")
     p.add_argument("--time-limit", type=float, default=None, help="simulated seconds per run (default: scene's, 60)")
     p.add_argument("--out", default="results/planning", help="output folder (default results/planning)")
     p.add_argument("--json", default=None, help="also write the results JSON here")
@@ -84,6 +90,12 @@ def run(args: argparse.Namespace) -> int:
             f"--runs and --iterations must be >= 1, --particles >= 2, --radius > 0, got --runs {args.runs}, "
             f"--iterations {args.iterations}, --particles {args.particles}, --radius {args.radius}"
         )
+    if args.reseed is not None and not 0 <= args.reseed < args.particles:
+        raise CommandLineError(f"--reseed must be in [0, --particles), got {args.reseed}")
+    if not abs(args.swirl) < math.pi / 2:
+        raise CommandLineError(f"--swirl must be in (-pi/2, pi/2) rad, got {args.swirl}")
+    if args.step_size is not None and not (math.isfinite(args.step_size) and args.step_size > 0):
+        raise CommandLineError(f"--step-size must be a finite number > 0, got {args.step_size}")
     scenes = [load_scene(s) for s in resolve(args.scene)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -111,7 +123,8 @@ def run(args: argparse.Namespace) -> int:
                     }
                     options["backend"] = args.backend
                     options["estimate"] = args.estimate
-                    options["reseed"] = args.reseed
+                    if args.reseed is not None:
+                        options["reseed"] = args.reseed
                     if args.step_size is not None:
                         options["step_size"] = args.step_size
                 ctrl = make_controller(method, args.particles, args.iterations, **options)
