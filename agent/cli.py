@@ -91,6 +91,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "their right (default 0.5; 0 = the paper's plain repulsion)",
     )
     sw.add_argument(
+        "--obstacle-swirl",
+        type=float,
+        default=None,
+        metavar="RAD",
+        help="turn the obstacle cost's push counter-clockwise by RAD, so a robot whose goal lies behind a standing "
+        "robot or an obstacle goes round it on its right (default 0.5; 0 = the paper's plain push)",
+    )
+    sw.add_argument(
         "--reseed",
         type=int,
         default=None,
@@ -244,6 +252,7 @@ SWARM_FLAGS = {
     "--stale-policy": ("comm", "stale_policy"),
     "--backend": ("planner", "backend"),
     "--swirl": ("planner", "swirl"),
+    "--obstacle-swirl": ("planner", "obstacle_swirl"),
     "--reseed": ("planner", "reseed"),
 }
 

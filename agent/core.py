@@ -47,7 +47,9 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
         max_control=cfg.max_speed,
         collision_radius=p.collision_radius,
         obstacle_margin=p.obstacle_margin,
+        obstacle_weight=(p.obstacle_weight, p.obstacle_weight * 5 / 6),
         collision_swirl=p.swirl,
+        obstacle_swirl=p.obstacle_swirl,
     )
     return MPCConfig(
         particles=p.particles,
@@ -65,7 +67,11 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
     )
 
 
-HELD_CLEARANCE = 0.15  # m between a held (standing) robot's body and ours where the obstacle cost begins
+HELD_CLEARANCE = 0.05  # m between a held (standing) robot's body and ours where the obstacle cost begins
+# s a dead agent's robot may drive on after its connection closed: on its latched command until its watchdog
+# stops it (0.4 s in the loopback swarm's --watchdog mode; the watchdog's bound is 0.5 s)
+HELD_COAST = 0.5
+HELD_SPACING = 0.1  # m between the circles along the stretch where a dead robot may stand
 
 
 @dataclass
@@ -286,28 +292,38 @@ class AgentCore:
         return sums, [ln.offset for *_, ln, _ in chosen], [use == "predict" for *_, use in chosen]
 
     def held_obstacles(self, now: float) -> list[tuple[tuple[float, float], float]]:
-        """The neighbourhood's silent robots under `stale_policy = "hold"`, as circles (center, radius) for the
-        planner's obstacle cost: each stands where its last summary began (the start its particles share: its
-        measured position then; `_held_at`), of `held_radius`. A stopped robot does not dodge, so it is avoided as
-        an obstacle rather than shared through the collision factor."""
+        """The neighbourhood's silent and dead robots under `stale_policy = "hold"`, as circles (center, radius)
+        for the planner's obstacle cost: one where a silent robot's last summary began (the start its particles
+        share: its measured position then), a row along the stretch where a dead one may stand (`_held_at`), each
+        of `held_radius`. A stopped robot does not dodge, so it is avoided as an obstacle rather than shared
+        through the collision factor."""
         r = self.held_radius
-        return [(self._held_at(ln), r) for ln in self.links if self._standing(ln, now)]
+        return [(c, r) for ln in self.links if self._standing(ln, now) for c in self._held_at(ln)]
 
     @property
     def held_radius(self) -> float:
         """The circle a held robot becomes: the obstacle cost begins `HELD_CLEARANCE` beyond touching it (centres
         2 robot radii apart), so that a goal next to a stopped robot stays reachable."""
-        return max(2 * ROBOT_RADIUS + HELD_CLEARANCE - self.config.planner.obstacle_margin, 0.0)
+        return max(2 * ROBOT_RADIUS + HELD_CLEARANCE - self.config.planner.obstacle_margin, 1e-3)
 
     @staticmethod
-    def _held_at(ln: Link) -> tuple[float, float]:
-        """Where a held robot stands: where its last summary began; or, when its connection closed, where that
-        summary's mean plan had taken it by then (a far robot's summaries come every `comm.far_period` s, so the
-        last one may be that much older than its death)."""
+    def _held_at(ln: Link) -> list[Point]:
+        """Where a held robot may stand, as circle centres: where its last summary began (a silent robot); or, when
+        its connection closed, anywhere on that summary's mean plan from where it began until `HELD_COAST` s after
+        the close, circles `HELD_SPACING` apart. Its agent died somewhere after its last summary (a far robot's
+        come every `comm.far_period` s), and its robot may coast on until its watchdog stops it."""
         s = ln.latest
-        if ln.lost and math.isfinite(ln.lost_at):
-            return tuple(s.position_now(ln.lost_at + ln.offset).tolist())
-        return tuple(s.positions[0, 0].tolist())
+        if not (ln.lost and math.isfinite(ln.lost_at)):
+            return [tuple(s.positions[0, 0].tolist())]
+        end = max(ln.lost_at + ln.offset + HELD_COAST, s.t0)
+        path = s.mean_path_at(np.linspace(s.t0, end, 64))  # 64 2
+        keep = [path[0]]
+        for p in path[1:]:
+            if np.hypot(*(p - keep[-1])) >= HELD_SPACING:
+                keep.append(p)
+        if np.hypot(*(path[-1] - keep[-1])) > 1e-3:
+            keep.append(path[-1])
+        return [(float(x), float(y)) for x, y in keep]
 
     def set_lost(self, ln: Link, lost: bool, now: float) -> None:
         """The shell's word on a link's connection: closed (`lost`) or open, at `now` (our clock)."""
@@ -382,11 +398,11 @@ class AgentCore:
             t0s = np.array([ln.latest.t0 - ln.offset for ln in known])  # L, our clock
             dts = np.array([ln.latest.dt for ln in known])  # L
             theirs = sm.align(paths, t0s, dts, now, mc.dt, mc.horizon + 1)[:, 0]  # L T+1 2
-            for i, held in enumerate(holds):
-                if held:  # a robot taken to stand still where its last summary began
-                    theirs[i] = known[i].latest.positions[0, 0]
             gap = theirs - ours  # L T+1 2
-            for ln, d in zip(known, np.sqrt((gap**2).sum(-1).min(-1)).tolist(), strict=True):
+            for ln, d, held in zip(known, np.sqrt((gap**2).sum(-1).min(-1)).tolist(), holds, strict=True):
+                if held:  # a robot taken to stand still: the nearest of the places it may stand (`_held_at`)
+                    spots = np.asarray(self._held_at(ln))  # H 2
+                    d = float(np.sqrt(((spots[:, None] - ours[None]) ** 2).sum(-1).min()))
                 ln.distance = distances[ln.id] = d
         new = select_neighbourhood(distances, self.near, c.radius, c.hysteresis, c.max_neighbours, c.rank_margin)
         joined, left = changes(self.near, new)

@@ -17,7 +17,8 @@ the restarted agent's time from process start to driving, with `--watchdog` the 
 killed robot stood (its watchdog zeroed the latched command), and the largest resident memory of any agent.
 
     PYTHONPATH=. python benchmarks/fault_campaign.py [--seeds 5] [--rows none kill-restart ...]
-        [--scenes crossing circle8] [--out fault_campaign_out] [--json FILE] [--reseed N] [--watchdog]
+        [--scenes crossing circle8] [--out fault_campaign_out] [--json FILE] [--reseed N] [--obstacle-swirl RAD]
+        [--watchdog]
 """
 
 from __future__ import annotations
@@ -110,6 +111,9 @@ def main() -> int:
     ap.add_argument("--json", type=Path)
     ap.add_argument("--reseed", type=int, default=None, help="planner.reseed of every agent (default: the config's)")
     ap.add_argument(
+        "--obstacle-swirl", type=float, default=None, help="planner.obstacle_swirl of every agent (default: config's)"
+    )
+    ap.add_argument(
         "--watchdog",
         action="store_true",
         help="each robot's simulator and watchdog as processes of their own (`steinswarm swarm --watchdog`; the "
@@ -121,7 +125,8 @@ def main() -> int:
         import sys
 
         return subprocess.call(netns_command([sys.executable, __file__, *sys.argv[1:]]))
-    planner = PlannerSettings() if args.reseed is None else PlannerSettings(reseed=args.reseed)
+    given = {"reseed": args.reseed, "obstacle_swirl": args.obstacle_swirl}
+    planner = PlannerSettings(**{k: v for k, v in given.items() if v is not None})
     if args.seeds < 1:
         ap.error("--seeds must be >= 1")
     warm_kernels(progress=True)

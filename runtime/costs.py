@@ -31,7 +31,7 @@ from runtime.problem import CostWeights, Obstacles, Schedule, schedule
 
 # The problem's constants (numpy, torch-free) are defined in runtime.problem and read here too.
 __all__ = ["CostWeights", "Obstacles", "PairResult", "Schedule", "collision_log_psi", "collision_messages"]
-__all__ += ["schedule", "signed_distance", "unary_cost", "unary_value_and_grad"]
+__all__ += ["obstacle_cost", "schedule", "signed_distance", "turn", "unary_cost", "unary_value_and_grad"]
 
 
 # ----------------------------------------------------------------------------------------------- reference forms
@@ -66,11 +66,24 @@ def unary_cost(
     unorm = u.norm(dim=-1)  # ... T
     cost = cost + w.bound_weight * (speed - w.max_speed).clamp_min(0.0).square().sum(-1)
     cost = cost + w.bound_weight * (unorm - w.max_control).clamp_min(0.0).square().sum(-1)
-    if len(obs):
-        wk = torch.linspace(*w.obstacle_weight, t, dtype=pos.dtype)  # T
-        pen = (w.obstacle_margin - signed_distance(pos[..., 1:, :], obs)).clamp_min(0.0)  # ... T O
-        cost = cost + (wk[:, None] * pen.pow(w.obstacle_power)).sum((-1, -2))
-    return cost
+    return cost + obstacle_cost(pos, obs, w)
+
+
+def obstacle_cost(pos: torch.Tensor, obs: Obstacles, w: CostWeights) -> torch.Tensor:
+    """The obstacle part of `unary_cost`: sum over k = 1..T and obstacles of w_k max(0, margin - sd)^power,
+    `(..., T+1, 2) -> (...)`. With `w.obstacle_swirl` the planners turn its gradient in the positions (each
+    2-vector, counter-clockwise); the cost itself is unchanged."""
+    if not len(obs):
+        return pos.new_zeros(pos.shape[:-2])
+    wk = torch.linspace(*w.obstacle_weight, pos.shape[-2] - 1, dtype=pos.dtype)  # T
+    pen = (w.obstacle_margin - signed_distance(pos[..., 1:, :], obs)).clamp_min(0.0)  # ... T O
+    return (wk[:, None] * pen.pow(w.obstacle_power)).sum((-1, -2))
+
+
+def turn(g: torch.Tensor, angle: float) -> torch.Tensor:
+    """Each 2-vector of `g` `(..., 2)` turned counter-clockwise by `angle` rad (the swirls of `CostWeights`)."""
+    cs, sn = math.cos(angle), math.sin(angle)
+    return torch.stack((cs * g[..., 0] - sn * g[..., 1], sn * g[..., 0] + cs * g[..., 1]), -1)
 
 
 def collision_log_psi(pa: torch.Tensor, pb: torch.Tensor, w: CostWeights) -> torch.Tensor:
@@ -111,7 +124,8 @@ def unary_value_and_grad(
     """Cost and its analytic gradients on flattened trajectories of B robots x N particles (fused kernel).
 
     pos `(B, N, 2(T+1))`, vel `(B, N, 2Tv)`, u `(B, N, 2T)`, goal `(B, 2)`. Returns
-    `(cost (B, N), d cost/d pos, d cost/d vel, d cost/d u)` with the shapes of the inputs. Obstacles are evaluated
+    `(cost (B, N), d cost/d pos, d cost/d vel, d cost/d u)` with the shapes of the inputs; the obstacle part of
+    d cost/d pos turned by `w.obstacle_swirl` (each 2-vector, counter-clockwise). Obstacles are evaluated
     only for robots whose particle bounding box comes within reach of them, and only at points within the margin.
     `prepared`: `prepare_unary(obs, w, sch, pos.dtype)`, for callers that evaluate the same problem many times.
     """

@@ -69,6 +69,8 @@ class UnaryConsts(NamedTuple):
     margin: float
     power: float
     w_rate: float  # weight of ||u_k - u_{k-1}||^2, k = 1..T-1
+    swirl_cos: float  # cos and sin of the obstacle swirl: the obstacle cost's gradient turned counter-clockwise
+    swirl_sin: float  # by it (1 and 0 for none; `runtime.problem.CostWeights.obstacle_swirl`)
 
 
 def prepare_unary(obs, w, sch, dtype) -> UnaryConsts:
@@ -76,6 +78,7 @@ def prepare_unary(obs, w, sch, dtype) -> UnaryConsts:
     converted once to `dtype`."""
     arrays = (sch.goal, sch.vel, sch.ctrl, sch.obstacle, obs.center, obs.half, obs.radius)
     floats = (w.max_speed, w.max_control, w.bound_weight, w.obstacle_margin, w.obstacle_power, w.control_rate)
+    floats += (math.cos(w.obstacle_swirl), math.sin(w.obstacle_swirl))
     return UnaryConsts(*(np.ascontiguousarray(a, dtype=dtype) for a in arrays), *(float(f) for f in floats))
 
 
@@ -157,6 +160,7 @@ def unary_kernel(
     o_center, o_half, o_radius = unary.o_center, unary.o_half, unary.o_radius
     max_speed, max_control, bound_weight = unary.max_speed, unary.max_control, unary.bound_weight
     margin, power, w_rate = unary.margin, unary.power, unary.w_rate
+    o_cs, o_sn = unary.swirl_cos, unary.swirl_sin
     n_robots, n_particles, d_p = pos.shape
     t_p = d_p // 2  # T+1 positions
     n_obs = o_center.shape[0]
@@ -262,8 +266,8 @@ def unary_kernel(
                     else:
                         ddx = sx if qx >= qy else 0.0
                         ddy = sy if qy > qx else 0.0
-                    g_pos[r, n, 2 * k] += s * ddx
-                    g_pos[r, n, 2 * k + 1] += s * ddy
+                    g_pos[r, n, 2 * k] += s * (o_cs * ddx - o_sn * ddy)  # turned by the obstacle swirl
+                    g_pos[r, n, 2 * k + 1] += s * (o_sn * ddx + o_cs * ddy)
             cost[r, n] = c
     return cost, g_pos, g_vel, g_u
 

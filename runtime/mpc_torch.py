@@ -20,13 +20,12 @@ costs with autograd doing the gradients, and for checking the kernels. Importing
 
 from __future__ import annotations
 
-import math
 from typing import ClassVar
 
 import numpy as np
 import torch
 
-from runtime.costs import collision_log_psi, unary_cost
+from runtime.costs import collision_log_psi, obstacle_cost, turn, unary_cost
 from runtime.dynamics import make_dynamics
 from runtime.mpc import Adam, MPCConfig, NeighbourData, Planner, PlanState
 from runtime.optim import AdamState, ascent_step
@@ -65,8 +64,15 @@ class TorchPlanner(Planner):
         u = u.detach().requires_grad_(True)
         pos, vel = self._rollout(u, start)
         b, n, _ = u.shape
-        log_phi = -unary_cost(pos, vel, u.view(b, n, -1, 2), goal[:, None, :], self.obstacles, self.config.costs)
-        (score,) = torch.autograd.grad(log_phi.sum(), u)
+        w = self.config.costs
+        log_phi = -unary_cost(pos, vel, u.view(b, n, -1, 2), goal[:, None, :], self.obstacles, w)
+        if w.obstacle_swirl and len(self.obstacles):  # the obstacle part's gradient in the positions turned
+            (score,) = torch.autograd.grad(log_phi.sum(), u, retain_graph=True)
+            (g,) = torch.autograd.grad(-obstacle_cost(pos, self.obstacles, w).sum(), pos, retain_graph=True)
+            (extra,) = torch.autograd.grad(pos, u, grad_outputs=turn(g, w.obstacle_swirl) - g)
+            score = score + extra
+        else:
+            (score,) = torch.autograd.grad(log_phi.sum(), u)
         return tuple(self._np(x) for x in (pos.reshape(b, n, -1), vel.reshape(b, n, -1), log_phi, score))
 
     def evaluate(self, controls, start, goal):
@@ -105,10 +111,8 @@ class TorchPlanner(Planner):
         """d log_m / d u: the gradient in the positions `(..., N, T+1, 2)`, each 2-vector turned counter-clockwise
         by the swirl angle (`CostWeights.collision_swirl`), then carried back through the rollout to u."""
         (g,) = torch.autograd.grad(log_m, pos, retain_graph=True)
-        a = self.config.costs.collision_swirl
-        if a:
-            cs, sn = math.cos(a), math.sin(a)
-            g = torch.stack((cs * g[..., 0] - sn * g[..., 1], sn * g[..., 0] + cs * g[..., 1]), -1)
+        if self.config.costs.collision_swirl:
+            g = turn(g, self.config.costs.collision_swirl)
         (grad,) = torch.autograd.grad(pos, u, grad_outputs=g)
         return grad
 

@@ -46,6 +46,10 @@ class CostWeights:
     # traffic rule). Decentralized robots plan on each other's belief of a step ago; without a rule, two robots
     # that start to dodge the same way each see the other's older plan on the far side and keep dodging together.
     collision_swirl: float = 0.0
+    # rad: the obstacle cost's gradient turned counter-clockwise by this angle (not in the paper; 0 there). A robot
+    # whose goal lies straight behind an obstacle (a standing robot, most often) is pushed round it on its right
+    # instead of stopping in front of it, where the goal's pull and the obstacle's push cancel.
+    obstacle_swirl: float = 0.0
 
     def __post_init__(self) -> None:
         if not (0 < self.collision_beta <= 1):
@@ -54,8 +58,9 @@ class CostWeights:
             raise GraphError(f"collision_radius must be > 0, got {self.collision_radius!r}")
         if not self.obstacle_power >= 1:
             raise GraphError(f"obstacle_power must be >= 1, got {self.obstacle_power!r}")
-        if not abs(self.collision_swirl) < math.pi / 2:
-            raise GraphError(f"collision_swirl must be in (-pi/2, pi/2) rad, got {self.collision_swirl!r}")
+        for name in ("collision_swirl", "obstacle_swirl"):
+            if not abs(getattr(self, name)) < math.pi / 2:
+                raise GraphError(f"{name} must be in (-pi/2, pi/2) rad, got {getattr(self, name)!r}")
         if not self.control_rate >= 0:
             raise GraphError(f"control_rate must be >= 0, got {self.control_rate!r}")
 

@@ -418,11 +418,12 @@ def test_with_stale_policy_absent_a_robot_stands_while_a_near_neighbour_is_silen
     assert core.lost_near == [] and core.mode == "running" and core.command(11.5, (0.0, 0.0)) is not None
 
 
-def test_a_robot_lost_while_far_is_held_where_its_plan_had_taken_it():
-    """A far robot's last (throttled) summary can be seconds older than its death. When its connection closes, it
-    is held where that summary's mean plan had taken it by then, not where the summary began; the circle lets
-    the obstacle cost begin HELD_CLEARANCE beyond touching it."""
-    from agent.core import HELD_CLEARANCE
+def test_a_robot_lost_while_far_is_held_along_its_plan_until_it_may_have_stopped():
+    """A far robot's last (throttled) summary can be seconds older than its death, and a dead agent's robot coasts
+    until its watchdog stops it. When its connection closes it is held as a row of circles HELD_SPACING apart
+    along that summary's mean plan, from where the summary began until HELD_COAST s after the close; each
+    circle's cost begins HELD_CLEARANCE beyond touching."""
+    from agent.core import HELD_CLEARANCE, HELD_COAST, HELD_SPACING
 
     core = make_core(max_summary_age=1.0, radius=1.0, hysteresis=0.0)
     a = core.links[0]
@@ -436,8 +437,72 @@ def test_a_robot_lost_while_far_is_held_where_its_plan_had_taken_it():
     core.set_lost(a, True, 11.4)  # still closed: the time it was found lost stays
     assert a.lost_at == 11.0
     core.control_step(11.5, (2.2, 0.0))  # we came near it
-    ((center, radius),) = core.held_obstacles(11.5)
-    assert center[0] == pytest.approx(3.0 - 0.4 * 1.0, abs=1e-5) and center[1] == 0.0
-    assert radius == pytest.approx(2 * ROBOT_RADIUS + HELD_CLEARANCE - core.config.planner.obstacle_margin)
+    held = core.held_obstacles(11.5)
+    centers = np.array([c for c, _ in held])
+    assert a.near
+    np.testing.assert_allclose(centers[0], [3.0, 0.0], atol=1e-5)  # where its last summary began
+    coasted = min(1.0 + HELD_COAST, T * DT)  # s of its plan it may have driven (its plan ends at T dt)
+    np.testing.assert_allclose(centers[-1], [3.0 - 0.4 * coasted, 0.0], atol=1e-5)
+    steps = np.diff(centers[:, 0])
+    assert np.all(steps < 0) and np.all(-steps <= HELD_SPACING + 0.01) and np.all(centers[:, 1] == 0.0)
+    want = 2 * ROBOT_RADIUS + HELD_CLEARANCE - core.config.planner.obstacle_margin
+    assert all(r == pytest.approx(want) for _, r in held)
     core.set_lost(a, False, 12.0)  # back (its agent restarted)
     assert not a.lost and a.lost_at == math.inf
+
+
+def _past_a_standing_robot(seed: int, behind: float, secs: float = 15.0, **planner) -> tuple[float, float, float]:
+    """A core drives from (-2, 0) to (2, 0) with a lost neighbour standing on its line `behind` m before the goal
+    (held as an obstacle); a point robot follows the tracker's commands at 20 Hz for up to `secs`. Returns (the
+    time it arrived, or inf; its closest approach to the standing robot's centre; its y as it passed that x)."""
+    cfg = AgentConfig(
+        robot_id=0,
+        goal=(2.0, 0.0),
+        neighbours=(Neighbour(1, "ws://127.0.0.1:1"),),
+        planner=PlannerSettings(seed=seed, **planner),
+        comm=CommSettings(require_neighbours=False),
+    )
+    core = AgentCore(cfg)
+    n, t, dt, sub = cfg.planner.particles, cfg.planner.horizon, cfg.planner.dt, 5
+    at = np.array([2.0 - behind, 0.0])
+    standing = np.zeros((n, t + 1, 2), np.float32) + at.astype(np.float32)
+    s = sm.BeliefSummary(1, 1, 0.0, dt, standing, np.zeros(n, np.float32), np.zeros((0, n), np.float32), np.zeros(0))
+    core.accept(core.links[0], sm.encode(s), 0.0)
+    core.set_lost(core.links[0], True, 0.0)
+    pos, now, closest, side = np.array([-2.0, 0.0]), 0.0, np.inf, math.nan
+    core.initialize(now, tuple(pos))
+    for _ in range(cfg.planner.init_iterations):
+        core.iterate(now, tuple(pos))
+    core.update_plan()
+    while now < secs:
+        core.control_step(now, tuple(pos))
+        for _ in range(cfg.planner.iterations):
+            core.iterate(now, tuple(pos))
+        core.finish_step(1.0, now, tuple(pos))
+        for k in range(sub):
+            v = core.command(now + k * dt / sub, tuple(pos))
+            was, pos = pos, pos + (0 if v is None else np.asarray(v) * dt / sub)
+            closest = min(closest, float(np.hypot(*(pos - at))))
+            if was[0] < at[0] <= pos[0] and math.isnan(side):
+                side = float(pos[1])
+        now += dt
+        if core.mode == "arrived":
+            return now, closest, side
+    return math.inf, closest, side
+
+
+def test_a_goal_next_to_a_standing_robot_is_reached(monkeypatch):
+    """A goal 0.4 m beyond a standing robot, on the line to it: with the defaults (obstacle weight 1000, cost from
+    0.05 m beyond touching, the obstacle swirl) the robot goes round on its right (y < 0, heading +x) and arrives
+    in all 4 seeds, never touching it. With the paper's obstacle weight (15000) and the cost from 0.15 m, SVGD's
+    kernel spreads the obstacle's huge score over the whole particle cloud, which stays beyond the goal: it
+    never arrives (docs/design.md, "Standing robots and the obstacle cost")."""
+    import agent.core
+
+    for seed in range(4):
+        at, closest, side = _past_a_standing_robot(seed, 0.4)
+        assert at < 12.0 and closest > 2 * ROBOT_RADIUS + 0.03 and side < 0, (seed, at, closest, side)
+    monkeypatch.setattr(agent.core, "HELD_CLEARANCE", 0.15)
+    for seed in range(2):
+        at, closest, _ = _past_a_standing_robot(seed, 0.4, obstacle_weight=15000.0)
+        assert at == math.inf and closest > 2 * ROBOT_RADIUS, (seed, at, closest)

@@ -58,6 +58,6 @@ def test_svbp_defaults_and_the_planners_are_separate():
         0.01,
     )
     m = MPCConfig()
-    assert (m.weighting, m.optimizer, m.step_size) == ("uniform", "adam", 0.02)  # its own, set from planning runs
+    assert (m.weighting, m.optimizer, m.step_size) == ("uniform", "adam", 0.05)  # its own, set from planning runs
     used = infer(build_graph(generate(ProblemSettings(shape="chain", clutter=2), 0)), iterations=1).info["options"]
     assert used == {**used, "weighting": "density", "step_size": 0.1, "reset_every": 20}

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -197,12 +198,17 @@ def test_swirl_turns_each_collision_gradient_and_leaves_the_messages():
 
 
 def test_backends_agree_with_a_swirl():
-    """The torch backend turns the position gradient before carrying it through the rollout, as the kernels do."""
-    costs = CostWeights(collision_swirl=0.4)
+    """The torch backend turns the position gradients (of the collision factor and of the obstacle cost) before
+    carrying them through the rollout, as the kernels do."""
+    costs = CostWeights(collision_swirl=0.4, obstacle_swirl=0.6)
     cfg = MPCConfig(particles=12, horizon=6, dynamics="single", dt=0.2, costs=costs)
-    fast, readable = make_planner(cfg, None, "numba", np.float64), make_planner(cfg, None, "torch", np.float64)
+    obs = Obstacles.make([((1.0, 0.5), (0.4, 0.4))], [((0.3, 1.0), 0.3)], np.float64)
+    fast, readable = make_planner(cfg, obs, "numba", np.float64), make_planner(cfg, obs, "torch", np.float64)
     start, goal = _start(fast)
     state = fast.init(start, goal, np.random.default_rng(0))
+    assert_states_close(state, readable.init(start, goal, np.random.default_rng(0)))
+    unturned = make_planner(replace(cfg, costs=replace(costs, obstacle_swirl=0.0)), obs, "numba", np.float64)
+    assert not np.allclose(unturned.init(start, goal, np.random.default_rng(0)).score_phi, state.score_phi)
     (a, info_a), (b, info_b) = fast.swarm_steps(state, 3), readable.swarm_steps(state, 3)
     assert info_a == info_b and info_a["near"] > 0
     assert_states_close(a, b)

@@ -102,6 +102,34 @@ def test_unary_analytic_gradient_matches_autograd(control_rate):
     assert bool((pen > 0).any()), "the test must exercise the obstacle cost"
 
 
+def test_obstacle_swirl_turns_only_the_obstacle_gradient():
+    """Known answer: with `obstacle_swirl` = a the cost is unchanged and d cost/d pos is the plain one with its
+    obstacle part (autograd of `obstacle_cost`) turned counter-clockwise by a; the other terms are untouched."""
+    from runtime.costs import obstacle_cost, turn
+
+    a = 0.5
+    obs = Obstacles.make([((5.0, 5.0), (1.0, 2.0))], [((4.0, 4.5), 0.6)], dtype=NF64)
+    dyn, x0, u, goal = _random_problem(1)
+    b, n, t, _ = u.shape
+    m = dyn.maps(t, F64)
+    uf = u.reshape(b, n, -1)
+    pos = (x0[:, None, :] @ m.p0 + uf @ m.pu).requires_grad_(True)
+    vel = x0[:, None, :] @ m.v0 + uf @ m.vu
+    plain = unary_value_and_grad(pos.detach(), vel, uf, goal, obs, CostWeights(), schedule(CostWeights(), t, t, NF64))
+    w = CostWeights(obstacle_swirl=a)
+    turned = unary_value_and_grad(pos.detach(), vel, uf, goal, obs, w, schedule(w, t, t, NF64))
+    (g_obs,) = torch.autograd.grad(obstacle_cost(pos.view(b, n, t + 1, 2), obs, w).sum(), pos)
+    assert g_obs.abs().max() > 1.0, "the test must exercise the obstacle cost"
+    g_obs = g_obs.view(b, n, t + 1, 2)
+    want = plain[1] + (turn(g_obs, a) - g_obs).reshape(b, n, -1)
+    torch.testing.assert_close(turned[0], plain[0])
+    torch.testing.assert_close(turned[1], want, rtol=1e-9, atol=1e-6)
+    for i in (2, 3):
+        torch.testing.assert_close(turned[i], plain[i])
+    with pytest.raises(GraphError, match=r"obstacle_swirl must be in \(-pi/2, pi/2\)"):
+        CostWeights(obstacle_swirl=-1.6)
+
+
 def test_unary_gradient_matches_finite_differences():
     """Central finite differences of the unary cost agree with the analytic gradient (control-rate term on)."""
     w = CostWeights(control_rate=1.5)
