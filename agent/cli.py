@@ -96,7 +96,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         metavar="RAD",
         help="turn the obstacle cost's push counter-clockwise by RAD, so a robot whose goal lies behind a standing "
-        "robot or an obstacle goes round it on its right (default 0.5; 0 = the paper's plain push)",
+        "robot or an obstacle goes round it on its right (default 0 = the paper's plain push)",
     )
     sw.add_argument(
         "--reseed",

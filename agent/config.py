@@ -206,13 +206,13 @@ class PlannerSettings:
     obstacle_margin: float = field(default=0.25, metadata=checked(_nonneg()))
     # w_k of the obstacle cost w_k max(0, margin - sd)^1.3 at the first plan step, falling linearly to 5/6 of it at
     # the last (the paper's 15000 -> 12500 for its planning scenes)
-    obstacle_weight: float = field(default=1000.0, metadata=checked(_positive()))
+    obstacle_weight: float = field(default=15000.0, metadata=checked(_positive()))
     # rad: the robot-robot repulsion turned counter-clockwise, so that robots meeting head-on both veer to their
     # right instead of dodging the same way on each other's step-old plans (`CostWeights.collision_swirl`)
     swirl: float = field(default=0.5, metadata=checked(_nonneg(hi=1.5)))
     # rad: the obstacle cost's push turned the same way, so a robot whose goal lies behind a standing robot (or an
     # obstacle) goes round it on its right instead of stopping in front of it (`CostWeights.obstacle_swirl`)
-    obstacle_swirl: float = field(default=0.5, metadata=checked(_nonneg(hi=1.5)))
+    obstacle_swirl: float = field(default=0.0, metadata=checked(_nonneg(hi=1.5)))
     # particles replaced each control step by fresh ones driving at a random heading and speed (the lowest-weight
     # ones; `runtime.mpc.Planner.seed_controls`): ways out of a local minimum, e.g. behind a stopped robot
     reseed: int = field(default=0, metadata=checked(_int_in(0, 10_000)))

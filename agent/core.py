@@ -67,7 +67,7 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
     )
 
 
-HELD_CLEARANCE = 0.05  # m between a held (standing) robot's body and ours where the obstacle cost begins
+HELD_CLEARANCE = 0.15  # m between a held (standing) robot's body and ours where the obstacle cost begins
 # s a dead agent's robot may drive on after its connection closed: on its latched command until its watchdog
 # stops it (0.4 s in the loopback swarm's --watchdog mode; the watchdog's bound is 0.5 s)
 HELD_COAST = 0.5
@@ -308,14 +308,17 @@ class AgentCore:
 
     @staticmethod
     def _held_at(ln: Link) -> list[Point]:
-        """Where a held robot may stand, as circle centres: where its last summary began (a silent robot); or, when
-        its connection closed, anywhere on that summary's mean plan from where it began until `HELD_COAST` s after
-        the close, circles `HELD_SPACING` apart. Its agent died somewhere after its last summary (a far robot's
-        come every `comm.far_period` s), and its robot may coast on until its watchdog stops it."""
+        """Where a held robot may stand, as circle centres `HELD_SPACING` apart on its last summary's mean plan,
+        from where that summary began: until `HELD_COAST` s after its connection closed (its agent died somewhere
+        after its last summary, a far robot's come every `comm.far_period` s, and its robot may coast on until its
+        watchdog stops it); or, for a silent robot, to the plan's end (a partitioned robot drives on)."""
         s = ln.latest
-        if not (ln.lost and math.isfinite(ln.lost_at)):
+        if ln.lost and math.isfinite(ln.lost_at):
+            end = max(ln.lost_at + ln.offset + HELD_COAST, s.t0)
+        elif ln.lost:  # closed, time unknown
             return [tuple(s.positions[0, 0].tolist())]
-        end = max(ln.lost_at + ln.offset + HELD_COAST, s.t0)
+        else:
+            end = s.t0 + s.horizon * s.dt
         path = s.mean_path_at(np.linspace(s.t0, end, 64))  # 64 2
         keep = [path[0]]
         for p in path[1:]:

@@ -491,18 +491,38 @@ def _past_a_standing_robot(seed: int, behind: float, secs: float = 15.0, **plann
     return math.inf, closest, side
 
 
-def test_a_goal_next_to_a_standing_robot_is_reached(monkeypatch):
-    """A goal 0.4 m beyond a standing robot, on the line to it: with the defaults (obstacle weight 1000, cost from
-    0.05 m beyond touching, the obstacle swirl) the robot goes round on its right (y < 0, heading +x) and arrives
-    in all 4 seeds, never touching it. With the paper's obstacle weight (15000) and the cost from 0.15 m, SVGD's
-    kernel spreads the obstacle's huge score over the whole particle cloud, which stays beyond the goal: it
-    never arrives (docs/design.md, "Standing robots and the obstacle cost")."""
+def test_a_lower_obstacle_weight_lets_a_robot_reach_a_goal_next_to_a_standing_robot(monkeypatch):
+    """A goal 0.4 m beyond a standing robot, on the line to it. With the default (the paper's) obstacle weight
+    15000 and the cost from 0.15 m beyond touching, SVGD's kernel spreads the obstacle's huge score over the
+    whole particle cloud, which stays beyond the goal: it never arrives. With `planner.obstacle_weight` 1000 and
+    the cost from 0.1 m and the obstacle swirl, the robot goes round on its right (y < 0, heading +x) and arrives in
+    all 4 seeds, never touching it (docs/design.md, "Standing robots and the obstacle cost")."""
     import agent.core
 
-    for seed in range(4):
-        at, closest, side = _past_a_standing_robot(seed, 0.4)
-        assert at < 12.0 and closest > 2 * ROBOT_RADIUS + 0.03 and side < 0, (seed, at, closest, side)
-    monkeypatch.setattr(agent.core, "HELD_CLEARANCE", 0.15)
     for seed in range(2):
-        at, closest, _ = _past_a_standing_robot(seed, 0.4, obstacle_weight=15000.0)
+        at, closest, _ = _past_a_standing_robot(seed, 0.4)
         assert at == math.inf and closest > 2 * ROBOT_RADIUS, (seed, at, closest)
+    monkeypatch.setattr(agent.core, "HELD_CLEARANCE", 0.1)
+    for seed in range(4):
+        at, closest, side = _past_a_standing_robot(seed, 0.4, obstacle_weight=1000.0, obstacle_swirl=0.5)
+        assert at < 12.0 and closest > 2 * ROBOT_RADIUS + 0.03 and side < 0, (seed, at, closest, side)
+
+
+def test_a_silent_robot_is_held_along_the_whole_of_its_last_plan():
+    """A silent robot (a partition) may still be driving: held as circles HELD_SPACING apart along its last
+    summary's mean plan, from where it began to the plan's end."""
+    from agent.core import HELD_SPACING
+
+    core = make_core(max_summary_age=1.0)
+    a = core.links[0]
+    pos = np.zeros((N, T + 1, 2), np.float32)
+    pos[:, :, 1] = np.linspace(0.5, 0.5 + 0.4 * T * DT, T + 1)  # driving away along +y at 0.4 m/s
+    s = sm.BeliefSummary(1, 1, 10.0, DT, pos, np.zeros(N, np.float32), np.zeros((0, N), np.float32), np.zeros(0))
+    core.accept(a, sm.encode(s), 10.0)
+    core.initialize(10.0, (0.0, 0.0))
+    core.control_step(10.2, (0.0, 0.0))
+    assert core.held_obstacles(10.2) == []  # fresh: planned with, not held
+    core.control_step(11.5, (0.0, 0.0))  # silent for 1.5 s
+    centers = np.array([c for c, _ in core.held_obstacles(11.5)])
+    np.testing.assert_allclose(centers[[0, -1]], [[0.0, 0.5], [0.0, 0.5 + 0.4 * T * DT]], atol=1e-5)
+    assert np.all(np.diff(centers[:, 1]) <= HELD_SPACING + 0.01) and len(centers) >= 0.4 * T * DT / HELD_SPACING
