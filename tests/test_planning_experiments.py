@@ -167,6 +167,8 @@ def test_plan_command_end_to_end(tmp_path):
         (["--reseed", "8"], "--reseed must be in [0, --particles)"),  # 8 particles
         (["--swirl", "2"], "--swirl must be in (-pi/2, pi/2) rad"),
         (["--step-size", "0"], "--step-size must be a finite number > 0"),
+        (["--obstacle-swirl", "-1.6"], "--obstacle-swirl must be in (-pi/2, pi/2) rad"),
+        (["--obstacle-weight", "nan"], "--obstacle-weight must be a finite number > 0"),
     ]:
         bad = subprocess.run([*cmd, *flags], env=env, capture_output=True, text=True, timeout=60, check=False)
         assert bad.returncode == 2 and message in bad.stderr, bad.stderr

@@ -44,6 +44,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "head-on both veer right (beyond the paper; default 0)",
     )
     p.add_argument(
+        "--obstacle-swirl",
+        type=float,
+        default=0.0,
+        help="turn the obstacle cost's gradient counter-clockwise by this many rad (beyond the paper; default 0)",
+    )
+    p.add_argument(
+        "--obstacle-weight",
+        type=float,
+        default=None,
+        help="the obstacle cost's weight at the first plan step, falling to 5/6 of it at the last (default "
+        "15000, the paper's)",
+    )
+    p.add_argument(
         "--estimate",
         choices=("best", "mode_mean"),
         default="best",
@@ -92,8 +105,12 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.reseed is not None and not 0 <= args.reseed < args.particles:
         raise CommandLineError(f"--reseed must be in [0, --particles), got {args.reseed}")
-    if not abs(args.swirl) < math.pi / 2:
-        raise CommandLineError(f"--swirl must be in (-pi/2, pi/2) rad, got {args.swirl}")
+    for flag, angle in (("--swirl", args.swirl), ("--obstacle-swirl", args.obstacle_swirl)):
+        if not abs(angle) < math.pi / 2:
+            raise CommandLineError(f"{flag} must be in (-pi/2, pi/2) rad, got {angle}")
+    w = args.obstacle_weight
+    if w is not None and not (math.isfinite(w) and w > 0):
+        raise CommandLineError(f"--obstacle-weight must be a finite number > 0, got {w}")
     if args.step_size is not None and not (math.isfinite(args.step_size) and args.step_size > 0):
         raise CommandLineError(f"--step-size must be a finite number > 0, got {args.step_size}")
     scenes = [load_scene(s) for s in resolve(args.scene)]
@@ -119,8 +136,14 @@ def run(args: argparse.Namespace) -> int:
                 if method in ("svbp", "stein"):
                     options = {
                         "weighting": args.weighting,
-                        "costs": {"collision_radius": args.radius, "collision_swirl": args.swirl},
+                        "costs": {
+                            "collision_radius": args.radius,
+                            "collision_swirl": args.swirl,
+                            "obstacle_swirl": args.obstacle_swirl,
+                        },
                     }
+                    if w is not None:
+                        options["costs"]["obstacle_weight"] = (w, w * 5 / 6)
                     options["backend"] = args.backend
                     options["estimate"] = args.estimate
                     if args.reseed is not None:
