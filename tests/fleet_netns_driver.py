@@ -107,11 +107,12 @@ async def run(token: str, n: int, timeout: float) -> dict:
 
 
 async def view_discover() -> dict:
-    """`steinswarm view --discover`: the robots it found, as its `scene` service lists them, and what it said."""
+    """`steinswarm view --discover`: the robots it found, as its `scene` service lists them, and what it said.
+    It browses for 5 s: in 2 s on a busy machine the foreign robot's answer was once missed (the three were in)."""
     from bridge.client import BridgeClient
 
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "steinswarm", "view", "--discover", "2", "--port", "0", "--host", "127.0.0.1",
+        sys.executable, "-m", "steinswarm", "view", "--discover", "5", "--port", "0", "--host", "127.0.0.1",
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
     )  # fmt: skip
     try:
