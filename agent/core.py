@@ -320,12 +320,9 @@ class AgentCore:
         else:
             end = s.t0 + s.horizon * s.dt
         path = s.mean_path_at(np.linspace(s.t0, end, 64))  # 64 2
-        keep = [path[0]]
-        for p in path[1:]:
-            if np.hypot(*(p - keep[-1])) >= HELD_SPACING:
-                keep.append(p)
-        if np.hypot(*(path[-1] - keep[-1])) > 1e-3:
-            keep.append(path[-1])
+        along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])  # 64: arc length
+        first = np.flatnonzero(np.diff(np.floor(along / HELD_SPACING), prepend=-1.0))  # first sample of each bin
+        keep = path[first] if along[-1] - along[first[-1]] <= 1e-3 else np.vstack([path[first], path[-1:]])
         return [(float(x), float(y)) for x, y in keep]
 
     def set_lost(self, ln: Link, lost: bool, now: float) -> None:

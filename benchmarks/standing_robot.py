@@ -34,8 +34,9 @@ CASES = {  # name: (robot start, standing robot)
 }
 
 
-def run(seed: int, start, standing, timeout: float, planner: dict) -> tuple[float, float]:
-    """(arrival time or inf, closest centre distance to the standing robot)."""
+def run(seed: int, start, standing, timeout: float, planner: dict) -> tuple[float, float, float]:
+    """(arrival time or inf, closest centre distance to the standing robot, the robot's y as it passed the
+    standing robot's x, or nan)."""
     cfg = AgentConfig(
         robot_id=0,
         goal=GOAL,
@@ -45,11 +46,12 @@ def run(seed: int, start, standing, timeout: float, planner: dict) -> tuple[floa
     )
     core = AgentCore(cfg)
     n, t, dt, sub = cfg.planner.particles, cfg.planner.horizon, cfg.planner.dt, 5
-    still = np.zeros((n, t + 1, 2), np.float32) + np.float32(standing)
+    at = np.asarray(standing, float)
+    still = np.zeros((n, t + 1, 2), np.float32) + at.astype(np.float32)
     s = sm.BeliefSummary(1, 1, 0.0, dt, still, np.zeros(n, np.float32), np.zeros((0, n), np.float32), np.zeros(0))
     core.accept(core.links[0], sm.encode(s), 0.0)
     core.set_lost(core.links[0], True, 0.0)
-    pos, now, closest = np.array(start, float), 0.0, math.inf
+    pos, now, closest, side = np.array(start, float), 0.0, math.inf, math.nan
     core.initialize(now, tuple(pos))
     for _ in range(cfg.planner.init_iterations):
         core.iterate(now, tuple(pos))
@@ -61,12 +63,14 @@ def run(seed: int, start, standing, timeout: float, planner: dict) -> tuple[floa
         core.finish_step(1.0, now, tuple(pos))
         for k in range(sub):
             v = core.command(now + k * dt / sub, tuple(pos))
-            pos = pos + (0 if v is None else np.asarray(v) * dt / sub)
-            closest = min(closest, math.hypot(pos[0] - standing[0], pos[1] - standing[1]))
+            was, pos = pos, pos + (0 if v is None else np.asarray(v) * dt / sub)
+            closest = min(closest, float(np.hypot(*(pos - at))))
+            if was[0] < at[0] <= pos[0] and math.isnan(side):
+                side = float(pos[1])
         now += dt
         if core.mode == "arrived":
-            return now, closest
-    return math.inf, closest
+            return now, closest, side
+    return math.inf, closest, side
 
 
 def main() -> None:
@@ -85,9 +89,9 @@ def main() -> None:
     print("| case | arrived | arrival times [s] | closest [m] |\n|---|---|---|---|")
     for name, (start, standing) in CASES.items():
         res = [run(seed, start, standing, args.timeout, planner) for seed in range(args.seeds)]
-        times = ", ".join("-" if math.isinf(a) else f"{a:.1f}" for a, _ in res)
-        arrived = sum(math.isfinite(a) for a, _ in res)
-        print(f"| {name} | {arrived}/{len(res)} | {times} | {min(c for _, c in res):.3f} |", flush=True)
+        times = ", ".join("-" if math.isinf(a) else f"{a:.1f}" for a, _, _ in res)
+        arrived = sum(math.isfinite(a) for a, _, _ in res)
+        print(f"| {name} | {arrived}/{len(res)} | {times} | {min(c for _, c, _ in res):.3f} |", flush=True)
 
 
 if __name__ == "__main__":

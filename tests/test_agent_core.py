@@ -451,44 +451,13 @@ def test_a_robot_lost_while_far_is_held_along_its_plan_until_it_may_have_stopped
     assert not a.lost and a.lost_at == math.inf
 
 
-def _past_a_standing_robot(seed: int, behind: float, secs: float = 15.0, **planner) -> tuple[float, float, float]:
-    """A core drives from (-2, 0) to (2, 0) with a lost neighbour standing on its line `behind` m before the goal
-    (held as an obstacle); a point robot follows the tracker's commands at 20 Hz for up to `secs`. Returns (the
-    time it arrived, or inf; its closest approach to the standing robot's centre; its y as it passed that x)."""
-    cfg = AgentConfig(
-        robot_id=0,
-        goal=(2.0, 0.0),
-        neighbours=(Neighbour(1, "ws://127.0.0.1:1"),),
-        planner=PlannerSettings(seed=seed, **planner),
-        comm=CommSettings(require_neighbours=False),
-    )
-    core = AgentCore(cfg)
-    n, t, dt, sub = cfg.planner.particles, cfg.planner.horizon, cfg.planner.dt, 5
-    at = np.array([2.0 - behind, 0.0])
-    standing = np.zeros((n, t + 1, 2), np.float32) + at.astype(np.float32)
-    s = sm.BeliefSummary(1, 1, 0.0, dt, standing, np.zeros(n, np.float32), np.zeros((0, n), np.float32), np.zeros(0))
-    core.accept(core.links[0], sm.encode(s), 0.0)
-    core.set_lost(core.links[0], True, 0.0)
-    pos, now, closest, side = np.array([-2.0, 0.0]), 0.0, np.inf, math.nan
-    core.initialize(now, tuple(pos))
-    for _ in range(cfg.planner.init_iterations):
-        core.iterate(now, tuple(pos))
-    core.update_plan()
-    while now < secs:
-        core.control_step(now, tuple(pos))
-        for _ in range(cfg.planner.iterations):
-            core.iterate(now, tuple(pos))
-        core.finish_step(1.0, now, tuple(pos))
-        for k in range(sub):
-            v = core.command(now + k * dt / sub, tuple(pos))
-            was, pos = pos, pos + (0 if v is None else np.asarray(v) * dt / sub)
-            closest = min(closest, float(np.hypot(*(pos - at))))
-            if was[0] < at[0] <= pos[0] and math.isnan(side):
-                side = float(pos[1])
-        now += dt
-        if core.mode == "arrived":
-            return now, closest, side
-    return math.inf, closest, side
+def _past_a_standing_robot(seed: int, behind: float, **planner) -> tuple[float, float, float]:
+    """`benchmarks/standing_robot.py`'s run: a core drives from (-2, 0) to (2, 0) with a lost neighbour standing on
+    its line `behind` m before the goal, for up to 15 s. Returns (the time it arrived, or inf; its closest approach
+    to the standing robot's centre; its y as it passed that x)."""
+    from benchmarks.standing_robot import run
+
+    return run(seed, (-2.0, 0.0), (2.0 - behind, 0.0), 15.0, planner)
 
 
 def test_a_lower_obstacle_weight_lets_a_robot_reach_a_goal_next_to_a_standing_robot(monkeypatch):

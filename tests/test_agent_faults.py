@@ -53,10 +53,15 @@ def test_a_plan_is_checked_against_the_swarm():
         parse_faults(skews=["1=0.1", "1=0.2"]).check(3)
 
 
-def test_the_swarm_cli_refuses_a_bad_fault_option():
+def _swarm_cli(*flags: str) -> subprocess.CompletedProcess:
+    """`steinswarm swarm FLAGS` run to its end (for the refusals, which end at once)."""
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
-    cmd = [sys.executable, "-m", "steinswarm", "swarm", "--kill", "5@1"]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60)
+    cmd = [sys.executable, "-m", "steinswarm", "swarm", *flags]
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60)
+
+
+def test_the_swarm_cli_refuses_a_bad_fault_option():
+    proc = _swarm_cli("--kill", "5@1")
     assert proc.returncode == 2 and "--kill: no robot 5 in a swarm of 3" in proc.stderr
 
 
@@ -148,9 +153,7 @@ def test_stopped_after_known_tracks():
 
 
 def test_the_watchdog_swarm_refuses_the_view():
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
-    cmd = [sys.executable, "-m", "steinswarm", "swarm", "--watchdog", "--view"]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60)
+    proc = _swarm_cli("--watchdog", "--view")
     assert proc.returncode == 2 and "--view cannot watch a --watchdog swarm" in proc.stderr
 
 
