@@ -99,6 +99,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "robot or an obstacle goes round it on its right (default 0 = the paper's plain push)",
     )
     sw.add_argument(
+        "--obstacle-power",
+        type=float,
+        default=None,
+        metavar="P",
+        help="the power of the obstacle cost w max(0, margin - distance)^P (default 1.3, the paper's)",
+    )
+    sw.add_argument(
         "--reseed",
         type=int,
         default=None,
@@ -253,6 +260,7 @@ SWARM_FLAGS = {
     "--backend": ("planner", "backend"),
     "--swirl": ("planner", "swirl"),
     "--obstacle-swirl": ("planner", "obstacle_swirl"),
+    "--obstacle-power": ("planner", "obstacle_power"),
     "--reseed": ("planner", "reseed"),
 }
 

@@ -137,6 +137,15 @@ def _positive(hi: float | None = None) -> Check:
     return lambda v, k: _float(v, k, positive=True, hi=hi)
 
 
+def _float_in(lo: float, hi: float) -> Check:
+    def check(v: Any, key: str) -> float:
+        if not lo <= _float(v, key) <= hi:
+            raise ConfigError(f"{key} must be in [{lo:g}, {hi:g}], got {v}")
+        return float(v)
+
+    return check
+
+
 def _nonneg(hi: float | None = None) -> Check:
     return lambda v, k: _float(v, k, nonneg=True, hi=hi)
 
@@ -207,6 +216,9 @@ class PlannerSettings:
     # w_k of the obstacle cost w_k max(0, margin - sd)^1.3 at the first plan step, falling linearly to 5/6 of it at
     # the last (the paper's 15000 -> 12500 for its planning scenes)
     obstacle_weight: float = field(default=15000.0, metadata=checked(_positive()))
+    # the power of that cost (the paper's 1.3); a higher one is gentler where the cost begins and steeper near
+    # contact, so a goal just outside the cost stays reachable (docs/design.md, "Standing robots")
+    obstacle_power: float = field(default=1.3, metadata=checked(_float_in(1.0, 6.0)))
     # rad: the robot-robot repulsion turned counter-clockwise, so that robots meeting head-on both veer to their
     # right instead of dodging the same way on each other's step-old plans (`CostWeights.collision_swirl`)
     swirl: float = field(default=0.5, metadata=checked(_nonneg(hi=1.5)))

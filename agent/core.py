@@ -48,6 +48,7 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
         collision_radius=p.collision_radius,
         obstacle_margin=p.obstacle_margin,
         obstacle_weight=(p.obstacle_weight, p.obstacle_weight * 5 / 6),
+        obstacle_power=p.obstacle_power,
         collision_swirl=p.swirl,
         obstacle_swirl=p.obstacle_swirl,
     )

@@ -18,6 +18,7 @@ killed robot stood (its watchdog zeroed the latched command), and the largest re
 
     PYTHONPATH=. python benchmarks/fault_campaign.py [--seeds 5] [--rows none kill-restart ...]
         [--scenes crossing circle8] [--out fault_campaign_out] [--json FILE] [--reseed N] [--obstacle-swirl RAD]
+        [--obstacle-weight W] [--obstacle-power P]
         [--watchdog]
 """
 
@@ -113,6 +114,9 @@ def main() -> int:
     ap.add_argument(
         "--obstacle-swirl", type=float, default=None, help="planner.obstacle_swirl of every agent (default: config's)"
     )
+    for key in ("obstacle_weight", "obstacle_power"):
+        flag = "--" + key.replace("_", "-")
+        ap.add_argument(flag, type=float, default=None, help=f"planner.{key} of every agent (default: config's)")
     ap.add_argument(
         "--watchdog",
         action="store_true",
@@ -125,7 +129,7 @@ def main() -> int:
         import sys
 
         return subprocess.call(netns_command([sys.executable, __file__, *sys.argv[1:]]))
-    given = {"reseed": args.reseed, "obstacle_swirl": args.obstacle_swirl}
+    given = {k: getattr(args, k) for k in ("reseed", "obstacle_swirl", "obstacle_weight", "obstacle_power")}
     planner = PlannerSettings(**{k: v for k, v in given.items() if v is not None})
     if args.seeds < 1:
         ap.error("--seeds must be >= 1")

@@ -7,7 +7,7 @@ Cases:
 - through D (D = 0.3, 0.4, 1.0): the robot starts at (-2, 0), the standing robot D m before the goal on its line.
 
     PYTHONPATH=. python benchmarks/standing_robot.py [--seeds 4] [--obstacle-weight W] [--clearance C]
-        [--obstacle-swirl RAD] [--timeout 15]
+        [--obstacle-swirl RAD] [--obstacle-power P] [--timeout 15]
 
 Prints, per case: arrived (mode "arrived" within --timeout), arrival times, closest centre distance to the
 standing robot (contact: 2 x 0.1025 m).
@@ -78,10 +78,11 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=4, help="runs per case, seeds 0..S-1 (default 4)")
     ap.add_argument("--obstacle-weight", type=float, help="planner.obstacle_weight (default: the config's)")
     ap.add_argument("--obstacle-swirl", type=float, help="planner.obstacle_swirl (default: the config's)")
+    ap.add_argument("--obstacle-power", type=float, help="planner.obstacle_power (default: the config's)")
     ap.add_argument("--clearance", type=float, help="agent.core.HELD_CLEARANCE in m (default: the module's)")
     ap.add_argument("--timeout", type=float, default=15.0, help="s per run (default 15)")
     args = ap.parse_args()
-    planner = {"obstacle_weight": args.obstacle_weight, "obstacle_swirl": args.obstacle_swirl}
+    planner = {k: getattr(args, k) for k in ("obstacle_weight", "obstacle_swirl", "obstacle_power")}
     planner = {k: v for k, v in planner.items() if v is not None}
     if args.clearance is not None:
         agent.core.HELD_CLEARANCE = args.clearance
