@@ -8,6 +8,7 @@ bytes and time around it. One asyncio process per robot:
   `comm.discover`), subscribed to its `belief` topic with a callback that only validates and stores the newest
   summary (never blocking the control loop), at full rate while the robot is in this one's neighbourhood and
   throttled to one summary per `comm.far_period` otherwise (re-subscribed in the background when that changes),
+  and to its small `plan` topic at full rate (where a far robot is when it dies, `AgentCore.held_obstacles`),
   plus a periodic `time` call that estimates the clock offset (sender clock - ours, from the lowest-RTT sample);
 - the planner loop at `dt`: `planner.init_iterations` initialization iterations when a goal first arrives, then
   per control step a warm-start shift to the measured pose and `planner.iterations` calls of `Planner.robot_step`
@@ -44,6 +45,7 @@ from agent.core import AgentCore, Link, mpc_config
 from agent.errors import AgentError
 from agent.metrics import ROBOT_RADIUS
 from bridge.client import BridgeClient, ConnectionLost
+from bridge.errors import RequestRefused
 from bridge.protocol import BridgeError, Schema
 from bridge.server import BridgeServer, ServiceError
 from hw.kinematics import ZERO_TWIST
@@ -211,21 +213,25 @@ class Agent:
 
     # ------------------------------------------------------------------ neighbours
 
-    def _on_belief(self, link: Link, msg: Any) -> None:
+    def _on_belief(self, link: Link, msg: Any, topic: str = "belief") -> None:
+        """A neighbour's `belief` or `plan` message, through the injected faults (partition, drop, latency)."""
         c = self.config.comm
         if self.partitioned or (c.inject_drop > 0 and self.rng.random() < c.inject_drop):
             link.injected_drops += 1
             return
         if c.inject_latency > 0:
-            asyncio.get_running_loop().call_later(c.inject_latency, self._accept, link, msg)
+            asyncio.get_running_loop().call_later(c.inject_latency, self._accept, link, msg, topic)
         else:
-            self._accept(link, msg)
+            self._accept(link, msg, topic)
 
-    def _accept(self, link: Link, msg: Any) -> None:
+    def _accept(self, link: Link, msg: Any, topic: str = "belief") -> None:
         before = link.invalid
-        self.core.accept(link, msg, self.clock())
+        if topic == "belief":
+            self.core.accept(link, msg, self.clock())
+        else:
+            self.core.accept_track(link, msg)
         if link.invalid > before and (link.invalid <= 5 or link.invalid % 100 == 0):
-            log.warning("dropped belief (%d so far): %s", link.invalid, link.last_error)
+            log.warning("dropped %s (%d so far): %s", topic, link.invalid, link.last_error)
 
     def _throttle_ms(self, link: Link) -> float:
         """The belief throttle this robot wants from a neighbour: full rate inside the neighbourhood, one summary
@@ -265,6 +271,7 @@ class Agent:
                 await client.subscribe(
                     "belief", throttle, queue_length=1, callback=lambda m, ln=link: self._on_belief(ln, m)
                 )
+                await self._subscribe_plan(client, link)
             except BridgeError as exc:
                 link.last_error = f"cannot reach robot {link.id}: {exc}"
                 await client.close()
@@ -276,6 +283,14 @@ class Agent:
         while True:
             await self._sync_clock(link)
             await asyncio.sleep(self.config.comm.clock_sync_period)
+
+    async def _subscribe_plan(self, client: BridgeClient, link: Link) -> None:
+        """The neighbour's small `plan` topic at full rate, even from a far robot: where it is when it dies. A
+        bridge without it (another program's) is still planned with, on its summaries alone."""
+        try:
+            await client.subscribe("plan", 0.0, queue_length=1, callback=lambda m: self._on_belief(link, m, "plan"))
+        except RequestRefused as exc:
+            log.info("robot %d has no plan topic (%s): a far one is placed by its summaries alone", link.id, exc)
 
     def _start_link(self, link: Link) -> None:
         self._link_tasks[link.id] = asyncio.create_task(self._link_task(link), name=f"agent-link-{link.id}")

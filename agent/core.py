@@ -82,6 +82,7 @@ class Link:
     id: int
     url: str
     latest: sm.BeliefSummary | None = None
+    track: sm.Track | None = None  # its newest tracked plan (`plan` topic, full rate even when far)
     received_at: float = -math.inf  # our clock
     received: int = 0
     invalid: int = 0
@@ -265,6 +266,20 @@ class AgentCore:
         link.received_at = now
         return True
 
+    def accept_track(self, link: Link, msg: Any) -> bool:
+        """Validate and keep the newest tracked plan of a neighbour (True when kept): where it is when it dies,
+        also while its summaries come throttled. A bad one is counted and dropped, an older one ignored."""
+        try:
+            tr = sm.decode_track(msg, link.id)
+        except SummaryError as exc:
+            link.invalid += 1
+            link.last_error = str(exc)
+            return False
+        if link.track is not None and tr.t0 < link.track.t0:
+            return False
+        link.track = tr
+        return True
+
     def select_neighbours(
         self, now: float, position: Point | None
     ) -> tuple[list[sm.BeliefSummary], list[float], list[bool]]:
@@ -309,18 +324,24 @@ class AgentCore:
 
     @staticmethod
     def _held_at(ln: Link) -> list[Point]:
-        """Where a held robot may stand, as circle centres `HELD_SPACING` apart on its last summary's mean plan,
-        from where that summary began: until `HELD_COAST` s after its connection closed (its agent died somewhere
-        after its last summary, a far robot's come every `comm.far_period` s, and its robot may coast on until its
-        watchdog stops it); or, for a silent robot, to the plan's end (a partitioned robot drives on)."""
-        s = ln.latest
-        if ln.lost and math.isfinite(ln.lost_at):
-            end = max(ln.lost_at + ln.offset + HELD_COAST, s.t0)
-        elif ln.lost:  # closed, time unknown
-            return [tuple(s.positions[0, 0].tolist())]
+        """Where a held robot may stand, as circle centres `HELD_SPACING` apart on its newest plan (its last
+        summary's mean plan, or its tracked plan when that is newer: a far robot's summaries come every
+        `comm.far_period` s, its tracked plan every control step), from where that plan began: until
+        `HELD_COAST` s after its connection closed (its agent died somewhere after that plan, and its robot may
+        coast on until its watchdog stops it); or, for a silent robot, to the plan's end (a partitioned robot
+        drives on)."""
+        s, tr = ln.latest, ln.track
+        if tr is None or tr.t0 <= s.t0:
+            t0, last, at = s.t0, s.t0 + s.horizon * s.dt, s.mean_path_at
         else:
-            end = s.t0 + s.horizon * s.dt
-        path = s.mean_path_at(np.linspace(s.t0, end, 64))  # 64 2
+            t0, last, at = tr.t0, tr.t0 + (len(tr.positions) - 1) * tr.dt, tr.at
+        if ln.lost and math.isfinite(ln.lost_at):
+            end = max(ln.lost_at + ln.offset + HELD_COAST, t0)
+        elif ln.lost:  # closed, time unknown
+            return [tuple(at(np.array([t0]))[0].tolist())]
+        else:
+            end = last
+        path = at(np.linspace(t0, end, 64))  # 64 2
         along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])  # 64: arc length
         first = np.flatnonzero(np.diff(np.floor(along / HELD_SPACING), prepend=-1.0))  # first sample of each bin
         keep = path[first] if along[-1] - along[first[-1]] <= 1e-3 else np.vstack([path[first], path[-1:]])

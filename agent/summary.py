@@ -8,6 +8,9 @@ the time of the first state `t0` (wall clock of the sender, seconds), `dt`, a se
   validates everything and raises `SummaryError` naming what was expected and what arrived.
 - `align`: resample a neighbour's positions onto the receiver's time grid (linear interpolation, holding the
   first state before t0 and the last state past the horizon, or extrapolating the last segment's velocity).
+- `Track` / `decode_track`: a neighbour's tracked plan, its `plan` topic (`(T+1, 2)` positions from `t0`): small,
+  sent every control step to every subscriber, so a robot knows where a far robot is (whose summaries come
+  throttled) when it dies.
 - `neighbour_data`: stack aligned summaries into the planner's `NeighbourData`, picking in each summary the row
   of the message from the receiver (the divide-out that forms the "all but me" product).
 
@@ -19,7 +22,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -89,20 +92,57 @@ def encode(s: BeliefSummary) -> dict[str, Any]:
     }
 
 
-def _num(msg: dict[str, Any], key: str, who: str) -> float:
+def _num(msg: dict[str, Any], key: str, who: str, what: str = "belief") -> float:
     v = msg[key]
     if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise SummaryError(f"belief {who}: {key} must be a finite number, got {v!r}")
+        raise SummaryError(f"{what} {who}: {key} must be a finite number, got {v!r}")
     return float(v)
 
 
-def _array(msg: dict[str, Any], key: str, who: str, ndim: int) -> np.ndarray:
+def _array(msg: dict[str, Any], key: str, who: str, ndim: int, what: str = "belief") -> np.ndarray:
     v = msg[key]
     if not isinstance(v, np.ndarray):
-        raise SummaryError(f"belief {who}: {key} must be an array, got {type(v).__name__}")
+        raise SummaryError(f"{what} {who}: {key} must be an array, got {type(v).__name__}")
     if v.ndim != ndim:
-        raise SummaryError(f"belief {who}: {key} has shape {v.shape}, expected {ndim} dimensions")
+        raise SummaryError(f"{what} {who}: {key} has shape {v.shape}, expected {ndim} dimensions")
     return v
+
+
+class Track(NamedTuple):
+    """A neighbour's tracked plan, as its `plan` topic sends it: `positions` `(J, 2)` from `t0` every `dt` (the
+    sender's clock)."""
+
+    seq: int
+    t0: float
+    dt: float
+    positions: np.ndarray  # J 2, float64
+
+    def at(self, times: np.ndarray) -> np.ndarray:
+        """The plan at `times` (sender's clock), interpolated, its ends held: `(n,) -> (n, 2)`."""
+        return interp_path(self.positions, self.t0, self.dt, times)
+
+
+def decode_track(msg: Any, robot_id: int) -> Track:
+    """Check a received `plan` message (`{t0, dt, positions (J, 2), seq}`) of robot `robot_id`; `SummaryError`
+    says what is wrong."""
+    who = f"from robot {robot_id}"
+    if not isinstance(msg, dict):
+        raise SummaryError(f"plan {who} must be a map, got {type(msg).__name__}")
+    missing = [k for k in ("seq", "t0", "dt", "positions") if k not in msg]
+    if missing:
+        raise SummaryError(f"plan {who} lacks {', '.join(missing)}")
+    seq = msg["seq"]
+    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+        raise SummaryError(f"plan {who}: seq must be a non-negative integer, got {seq!r}")
+    t0, dt = _num(msg, "t0", who, "plan"), _num(msg, "dt", who, "plan")
+    if dt <= 0:
+        raise SummaryError(f"plan {who}: dt must be > 0, got {dt}")
+    pos = _array(msg, "positions", who, 2, "plan")
+    if pos.shape[0] < 1 or pos.shape[1] != 2 or pos.dtype.kind != "f":
+        raise SummaryError(f"plan {who} has positions of shape {pos.shape} {pos.dtype}, expected (J, 2) floats")
+    if not np.isfinite(pos).all():
+        raise SummaryError(f"plan {who}: positions contain NaN or inf")
+    return Track(seq, t0, dt, pos.astype(np.float64))
 
 
 def decode(msg: Any, expect_particles: int | None = None) -> BeliefSummary:

@@ -451,6 +451,33 @@ def test_a_robot_lost_while_far_is_held_along_its_plan_until_it_may_have_stopped
     assert not a.lost and a.lost_at == math.inf
 
 
+def test_a_robot_lost_while_far_is_held_along_its_newer_tracked_plan():
+    """A far robot's summaries come throttled, its tracked plan (`plan` topic) every control step. When its
+    connection closes, the newer of the two places it: here a tracked plan that began 0.75 s after the summary,
+    after the robot had turned off the summary's line. A bad or an older tracked plan is not used."""
+    from agent.core import HELD_COAST
+
+    core = make_core(max_summary_age=1.0, radius=1.0, hysteresis=0.0)
+    a = core.links[0]
+    pos = np.zeros((N, T + 1, 2), np.float32)
+    pos[:, :, 0] = np.linspace(3.0, 3.0 - 0.4 * T * DT, T + 1)  # the summary: towards us along y = 0
+    s = sm.BeliefSummary(1, 1, 10.0, DT, pos, np.zeros(N, np.float32), np.zeros((0, N), np.float32), np.zeros(0))
+    core.accept(a, sm.encode(s), 10.0)
+    track = np.stack([np.full(T + 1, 2.7), 0.3 + 0.4 * DT * np.arange(T + 1)], -1)  # then along +y from (2.7, 0.3)
+    bad = {"seq": 3, "t0": 10.75, "dt": DT, "positions": np.full((T + 1, 2), np.nan, np.float32)}
+    assert not core.accept_track(a, bad) and a.invalid == 1 and "NaN" in a.last_error and a.track is None
+    assert not core.accept_track(a, {"seq": 3, "t0": 10.75}) and "lacks dt, positions" in a.last_error
+    assert core.accept_track(a, {"seq": 3, "t0": 10.75, "dt": DT, "positions": track.astype(np.float32)})
+    assert not core.accept_track(a, {"seq": 2, "t0": 10.5, "dt": DT, "positions": pos[0]})  # older: ignored
+    core.initialize(10.0, (0.0, 0.0))
+    core.set_lost(a, True, 11.0)
+    core.control_step(11.1, (2.2, 0.5))
+    centers = np.array([c for c, _ in core.held_obstacles(11.1)])
+    np.testing.assert_allclose(centers[0], [2.7, 0.3], atol=1e-5)  # where the tracked plan began
+    np.testing.assert_allclose(centers[-1], [2.7, 0.3 + 0.4 * (11.0 + HELD_COAST - 10.75)], atol=1e-5)
+    np.testing.assert_allclose(centers[:, 0], 2.7, atol=1e-5)  # none on the summary's older line
+
+
 def _past_a_standing_robot(seed: int, behind: float, **planner) -> tuple[float, float, float]:
     """`benchmarks/standing_robot.py`'s run: a core drives from (-2, 0) to (2, 0) with a lost neighbour standing on
     its line `behind` m before the goal, for up to 15 s. Returns (the time it arrived, or inf; its closest approach

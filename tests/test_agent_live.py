@@ -123,6 +123,31 @@ async def test_bad_beliefs_are_dropped_and_counted():
         await fake.stop()
 
 
+async def test_a_neighbours_tracked_plan_is_kept_and_a_bad_one_counted():
+    """The agent also subscribes to each neighbour's small `plan` topic (where a far robot is when it dies); a
+    valid plan is kept, a bad one counted like a bad belief. A neighbour without the topic is still used (the
+    test above)."""
+    fake = BridgeServer("127.0.0.1", 0)
+    fake.add_topic("belief", "steinswarm/BeliefSummary")
+    fake.add_topic("plan", "steinswarm/Plan")
+    await fake.start()
+    cfg = AgentConfig(robot_id=0, bridge_port=0, neighbours=(Neighbour(1, fake.url),), lcm_url="memq://x")
+    agent, _, close = await _run_agent(cfg)
+    try:
+        await until(lambda: agent.clients.get(1) is not None)  # set once both subscriptions are confirmed
+        link = agent.links[0]
+        fake.publish("plan", {"seq": 1, "t0": 5.0, "dt": 0.25, "positions": np.zeros((11, 3), np.float32)})
+        await until(lambda: link.invalid == 1)
+        assert "expected (J, 2)" in link.last_error and link.track is None
+        path = np.stack([np.linspace(0.0, 1.0, 11), np.zeros(11)], -1).astype(np.float32)
+        fake.publish("plan", {"seq": 2, "t0": 5.0, "dt": 0.25, "positions": path})
+        await until(lambda: link.track is not None)
+        np.testing.assert_allclose(link.track.at(np.array([5.0, 5.125, 9.0])), [[0, 0], [0.05, 0], [1, 0]])
+    finally:
+        await close()
+        await fake.stop()
+
+
 async def test_stale_policy():
     """An old summary is absent under "absent", used as a constant-velocity prediction under "predict"."""
     from agent.config import CommSettings
