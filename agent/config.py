@@ -213,12 +213,12 @@ class PlannerSettings:
     # weight of ||u_k - u_{k-1}||^2 (the change of velocity between plan steps): smooth commands on a real robot
     control_rate: float = field(default=0.0, metadata=checked(_nonneg()))
     obstacle_margin: float = field(default=0.25, metadata=checked(_nonneg()))
-    # w_k of the obstacle cost w_k max(0, margin - sd)^1.3 at the first plan step, falling linearly to 5/6 of it at
-    # the last (the paper's 15000 -> 12500 for its planning scenes)
-    obstacle_weight: float = field(default=15000.0, metadata=checked(_positive()))
-    # the power of that cost (the paper's 1.3); a higher one is gentler where the cost begins and steeper near
-    # contact, so a goal just outside the cost stays reachable (docs/design.md, "Standing robots")
-    obstacle_power: float = field(default=1.3, metadata=checked(_float_in(1.0, 6.0)))
+    # w_k of the obstacle cost w_k max(0, margin - sd)^p at the first plan step, falling linearly to 5/6 of it at
+    # the last (the paper's planning scenes: 15000 -> 12500 with p = 1.3)
+    obstacle_weight: float = field(default=50000.0, metadata=checked(_positive()))
+    # p: 4 is gentle where the cost begins and steep near contact, so a goal just outside the cost stays
+    # reachable (the paper's 1.3 pushes the whole particle cloud off it; docs/design.md, "Standing robots")
+    obstacle_power: float = field(default=4.0, metadata=checked(_float_in(1.0, 6.0)))
     # rad: the robot-robot repulsion turned counter-clockwise, so that robots meeting head-on both veer to their
     # right instead of dodging the same way on each other's step-old plans (`CostWeights.collision_swirl`)
     swirl: float = field(default=0.5, metadata=checked(_nonneg(hi=1.5)))
@@ -228,6 +228,9 @@ class PlannerSettings:
     # particles replaced each control step by fresh ones driving at a random heading and speed (the lowest-weight
     # ones; `runtime.mpc.Planner.seed_controls`): ways out of a local minimum, e.g. behind a stopped robot
     reseed: int = field(default=0, metadata=checked(_int_in(0, 10_000)))
+    # plan towards a waypoint on a grid route round the obstacles (the config's and standing robots) while the
+    # goal lies behind one, instead of straight at the goal (`agent.route`; not in the paper)
+    route: bool = field(default=True, metadata=checked(_bool))
 
     def __post_init__(self) -> None:
         _check_fields(self)

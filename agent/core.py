@@ -27,6 +27,7 @@ from agent.controller import Tracker
 from agent.errors import AgentError, SummaryError
 from agent.metrics import ROBOT_RADIUS
 from agent.neighbourhood import changes, select_neighbourhood
+from agent.route import Router
 from runtime.mpc import MPCConfig, NeighbourData, PlanState, StallWatch, make_planner
 from runtime.problem import CostWeights, Obstacles
 
@@ -73,6 +74,10 @@ HELD_CLEARANCE = 0.15  # m between a held (standing) robot's body and ours where
 # stops it (0.4 s in the loopback swarm's --watchdog mode; the watchdog's bound is 0.5 s)
 HELD_COAST = 0.5
 HELD_SPACING = 0.1  # m between the circles along the stretch where a dead robot may stand
+# the route round obstacles (`agent.route`): cells whose centre comes within this of an obstacle (a held robot's
+# circle: 0.1 m is touching) are blocked; the waypoint lies at most ROUTE_REACH of the horizon's reach ahead
+ROUTE_CLEARANCE = ROBOT_RADIUS + 0.05
+ROUTE_REACH = 0.8
 
 
 @dataclass
@@ -172,7 +177,8 @@ class AgentCore:
         self.missed_deadlines = 0
         self.iterations = 0
         self.arrived_at: float | None = None
-        self._goal_changed = False
+        self._router: Router | None = None
+        self.waypoint: Point | None = None  # the planner's goal this step (`Router.waypoint`; None: no goal)
 
     # ------------------------------------------------------------------ commands and mode
 
@@ -204,7 +210,6 @@ class AgentCore:
         """Set a new goal (checked: `check_goal`)."""
         self.check_goal(float(x), float(y))
         self.goal = (float(x), float(y))
-        self._goal_changed = True
         self.arrived_at = None
         return self.goal
 
@@ -474,10 +479,12 @@ class AgentCore:
         if self.goal is None:
             raise AgentError("cannot initialize the planner without a goal")
         self.t0 = now
-        self.state = self.planner.init(self._row(position), self._row(self.goal), self.rng, neighbour_slots=0)
+        self.update_neighbourhood(now, position)
+        self._update_obstacles(now)
+        goal = self._row(self._planner_goal(position))
+        self.state = self.planner.init(self._row(position), goal, self.rng, neighbour_slots=0)
         self.stall = StallWatch.of(self.mpc_config)
         self.state_ids = []
-        self.update_neighbourhood(now, position)
 
     def iterate(self, now: float, position: Point | None) -> sm.BeliefSummary:
         """One SVBP iteration with the neighbours at hand; returns this robot's new summary (to publish)."""
@@ -510,12 +517,36 @@ class AgentCore:
         self._update_obstacles(now)
         c = self.mpc_config
         steps = min(max(round((now - self.t0) / c.dt), 0), c.horizon)
-        goal = self._row(self.goal) if self._goal_changed else None
-        self._goal_changed = False
+        goal = None if self.goal is None else self._row(self._planner_goal(position))
         stalled = self.stall.update(self._row(position), self._row(self.goal), now - self.t0)
         self.state = self.planner.shift(self.state, self._row(position), goal, steps, self.rng, stalled)
         self.t0 = now
         return steps
+
+    def _planner_goal(self, position: Point) -> Point:
+        """The goal the planner is given this step: with `planner.route` and obstacles (the config's or held
+        robots), a waypoint on the route round them (`agent.route`); else the goal."""
+        obs = self.planner.obstacles
+        self.waypoint = self.goal
+        if not self.config.planner.route or not len(obs):
+            return self.goal
+        r = self._router
+        if r is None or not r.covers(position) or not r.covers(self.goal):
+            r = self._router = Router(self._route_bounds(position, obs), ROUTE_CLEARANCE)
+        c = self.mpc_config
+        reach = ROUTE_REACH * self.config.max_speed * c.horizon * c.dt
+        self.waypoint = r.waypoint(obs, position, self.goal, reach)
+        return self.waypoint
+
+    def _route_bounds(self, position: Point, obs: Obstacles) -> tuple[float, float, float, float]:
+        """The route's grid: the arena, or without one the box round the robot, its goal and the obstacles, 1 m
+        wider each way."""
+        if self.config.arena is not None:
+            return self.config.arena
+        ext = np.abs(obs.half).max(-1) + obs.radius  # O
+        lo = np.min([position, self.goal, *(obs.center - ext[:, None])], 0) - 1.0
+        hi = np.max([position, self.goal, *(obs.center + ext[:, None])], 0) + 1.0
+        return float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])
 
     def update_plan(self) -> None:
         """Track the planner's estimate from now on (`planner.estimate`: the mean of the best mode by default)."""
@@ -568,6 +599,7 @@ class AgentCore:
             "initialized": self.plan is not None,
             "neighbourhood": sorted(self.near),
             "held_obstacles": [[*c, r] for c, r in self._held],
+            "waypoint": None if self.waypoint is None or self.waypoint == self.goal else list(self.waypoint),
             "neighbours": [
                 {
                     "id": ln.id,

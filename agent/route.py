@@ -1,0 +1,137 @@
+"""A route round the obstacles: the goal the planner is given while its own goal lies behind one.
+
+SVBP-MPC looks `horizon x dt` seconds ahead and is pulled straight at its goal. When an obstacle (a wall, or a
+standing robot held along its last plan) lies across that straight line and the way round is longer than the
+horizon reaches, every particle's plan that starts round it ends farther from the goal than one that stops in
+front of it: the planner stalls there, a local minimum of its cost. The route gives the planner a goal it can
+reach: a point on the shortest grid path round the obstacles, as far along as the robot sees straight and the
+horizon reaches. Where the goal is in plain sight, the goal itself. Not in the paper (its scenes have no goal
+behind a standing obstacle); the common pairing of a local planner with a global path (docs/agent.md, "Routes").
+
+Pure numpy, no I/O. Shapes: the grid `(H, W)` of cells `cell` m wide over the bounds; rows are y, columns x.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from runtime.problem import Obstacles
+
+Point = tuple[float, float]
+# (dy, dx) of the 8 neighbours and their step lengths in cells
+_MOVES = [(dy, dx, math.hypot(dy, dx)) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
+
+
+class Router:
+    """Shortest 8-connected grid paths to a goal round obstacles grown by `clearance` (cells whose centre has a
+    signed distance below it are blocked), over `bounds` = (x0, x1, y0, y1). The distance field from the goal is
+    kept until the goal or the obstacles change, so a control step with the same ones costs one path walk."""
+
+    def __init__(self, bounds: tuple[float, float, float, float], clearance: float, cell: float = 0.05) -> None:
+        x0, x1, y0, y1 = bounds
+        if not (x1 > x0 and y1 > y0 and cell > 0 and clearance >= 0):
+            raise ValueError(f"router needs bounds x0 < x1, y0 < y1 and cell > 0, got {bounds}, {cell}")
+        self.x0, self.y0, self.cell, self.clearance = x0, y0, cell, clearance
+        self.shape = (max(math.ceil((y1 - y0) / cell), 1), max(math.ceil((x1 - x0) / cell), 1))
+        ys = y0 + (np.arange(self.shape[0]) + 0.5) * cell
+        xs = x0 + (np.arange(self.shape[1]) + 0.5) * cell
+        self.centres = np.stack(np.meshgrid(xs, ys), -1)  # H W 2 (x, y)
+        self._key: tuple | None = None
+        self.blocked = np.zeros(self.shape, bool)  # H W
+        self.dist = np.full(self.shape, np.inf)  # H W: path length to the goal in m (inf: unreachable)
+
+    def covers(self, p: Point) -> bool:
+        """Whether `p` lies on the grid."""
+        h, w = self.shape
+        return 0 <= p[0] - self.x0 < w * self.cell and 0 <= p[1] - self.y0 < h * self.cell
+
+    def _index(self, p: Point) -> tuple[int, int]:
+        i = int((p[1] - self.y0) / self.cell)
+        j = int((p[0] - self.x0) / self.cell)
+        return min(max(i, 0), self.shape[0] - 1), min(max(j, 0), self.shape[1] - 1)
+
+    def _update(self, obstacles: Obstacles, goal: Point) -> None:
+        key = (goal, obstacles.center.tobytes(), obstacles.half.tobytes(), obstacles.radius.tobytes())
+        if key == self._key:
+            return
+        self._key = key
+        if len(obstacles):
+            sd = obstacles.astype(np.float64).signed_distance(self.centres)  # H W O
+            self.blocked = sd.min(-1) < self.clearance
+        else:
+            self.blocked = np.zeros(self.shape, bool)
+        gi = self._index(goal)
+        free = ~self.blocked
+        free[gi] = True  # a goal inside the grown obstacles is still where the paths lead
+        d = np.full(self.shape, np.inf)
+        d[gi] = 0.0
+        pad = np.full((self.shape[0] + 2, self.shape[1] + 2), np.inf)
+        h, w = self.shape
+        while True:  # Bellman-Ford sweeps over the whole grid at once: as many as the longest path has cells
+            pad[1:-1, 1:-1] = d
+            best = d
+            for dy, dx, step in _MOVES:
+                best = np.minimum(best, pad[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w] + step * self.cell)
+            best = np.where(free, best, np.inf)
+            if np.array_equal(best, d):
+                break
+            d = best
+        self.dist = d
+
+    def _clear(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Whether the straight segment a -> b crosses no blocked cell (sampled at half a cell)."""
+        n = max(int(np.hypot(*(b - a)) / (0.5 * self.cell)), 1)
+        pts = a + (b - a) * np.linspace(0.0, 1.0, n + 1)[:, None]  # n+1 2
+        i = np.clip(((pts[:, 1] - self.y0) / self.cell).astype(int), 0, self.shape[0] - 1)
+        j = np.clip(((pts[:, 0] - self.x0) / self.cell).astype(int), 0, self.shape[1] - 1)
+        return not self.blocked[i, j].any()
+
+    def path(self, obstacles: Obstacles, start: Point, goal: Point) -> np.ndarray:
+        """The grid path from `start` down the distance field to `goal`: cell centres `(P, 2)`, the goal last;
+        `(0, 2)` when no path leads there (the start walled in)."""
+        self._update(obstacles, goal)
+        i, j = self._index(start)
+        if not math.isfinite(self.dist[i, j]):  # start in a blocked cell: leave by the nearest free one
+            near = np.argwhere(np.isfinite(self.dist))
+            if not len(near):
+                return np.zeros((0, 2))
+            i, j = near[np.argmin(np.abs(near - (i, j)).sum(-1))]
+        cells = [(i, j)]
+        gi = self._index(goal)
+        while (i, j) != gi:
+            best = None
+            for dy, dx, _ in _MOVES:
+                a, b = i + dy, j + dx
+                inside = 0 <= a < self.shape[0] and 0 <= b < self.shape[1]
+                if (
+                    inside
+                    and self.dist[a, b] < self.dist[i if best is None else best[0], j if best is None else best[1]]
+                ):
+                    best = (a, b)
+            if best is None:
+                break
+            i, j = best
+            cells.append(best)
+        pts = self.centres[tuple(np.array(cells).T)]  # P 2
+        return np.vstack([pts, np.asarray(goal, float)[None]])
+
+    def waypoint(self, obstacles: Obstacles, position: Point, goal: Point, reach: float) -> Point:
+        """The planner's goal: `goal` when the straight line to it is clear (or no path leads there); otherwise
+        the farthest point of the grid path, at most `reach` m along it, that the robot sees straight."""
+        p, g = np.asarray(position, float), np.asarray(goal, float)
+        self._update(obstacles, goal)
+        if self._clear(p, g):
+            return goal
+        route = self.path(obstacles, position, goal)
+        if len(route) < 2:
+            return goal
+        along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(route, axis=0).T))])  # P
+        pick = route[0]
+        for q, s in zip(route[1:], along[1:], strict=True):
+            if s > reach:
+                break
+            if self._clear(p, q):
+                pick = q
+        return float(pick[0]), float(pick[1])
