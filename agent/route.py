@@ -101,15 +101,11 @@ class Router:
         cells = [(i, j)]
         gi = self._index(goal)
         while (i, j) != gi:
-            best = None
+            best, here = None, self.dist[i, j]
             for dy, dx, _ in _MOVES:
                 a, b = i + dy, j + dx
-                inside = 0 <= a < self.shape[0] and 0 <= b < self.shape[1]
-                if (
-                    inside
-                    and self.dist[a, b] < self.dist[i if best is None else best[0], j if best is None else best[1]]
-                ):
-                    best = (a, b)
+                if 0 <= a < self.shape[0] and 0 <= b < self.shape[1] and self.dist[a, b] < here:
+                    best, here = (a, b), self.dist[a, b]
             if best is None:
                 break
             i, j = best
