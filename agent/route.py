@@ -93,10 +93,11 @@ class Router:
         `(0, 2)` when no path leads there (the start walled in)."""
         self._update(obstacles, goal)
         i, j = self._index(start)
-        if not math.isfinite(self.dist[i, j]):  # start in a blocked cell: leave by the nearest free one
+        if not math.isfinite(self.dist[i, j]):
             near = np.argwhere(np.isfinite(self.dist))
-            if not len(near):
+            if not self.blocked[i, j] or not len(near):  # a free start no path leaves: the goal is walled in
                 return np.zeros((0, 2))
+            # a start in a blocked cell (on the grown obstacle): leave by the nearest cell a path leads from
             i, j = near[np.argmin(np.abs(near - (i, j)).sum(-1))]
         cells = [(i, j)]
         gi = self._index(goal)

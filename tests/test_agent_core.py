@@ -487,21 +487,19 @@ def _past_a_standing_robot(seed: int, behind: float, **planner) -> tuple[float, 
     return run(seed, (-2.0, 0.0), (2.0 - behind, 0.0), 15.0, planner)
 
 
-def test_a_lower_obstacle_weight_lets_a_robot_reach_a_goal_next_to_a_standing_robot(monkeypatch):
-    """A goal 0.4 m beyond a standing robot, on the line to it. With the default (the paper's) obstacle weight
-    15000 and the cost from 0.15 m beyond touching, SVGD's kernel spreads the obstacle's huge score over the
-    whole particle cloud, which stays beyond the goal: it never arrives. With `planner.obstacle_weight` 1000 and
-    the cost from 0.1 m and the obstacle swirl, the robot goes round on its right (y < 0, heading +x) and arrives in
-    all 4 seeds, never touching it (docs/design.md, "Standing robots and the obstacle cost")."""
-    import agent.core
-
+def test_the_default_obstacle_power_lets_a_robot_reach_a_goal_next_to_a_standing_robot():
+    """A goal 0.4 m beyond a standing robot, on the line to it. With the paper's obstacle cost (power 1.3, weight
+    15000) SVGD's kernel spreads the obstacle's huge score over the whole particle cloud, which stays beyond the
+    goal: it never arrives. With the default power 4 (weight 50000), gentle where the cost begins, the robot goes
+    round and arrives in all 4 seeds, never touching it (docs/design.md, "Standing robots and the obstacle
+    cost")."""
+    assert (PlannerSettings().obstacle_power, PlannerSettings().obstacle_weight) == (4.0, 50000.0)
     for seed in range(2):
-        at, closest, _ = _past_a_standing_robot(seed, 0.4)
+        at, closest, _ = _past_a_standing_robot(seed, 0.4, obstacle_power=1.3, obstacle_weight=15000.0)
         assert at == math.inf and closest > 2 * ROBOT_RADIUS, (seed, at, closest)
-    monkeypatch.setattr(agent.core, "HELD_CLEARANCE", 0.1)
     for seed in range(4):
-        at, closest, side = _past_a_standing_robot(seed, 0.4, obstacle_weight=1000.0, obstacle_swirl=0.5)
-        assert at < 12.0 and closest > 2 * ROBOT_RADIUS + 0.03 and side < 0, (seed, at, closest, side)
+        at, closest, _ = _past_a_standing_robot(seed, 0.4)
+        assert at < 13.0 and closest > 2 * ROBOT_RADIUS + 0.1, (seed, at, closest)
 
 
 def test_a_silent_robot_is_held_along_the_whole_of_its_last_plan():
