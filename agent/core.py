@@ -78,6 +78,7 @@ HELD_SPACING = 0.1  # m between the circles along the stretch where a dead robot
 # circle: 0.1 m is touching) are blocked; the waypoint lies at most ROUTE_REACH of the horizon's reach ahead
 ROUTE_CLEARANCE = ROBOT_RADIUS + 0.05
 ROUTE_REACH = 0.8
+ROUTE_STANDING = 0.1  # m: a neighbour whose plan spans less stands still, and the route goes round it too
 
 
 @dataclass
@@ -481,7 +482,7 @@ class AgentCore:
         self.t0 = now
         self.update_neighbourhood(now, position)
         self._update_obstacles(now)
-        goal = self._row(self._planner_goal(position))
+        goal = self._row(self._planner_goal(position, now))
         self.state = self.planner.init(self._row(position), goal, self.rng, neighbour_slots=0)
         self.stall = StallWatch.of(self.mpc_config)
         self.state_ids = []
@@ -517,25 +518,34 @@ class AgentCore:
         self._update_obstacles(now)
         c = self.mpc_config
         steps = min(max(round((now - self.t0) / c.dt), 0), c.horizon)
-        goal = None if self.goal is None else self._row(self._planner_goal(position))
+        goal = None if self.goal is None else self._row(self._planner_goal(position, now))
         stalled = self.stall.update(self._row(position), self._row(self.goal), now - self.t0)
         self.state = self.planner.shift(self.state, self._row(position), goal, steps, self.rng, stalled)
         self.t0 = now
         return steps
 
-    def _planner_goal(self, position: Point) -> Point:
+    def _planner_goal(self, position: Point, now: float) -> Point:
         """The goal the planner is given this step: with `planner.route` and obstacles (the config's or held
-        robots), a waypoint on the route round them (`agent.route`); else the goal."""
+        robots), a waypoint on the route round them and round the neighbourhood robots that stand still (parked
+        at their goals: their plans span under `ROUTE_STANDING` m; the planner avoids them through the collision
+        factor as before), `agent.route`; else the goal."""
         obs = self.planner.obstacles
         self.waypoint = self.goal
         if not self.config.planner.route or not len(obs):
             return self.goal
+        standing = []
+        for ln in self.links:
+            if ln.near and ln.latest is not None and self._stale_use(ln, now) == "fresh":
+                path = ln.latest.mean_path
+                if np.ptp(path, 0).max() < ROUTE_STANDING:
+                    standing.append((tuple(path[0].tolist()), self.held_radius))
+        route_obs = obs.with_circles(standing)
         r = self._router
         if r is None or not r.covers(position) or not r.covers(self.goal):
-            r = self._router = Router(self._route_bounds(position, obs), ROUTE_CLEARANCE)
+            r = self._router = Router(self._route_bounds(position, route_obs), ROUTE_CLEARANCE)
         c = self.mpc_config
         reach = ROUTE_REACH * self.config.max_speed * c.horizon * c.dt
-        self.waypoint = r.waypoint(obs, position, self.goal, reach)
+        self.waypoint = r.waypoint(route_obs, position, self.goal, reach)
         return self.waypoint
 
     def _route_bounds(self, position: Point, obs: Obstacles) -> tuple[float, float, float, float]:
