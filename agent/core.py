@@ -78,7 +78,10 @@ HELD_SPACING = 0.1  # m between the circles along the stretch where a dead robot
 # circle: 0.1 m is touching) are blocked; the waypoint lies at most ROUTE_REACH of the horizon's reach ahead
 ROUTE_CLEARANCE = ROBOT_RADIUS + 0.05
 ROUTE_REACH = 0.8
-ROUTE_STANDING = 0.1  # m: a neighbour whose plan spans less stands still, and the route goes round it too
+# m: a neighbour whose plan spans less over its horizon (about 0.1 m/s) stands or creeps, and the route goes
+# round it too, at ROUTE_NEIGHBOUR of the collision factor's radius (where the two robots' repulsion is strong)
+ROUTE_STANDING = 0.3
+ROUTE_NEIGHBOUR = 0.8
 
 
 @dataclass
@@ -526,19 +529,20 @@ class AgentCore:
 
     def _planner_goal(self, position: Point, now: float) -> Point:
         """The goal the planner is given this step: with `planner.route` and obstacles (the config's or held
-        robots), a waypoint on the route round them and round the neighbourhood robots that stand still (parked
-        at their goals: their plans span under `ROUTE_STANDING` m; the planner avoids them through the collision
+        robots), a waypoint on the route round them and round the neighbourhood robots that stand or creep (at
+        their goals: their plans span under `ROUTE_STANDING` m; the planner avoids them through the collision
         factor as before), `agent.route`; else the goal."""
         obs = self.planner.obstacles
         self.waypoint = self.goal
         if not self.config.planner.route or not len(obs):
             return self.goal
         standing = []
+        radius = ROUTE_NEIGHBOUR * self.config.planner.collision_radius - ROUTE_CLEARANCE
         for ln in self.links:
             if ln.near and ln.latest is not None and self._stale_use(ln, now) == "fresh":
                 path = ln.latest.mean_path
                 if np.ptp(path, 0).max() < ROUTE_STANDING:
-                    standing.append((tuple(path[0].tolist()), self.held_radius))
+                    standing.append((tuple(ln.latest.position_now(now + ln.offset).tolist()), radius))
         route_obs = obs.with_circles(standing)
         r = self._router
         if r is None or not r.covers(position) or not r.covers(self.goal):
