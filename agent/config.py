@@ -215,7 +215,7 @@ class PlannerSettings:
     obstacle_margin: float = field(default=0.25, metadata=checked(_nonneg()))
     # w_k of the obstacle cost w_k max(0, margin - sd)^p at the first plan step, falling linearly to 5/6 of it at
     # the last (the paper's planning scenes: 15000 -> 12500 with p = 1.3)
-    obstacle_weight: float = field(default=50000.0, metadata=checked(_positive()))
+    obstacle_weight: float = field(default=100000.0, metadata=checked(_positive()))
     # p: 4 is gentle where the cost begins and steep near contact, so a goal just outside the cost stays
     # reachable (the paper's 1.3 pushes the whole particle cloud off it; docs/design.md, "Standing robots")
     obstacle_power: float = field(default=4.0, metadata=checked(_float_in(1.0, 6.0)))
