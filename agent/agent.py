@@ -44,6 +44,7 @@ from agent.config import AgentConfig
 from agent.core import AgentCore, Link, mpc_config
 from agent.errors import AgentError
 from agent.metrics import ROBOT_RADIUS
+from agent.route import warm_up as route_warm_up
 from bridge.client import BridgeClient, ConnectionLost
 from bridge.errors import RequestRefused
 from bridge.protocol import BridgeError, Schema
@@ -463,6 +464,7 @@ class Agent:
             torch.set_num_threads(1)
         # before any deadline: compiles on the first run, then loads the cache
         took = warm_up(self.planner.dtype) if self.planner.backend == "numba" else 0.0
+        route_warm_up()  # the route's kernel (every backend)
         if took > 0.0:  # first agent in this process: say whether numba compiled or loaded, and where its cache is
             report = cache_report()
             (log.info if report.compiled == 0 else log.warning)("%s", report.describe(took))

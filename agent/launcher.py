@@ -281,11 +281,15 @@ def agent_report(i: int, first: dict[str, Any], last: dict[str, Any], usage: tup
 def warm_kernels(progress: bool) -> None:
     """Compile the fused planning kernels (first run after an install: ~30 s here, minutes on a Pi) or load them
     from numba's on-disk cache (under a second)."""
+    from agent.route import warm_up as route_warm_up
     from runtime.mpc import warm_up
 
     if progress:
         print("preparing the planning kernels (compiled on the first run only) ...", flush=True)
-    took = warm_up()
+    t0 = time.perf_counter()
+    warm_up()
+    route_warm_up()
+    took = time.perf_counter() - t0
     if progress and took > 2.0:
         print(f"planning kernels compiled in {took:.0f} s and cached for later runs", flush=True)
 

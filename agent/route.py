@@ -8,20 +8,50 @@ reach: a point on the shortest grid path round the obstacles, as far along as th
 horizon reaches. Where the goal is in plain sight, the goal itself. Not in the paper (its scenes have no goal
 behind a standing obstacle); the common pairing of a local planner with a global path (docs/agent.md, "Routes").
 
-Pure numpy, no I/O. Shapes: the grid `(H, W)` of cells `cell` m wide over the bounds; rows are y, columns x.
+Pure numpy and one numba kernel (Dijkstra on the grid, well under a millisecond; `warm_up` compiles or loads it),
+no I/O. Shapes: the grid `(H, W)` of cells `cell` m wide over the bounds; rows are y, columns x.
 """
 
 from __future__ import annotations
 
+import heapq
 import math
 
 import numpy as np
+from numba import njit
 
 from runtime.problem import Obstacles
 
 Point = tuple[float, float]
-# (dy, dx) of the 8 neighbours and their step lengths in cells
-_MOVES = [(dy, dx, math.hypot(dy, dx)) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
+_MOVES = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]  # the 8 neighbours' (dy, dx)
+
+
+@njit(cache=True, nogil=True)
+def distance_field(free: np.ndarray, gi: int, gj: int, cell: float) -> np.ndarray:
+    """Shortest 8-connected path length (m) from every free cell to cell (gi, gj), inf where none leads: Dijkstra
+    with a binary heap, `(H, W) bool -> (H, W)`."""
+    h, w = free.shape
+    d = np.full((h, w), np.inf)
+    d[gi, gj] = 0.0
+    heap = [(0.0, gi, gj)]
+    while heap:
+        dist, i, j = heapq.heappop(heap)
+        if dist > d[i, j]:
+            continue
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                a, b = i + dy, j + dx
+                if (dy or dx) and 0 <= a < h and 0 <= b < w and free[a, b]:
+                    nd = dist + cell * (math.sqrt(2.0) if dy and dx else 1.0)
+                    if nd < d[a, b]:
+                        d[a, b] = nd
+                        heapq.heappush(heap, (nd, a, b))
+    return d
+
+
+def warm_up() -> None:
+    """Compile (first run after an install) or load from numba's cache the route's kernel."""
+    distance_field(np.ones((2, 2), np.bool_), 0, 0, 0.1)
 
 
 class Router:
@@ -39,6 +69,7 @@ class Router:
         xs = x0 + (np.arange(self.shape[1]) + 0.5) * cell
         self.centres = np.stack(np.meshgrid(xs, ys), -1)  # H W 2 (x, y)
         self._key: tuple | None = None
+        self._masks: dict[tuple, np.ndarray] = {}  # one obstacle's (center, half, radius) -> its blocked cells
         self.blocked = np.zeros(self.shape, bool)  # H W
         self.dist = np.full(self.shape, np.inf)  # H W: path length to the goal in m (inf: unreachable)
 
@@ -57,27 +88,20 @@ class Router:
         if key == self._key:
             return
         self._key = key
-        if len(obstacles):
-            sd = obstacles.astype(np.float64).signed_distance(self.centres)  # H W O
-            self.blocked = sd.min(-1) < self.clearance
-        else:
-            self.blocked = np.zeros(self.shape, bool)
+        self.blocked = np.zeros(self.shape, bool)
+        if len(self._masks) > 512:  # obstacles come and go (neighbours that creep): forget the old ones
+            self._masks.clear()
+        for c, h, r in zip(*obstacles.astype(np.float64), strict=True):
+            one = (*c.tolist(), *h.tolist(), float(r))
+            mask = self._masks.get(one)
+            if mask is None:
+                single = Obstacles(c[None], h[None], r[None])
+                mask = self._masks[one] = single.signed_distance(self.centres)[..., 0] < self.clearance  # H W
+            self.blocked |= mask
         gi = self._index(goal)
         free = ~self.blocked
         free[gi] = True  # a goal inside the grown obstacles is still where the paths lead
-        d = np.full(self.shape, np.inf)
-        d[gi] = 0.0
-        pad = np.full((self.shape[0] + 2, self.shape[1] + 2), np.inf)
-        h, w = self.shape
-        while True:  # Bellman-Ford sweeps over the whole grid at once: as many as the longest path has cells
-            pad[1:-1, 1:-1] = d
-            best = d
-            for dy, dx, step in _MOVES:
-                best = np.minimum(best, pad[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w] + step * self.cell)
-            best = np.where(free, best, np.inf)
-            if np.array_equal(best, d):
-                break
-            d = best
+        d = distance_field(free, gi[0], gi[1], float(self.cell))
         self.dist = d
 
     def _clear(self, a: np.ndarray, b: np.ndarray) -> bool:
@@ -103,7 +127,7 @@ class Router:
         gi = self._index(goal)
         while (i, j) != gi:
             best, here = None, self.dist[i, j]
-            for dy, dx, _ in _MOVES:
+            for dy, dx in _MOVES:
                 a, b = i + dy, j + dx
                 if 0 <= a < self.shape[0] and 0 <= b < self.shape[1] and self.dist[a, b] < here:
                     best, here = (a, b), self.dist[a, b]
@@ -125,10 +149,7 @@ class Router:
         if len(route) < 2:
             return goal
         along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(route, axis=0).T))])  # P
-        pick = route[0]
-        for q, s in zip(route[1:], along[1:], strict=True):
-            if s > reach:
-                break
+        for q in route[1 : int(np.searchsorted(along, reach, side="right"))][::-1]:  # the farthest in sight
             if self._clear(p, q):
-                pick = q
-        return float(pick[0]), float(pick[1])
+                return float(q[0]), float(q[1])
+        return float(route[0][0]), float(route[0][1])

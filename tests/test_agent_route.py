@@ -117,3 +117,39 @@ def test_the_core_plans_towards_a_waypoint_while_a_standing_robot_hides_the_goal
         else:
             assert waypoint is None
             np.testing.assert_allclose(core.state.goal[0], (1.0, 0.0))
+
+
+def test_the_route_goes_round_a_slow_neighbour_but_not_a_moving_one():
+    """A standing robot at (0, 0) hides the goal (1, 0) from (-1, 0). With a live neighbour parked at (0, 0.45),
+    above the gap, the waypoint goes below the standing robot; with that neighbour driving past (its plan spans
+    over 0.3 m), the route ignores it (the collision factor handles moving robots)."""
+    from agent import summary as sm
+
+    sides = {}
+    for moving in (False, True):
+        cfg = AgentConfig(
+            robot_id=0,
+            goal=(1.0, 0.0),
+            arena=(-1.5, 1.5, -1.5, 1.5),
+            neighbours=(Neighbour(1, "ws://127.0.0.1:1"), Neighbour(2, "ws://127.0.0.1:2")),
+            planner=PlannerSettings(particles=8, horizon=5),
+            comm=CommSettings(require_neighbours=False),
+        )
+        core = AgentCore(cfg)
+        n, t = 8, 5
+        dead = np.zeros((n, t + 1, 2), np.float32)
+        parked = np.zeros((n, t + 1, 2), np.float32) + np.array([0.0, 0.45], np.float32)
+        if moving:
+            parked[:, :, 0] = np.linspace(-0.3, 0.3, t + 1)
+        for ln, pos in zip(core.links, (dead, parked), strict=True):
+            s = sm.BeliefSummary(
+                ln.id, 1, 0.0, 0.25, pos, np.zeros(n, np.float32), np.zeros((0, n), np.float32), np.zeros(0)
+            )
+            core.accept(ln, sm.encode(s), 0.0)
+        core.set_lost(core.links[0], True, 0.0)
+        core.initialize(0.0, (-1.0, 0.0))
+        core.control_step(0.1, (-1.0, 0.0))
+        assert core.links[1].near and core.waypoint != core.goal
+        sides[moving] = core.waypoint[1]
+    assert sides[False] < -0.2, sides  # below: the parked robot closes the gap above
+    assert abs(sides[True]) > 0.2, sides
