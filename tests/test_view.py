@@ -284,7 +284,7 @@ async def test_live_agents_fleet_frames_one_subscription_and_commands():
         # five pages, one subscriber per robot topic; no beliefs asked while no page shows particles
         await until(lambda: all(len(a.clients) == 1 for a in agents))  # the agents hear each other
         for a in agents:
-            assert _robot_subscribers(a) == {"pose": 1, "plan": 1, "belief": 1}  # belief: the other agent
+            assert _robot_subscribers(a) == {"pose": 1, "plan": 2, "belief": 1}  # belief, 1 plan: the other agent
         await pages[1].subscribe("fleet/particles")
         await until(lambda: all(_robot_subscribers(a)["belief"] == 2 for a in agents), 5)
 
