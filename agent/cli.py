@@ -99,6 +99,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "robot or an obstacle goes round it on its right (default 0 = the paper's plain push)",
     )
     sw.add_argument(
+        "--obstacle-weight",
+        type=float,
+        default=None,
+        metavar="W",
+        help="the obstacle cost's weight at the first plan step (default 100000 at power 4; the paper's 15000)",
+    )
+    sw.add_argument(
+        "--route",
+        type=on_off,
+        default=None,
+        metavar="on|off",
+        help="plan towards a waypoint round obstacles and standing robots (default on; off: straight at the goal)",
+    )
+    sw.add_argument(
         "--obstacle-power",
         type=float,
         default=None,
@@ -261,8 +275,17 @@ SWARM_FLAGS = {
     "--swirl": ("planner", "swirl"),
     "--obstacle-swirl": ("planner", "obstacle_swirl"),
     "--obstacle-power": ("planner", "obstacle_power"),
+    "--obstacle-weight": ("planner", "obstacle_weight"),
+    "--route": ("planner", "route"),
     "--reseed": ("planner", "reseed"),
 }
+
+
+def on_off(value: str) -> bool:
+    """argparse type of an on|off flag."""
+    if value not in ("on", "off"):
+        raise argparse.ArgumentTypeError(f"expected on or off, got {value!r}")
+    return value == "on"
 
 
 def swarm_settings(args: argparse.Namespace) -> tuple[PlannerSettings, CommSettings]:

@@ -18,7 +18,7 @@ killed robot stood (its watchdog zeroed the latched command), and the largest re
 
     PYTHONPATH=. python benchmarks/fault_campaign.py [--seeds 5] [--rows none kill-restart ...]
         [--scenes crossing circle8] [--out fault_campaign_out] [--json FILE] [--reseed N] [--obstacle-swirl RAD]
-        [--obstacle-weight W] [--obstacle-power P]
+        [--obstacle-weight W] [--obstacle-power P] [--route on|off]
         [--watchdog]
 """
 
@@ -32,6 +32,7 @@ import statistics
 import time
 from pathlib import Path
 
+from agent.cli import on_off
 from agent.config import CommSettings, PlannerSettings
 from agent.faults import parse_faults
 from agent.launcher import in_private_netns, netns_command, run_swarm, warm_kernels
@@ -117,6 +118,7 @@ def main() -> int:
     for key in ("obstacle_weight", "obstacle_power"):
         flag = "--" + key.replace("_", "-")
         ap.add_argument(flag, type=float, default=None, help=f"planner.{key} of every agent (default: config's)")
+    ap.add_argument("--route", type=on_off, default=None, help="planner.route of every agent: on or off (default on)")
     ap.add_argument(
         "--watchdog",
         action="store_true",
@@ -129,7 +131,7 @@ def main() -> int:
         import sys
 
         return subprocess.call(netns_command([sys.executable, __file__, *sys.argv[1:]]))
-    given = {k: getattr(args, k) for k in ("reseed", "obstacle_swirl", "obstacle_weight", "obstacle_power")}
+    given = {k: getattr(args, k) for k in ("reseed", "obstacle_swirl", "obstacle_weight", "obstacle_power", "route")}
     planner = PlannerSettings(**{k: v for k, v in given.items() if v is not None})
     if args.seeds < 1:
         ap.error("--seeds must be >= 1")

@@ -104,3 +104,20 @@ def test_main_joins_a_multi_line_message_and_leaves_other_errors_alone(capsys, m
     monkeypatch.setattr(cli, "build_parser", failing(ZeroDivisionError("bug")))
     with pytest.raises(ZeroDivisionError):
         cli.main(["boom"])
+
+
+def test_swarm_planner_flags_set_the_agents_config_and_bad_ones_are_refused(tmp_path):
+    """`--route off`, `--obstacle-weight` and `--obstacle-power` reach the agents' planner settings through the
+    config's checks; a bad value is one line naming the flag."""
+    import argparse
+
+    from agent.cli import SWARM_FLAGS, on_off, swarm_settings
+
+    args = argparse.Namespace(**{f.lstrip("-").replace("-", "_"): None for f in SWARM_FLAGS})
+    args.route, args.obstacle_weight, args.obstacle_power = on_off("off"), 2000.0, 2.0
+    planner, _ = swarm_settings(args)
+    assert (planner.route, planner.obstacle_weight, planner.obstacle_power) == (False, 2000.0, 2.0)
+    proc = steinswarm("swarm", "--route", "maybe", "--out", str(tmp_path / "out"))
+    assert proc.returncode == 2 and "expected on or off, got 'maybe'" in proc.stderr
+    proc = steinswarm("swarm", "--obstacle-power", "0.5", "--out", str(tmp_path / "out"))
+    assert_one_line_error(proc, "--obstacle-power: planner.obstacle_power must be in [1, 6], got 0.5")
