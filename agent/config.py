@@ -229,8 +229,9 @@ class PlannerSettings:
     # ones; `runtime.mpc.Planner.seed_controls`): ways out of a local minimum, e.g. behind a stopped robot
     reseed: int = field(default=0, metadata=checked(_int_in(0, 10_000)))
     # plan towards a waypoint on a grid route round the obstacles (the config's and standing robots) while the
-    # goal lies behind one, instead of straight at the goal (`agent.route`; not in the paper)
-    route: bool = field(default=True, metadata=checked(_bool))
+    # goal lies behind one, instead of straight at the goal (`agent.route`; not in the paper). Off by default: in
+    # the measured scenes it helped nowhere and slowed the crossing round the box (docs/design.md)
+    route: bool = field(default=False, metadata=checked(_bool))
 
     def __post_init__(self) -> None:
         _check_fields(self)

@@ -132,7 +132,7 @@ def test_the_route_goes_round_a_slow_neighbour_but_not_a_moving_one():
             goal=(1.0, 0.0),
             arena=(-1.5, 1.5, -1.5, 1.5),
             neighbours=(Neighbour(1, "ws://127.0.0.1:1"), Neighbour(2, "ws://127.0.0.1:2")),
-            planner=PlannerSettings(particles=8, horizon=5),
+            planner=PlannerSettings(particles=8, horizon=5, route=True),
             comm=CommSettings(require_neighbours=False),
         )
         core = AgentCore(cfg)
