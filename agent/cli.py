@@ -110,7 +110,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=on_off,
         default=None,
         metavar="on|off",
-        help="plan towards a waypoint round obstacles and standing robots (default on; off: straight at the goal)",
+        help="plan towards a waypoint round obstacles and standing robots (default off: straight at the goal)",
     )
     sw.add_argument(
         "--obstacle-power",

@@ -118,7 +118,9 @@ def main() -> int:
     for key in ("obstacle_weight", "obstacle_power"):
         flag = "--" + key.replace("_", "-")
         ap.add_argument(flag, type=float, default=None, help=f"planner.{key} of every agent (default: config's)")
-    ap.add_argument("--route", type=on_off, default=None, help="planner.route of every agent: on or off (default on)")
+    ap.add_argument(
+        "--route", type=on_off, default=None, help="planner.route of every agent: on or off (default: config's)"
+    )
     ap.add_argument(
         "--watchdog",
         action="store_true",
