@@ -82,51 +82,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sw.add_argument("--timeout", type=float, default=40.0, help="s per run before giving up (default 40)")
     sw.add_argument("--iterations", type=int, default=None, help="SVBP iterations per control step")
     sw.add_argument("--particles", type=int, default=None, help="particles per robot (default 50)")
-    sw.add_argument(
-        "--swirl",
-        type=float,
-        default=None,
-        metavar="RAD",
-        help="turn the robot-robot repulsion counter-clockwise by RAD, so robots meeting head-on both pass on "
-        "their right (default 0.5; 0 = the paper's plain repulsion)",
-    )
-    sw.add_argument(
-        "--obstacle-swirl",
-        type=float,
-        default=None,
-        metavar="RAD",
-        help="turn the obstacle cost's push counter-clockwise by RAD, so a robot whose goal lies behind a standing "
-        "robot or an obstacle goes round it on its right (default 0 = the paper's plain push)",
-    )
-    sw.add_argument(
-        "--obstacle-weight",
-        type=float,
-        default=None,
-        metavar="W",
-        help="the obstacle cost's weight at the first plan step (default 100000 at power 4; the paper's 15000)",
-    )
-    sw.add_argument(
-        "--route",
-        type=on_off,
-        default=None,
-        metavar="on|off",
-        help="plan towards a waypoint round obstacles and standing robots (default off: straight at the goal)",
-    )
-    sw.add_argument(
-        "--obstacle-power",
-        type=float,
-        default=None,
-        metavar="P",
-        help="the power of the obstacle cost w max(0, margin - distance)^P (default 1.3, the paper's)",
-    )
-    sw.add_argument(
-        "--reseed",
-        type=int,
-        default=None,
-        metavar="N",
-        help="particles per robot replaced each control step by fresh ones at a random heading and speed (ways "
-        "out of a local minimum; default 0)",
-    )
+    add_planner_flags(sw)
     sw.add_argument(
         "--stale-policy",
         choices=("hold", "absent", "predict"),
@@ -281,6 +237,56 @@ SWARM_FLAGS = {
 }
 
 
+def add_planner_flags(p: argparse.ArgumentParser) -> None:
+    """The flags that set the agents' planner settings (the `planner.*` of SWARM_FLAGS), shared by `steinswarm
+    swarm` and `benchmarks/fault_campaign.py`."""
+    p.add_argument(
+        "--swirl",
+        type=float,
+        default=None,
+        metavar="RAD",
+        help="turn the robot-robot repulsion counter-clockwise by RAD, so robots meeting head-on both pass on "
+        "their right (default 0.5; 0 = the paper's plain repulsion)",
+    )
+    p.add_argument(
+        "--obstacle-swirl",
+        type=float,
+        default=None,
+        metavar="RAD",
+        help="turn the obstacle cost's push counter-clockwise by RAD, so a robot whose goal lies behind a standing "
+        "robot or an obstacle goes round it on its right (default 0 = the paper's plain push)",
+    )
+    p.add_argument(
+        "--obstacle-weight",
+        type=float,
+        default=None,
+        metavar="W",
+        help="the obstacle cost's weight at the first plan step (default 100000 at power 4; the paper's 15000)",
+    )
+    p.add_argument(
+        "--route",
+        type=on_off,
+        default=None,
+        metavar="on|off",
+        help="plan towards a waypoint round obstacles and standing robots (default off: straight at the goal)",
+    )
+    p.add_argument(
+        "--obstacle-power",
+        type=float,
+        default=None,
+        metavar="P",
+        help="the power of the obstacle cost w max(0, margin - distance)^P (default 4; the paper's 1.3)",
+    )
+    p.add_argument(
+        "--reseed",
+        type=int,
+        default=None,
+        metavar="N",
+        help="particles per robot replaced each control step by fresh ones at a random heading and speed (ways "
+        "out of a local minimum; default 0)",
+    )
+
+
 def on_off(value: str) -> bool:
     """argparse type of an on|off flag."""
     if value not in ("on", "off"):
@@ -298,7 +304,7 @@ def swarm_settings(args: argparse.Namespace) -> tuple[PlannerSettings, CommSetti
 
     settings = {"planner": PlannerSettings(), "comm": CommSettings()}
     for flag, (section, name) in SWARM_FLAGS.items():
-        value = getattr(args, flag.lstrip("-").replace("-", "_"))
+        value = getattr(args, flag.lstrip("-").replace("-", "_"), None)  # None: not given, or not a flag here
         if value is None:
             continue
         try:

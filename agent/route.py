@@ -8,8 +8,9 @@ reach: a point on the shortest grid path round the obstacles, as far along as th
 horizon reaches. Where the goal is in plain sight, the goal itself. Not in the paper (its scenes have no goal
 behind a standing obstacle); the common pairing of a local planner with a global path (docs/agent.md, "Routes").
 
-Pure numpy and one numba kernel (Dijkstra on the grid, well under a millisecond; `warm_up` compiles or loads it),
-no I/O. Shapes: the grid `(H, W)` of cells `cell` m wide over the bounds; rows are y, columns x.
+Pure numpy and two numba kernels (Dijkstra on the grid and the walk down it, well under a millisecond; `warm_up`
+compiles or loads them), no I/O. Shapes: the grid `(H, W)` of cells `cell` m wide over the bounds; rows are y,
+columns x.
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ from numba import njit
 from runtime.problem import Obstacles
 
 Point = tuple[float, float]
-_MOVES = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]  # the 8 neighbours' (dy, dx)
 
 
 @njit(cache=True, nogil=True)
@@ -49,9 +49,33 @@ def distance_field(free: np.ndarray, gi: int, gj: int, cell: float) -> np.ndarra
     return d
 
 
+@njit(cache=True, nogil=True)
+def descend(dist: np.ndarray, i: int, j: int) -> np.ndarray:
+    """The cells `(P, 2)` (row, column) from (i, j) down `dist` to its minimum: each step to the lowest of the 8
+    neighbours, while that is lower."""
+    h, w = dist.shape
+    cells = [(i, j)]
+    while True:
+        best_a, best_b, here = -1, -1, dist[i, j]
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                a, b = i + dy, j + dx
+                if (dy or dx) and 0 <= a < h and 0 <= b < w and dist[a, b] < here:
+                    best_a, best_b, here = a, b, dist[a, b]
+        if best_a < 0:
+            break
+        i, j = best_a, best_b
+        cells.append((i, j))
+    out = np.empty((len(cells), 2), np.int64)
+    for k in range(len(cells)):
+        out[k, 0], out[k, 1] = cells[k]
+    return out
+
+
 def warm_up() -> None:
-    """Compile (first run after an install) or load from numba's cache the route's kernel."""
-    distance_field(np.ones((2, 2), np.bool_), 0, 0, 0.1)
+    """Compile (first run after an install) or load from numba's cache the route's kernels."""
+    free = np.ones((2, 2), np.bool_)
+    descend(distance_field(free, 0, 0, 0.1), 1, 1)
 
 
 class Router:
@@ -78,10 +102,15 @@ class Router:
         h, w = self.shape
         return 0 <= p[0] - self.x0 < w * self.cell and 0 <= p[1] - self.y0 < h * self.cell
 
+    def _cells(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The (row, column) of the cell of each point `(n, 2)`, clipped to the grid: two `(n,)` int arrays."""
+        i = np.clip(((pts[:, 1] - self.y0) / self.cell).astype(int), 0, self.shape[0] - 1)
+        j = np.clip(((pts[:, 0] - self.x0) / self.cell).astype(int), 0, self.shape[1] - 1)
+        return i, j
+
     def _index(self, p: Point) -> tuple[int, int]:
-        i = int((p[1] - self.y0) / self.cell)
-        j = int((p[0] - self.x0) / self.cell)
-        return min(max(i, 0), self.shape[0] - 1), min(max(j, 0), self.shape[1] - 1)
+        i, j = self._cells(np.asarray([p], float))
+        return int(i[0]), int(j[0])
 
     def _update(self, obstacles: Obstacles, goal: Point) -> None:
         key = (goal, obstacles.center.tobytes(), obstacles.half.tobytes(), obstacles.radius.tobytes())
@@ -101,16 +130,12 @@ class Router:
         gi = self._index(goal)
         free = ~self.blocked
         free[gi] = True  # a goal inside the grown obstacles is still where the paths lead
-        d = distance_field(free, gi[0], gi[1], float(self.cell))
-        self.dist = d
+        self.dist = distance_field(free, gi[0], gi[1], float(self.cell))
 
     def _clear(self, a: np.ndarray, b: np.ndarray) -> bool:
         """Whether the straight segment a -> b crosses no blocked cell (sampled at half a cell)."""
         n = max(int(np.hypot(*(b - a)) / (0.5 * self.cell)), 1)
-        pts = a + (b - a) * np.linspace(0.0, 1.0, n + 1)[:, None]  # n+1 2
-        i = np.clip(((pts[:, 1] - self.y0) / self.cell).astype(int), 0, self.shape[0] - 1)
-        j = np.clip(((pts[:, 0] - self.x0) / self.cell).astype(int), 0, self.shape[1] - 1)
-        return not self.blocked[i, j].any()
+        return not self.blocked[self._cells(a + (b - a) * np.linspace(0.0, 1.0, n + 1)[:, None])].any()
 
     def path(self, obstacles: Obstacles, start: Point, goal: Point) -> np.ndarray:
         """The grid path from `start` down the distance field to `goal`: cell centres `(P, 2)`, the goal last;
@@ -123,19 +148,8 @@ class Router:
                 return np.zeros((0, 2))
             # a start in a blocked cell (on the grown obstacle): leave by the nearest cell a path leads from
             i, j = near[np.argmin(np.abs(near - (i, j)).sum(-1))]
-        cells = [(i, j)]
-        gi = self._index(goal)
-        while (i, j) != gi:
-            best, here = None, self.dist[i, j]
-            for dy, dx in _MOVES:
-                a, b = i + dy, j + dx
-                if 0 <= a < self.shape[0] and 0 <= b < self.shape[1] and self.dist[a, b] < here:
-                    best, here = (a, b), self.dist[a, b]
-            if best is None:
-                break
-            i, j = best
-            cells.append(best)
-        pts = self.centres[tuple(np.array(cells).T)]  # P 2
+        cells = descend(self.dist, int(i), int(j))  # P 2: down to the goal's cell (distance 0)
+        pts = self.centres[cells[:, 0], cells[:, 1]]  # P 2
         return np.vstack([pts, np.asarray(goal, float)[None]])
 
     def waypoint(self, obstacles: Obstacles, position: Point, goal: Point, reach: float) -> Point:

@@ -99,6 +99,13 @@ def _num(msg: dict[str, Any], key: str, who: str, what: str = "belief") -> float
     return float(v)
 
 
+def _count(msg: dict[str, Any], key: str, who: str, what: str = "belief") -> int:
+    v = msg[key]
+    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+        raise SummaryError(f"{what} {who}: {key} must be a non-negative integer, got {v!r}")
+    return v
+
+
 def _array(msg: dict[str, Any], key: str, who: str, ndim: int, what: str = "belief") -> np.ndarray:
     v = msg[key]
     if not isinstance(v, np.ndarray):
@@ -131,9 +138,7 @@ def decode_track(msg: Any, robot_id: int) -> Track:
     missing = [k for k in ("seq", "t0", "dt", "positions") if k not in msg]
     if missing:
         raise SummaryError(f"plan {who} lacks {', '.join(missing)}")
-    seq = msg["seq"]
-    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
-        raise SummaryError(f"plan {who}: seq must be a non-negative integer, got {seq!r}")
+    seq = _count(msg, "seq", who, "plan")
     t0, dt = _num(msg, "t0", who, "plan"), _num(msg, "dt", who, "plan")
     if dt <= 0:
         raise SummaryError(f"plan {who}: dt must be > 0, got {dt}")
@@ -155,9 +160,7 @@ def decode(msg: Any, expect_particles: int | None = None) -> BeliefSummary:
     if missing:
         raise SummaryError(f"belief {who} lacks {', '.join(missing)}")
     for key in ("robot_id", "seq"):
-        v = msg[key]
-        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-            raise SummaryError(f"belief {who}: {key} must be a non-negative integer, got {v!r}")
+        _count(msg, key, who)
     t0 = _num(msg, "t0", who)
     dt = _num(msg, "dt", who)
     if dt <= 0:

@@ -17,8 +17,8 @@ the restarted agent's time from process start to driving, with `--watchdog` the 
 killed robot stood (its watchdog zeroed the latched command), and the largest resident memory of any agent.
 
     PYTHONPATH=. python benchmarks/fault_campaign.py [--seeds 5] [--rows none kill-restart ...]
-        [--scenes crossing circle8] [--out fault_campaign_out] [--json FILE] [--reseed N] [--obstacle-swirl RAD]
-        [--obstacle-weight W] [--obstacle-power P] [--route on|off]
+        [--scenes crossing circle8] [--out fault_campaign_out] [--json FILE] [--reseed N] [--swirl RAD]
+        [--obstacle-swirl RAD] [--obstacle-weight W] [--obstacle-power P] [--route on|off]
         [--watchdog]
 """
 
@@ -32,8 +32,8 @@ import statistics
 import time
 from pathlib import Path
 
-from agent.cli import on_off
-from agent.config import CommSettings, PlannerSettings
+from agent.cli import add_planner_flags, swarm_settings
+from agent.config import CommSettings
 from agent.faults import parse_faults
 from agent.launcher import in_private_netns, netns_command, run_swarm, warm_kernels
 from agent.scene import load_swarm_scene
@@ -111,16 +111,7 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=40.0, help="s per run (default 40)")
     ap.add_argument("--out", type=Path, default=Path("fault_campaign_out"))
     ap.add_argument("--json", type=Path)
-    ap.add_argument("--reseed", type=int, default=None, help="planner.reseed of every agent (default: the config's)")
-    ap.add_argument(
-        "--obstacle-swirl", type=float, default=None, help="planner.obstacle_swirl of every agent (default: config's)"
-    )
-    for key in ("obstacle_weight", "obstacle_power"):
-        flag = "--" + key.replace("_", "-")
-        ap.add_argument(flag, type=float, default=None, help=f"planner.{key} of every agent (default: config's)")
-    ap.add_argument(
-        "--route", type=on_off, default=None, help="planner.route of every agent: on or off (default: config's)"
-    )
+    add_planner_flags(ap)  # every agent's, as `steinswarm swarm` sets them
     ap.add_argument(
         "--watchdog",
         action="store_true",
@@ -133,8 +124,7 @@ def main() -> int:
         import sys
 
         return subprocess.call(netns_command([sys.executable, __file__, *sys.argv[1:]]))
-    given = {k: getattr(args, k) for k in ("reseed", "obstacle_swirl", "obstacle_weight", "obstacle_power", "route")}
-    planner = PlannerSettings(**{k: v for k, v in given.items() if v is not None})
+    planner, _ = swarm_settings(args)
     if args.seeds < 1:
         ap.error("--seeds must be >= 1")
     warm_kernels(progress=True)
