@@ -57,6 +57,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "15000, the paper's)",
     )
     p.add_argument(
+        "--obstacle-power",
+        type=float,
+        default=None,
+        help="the obstacle cost's power of its penetration into the margin (default 1.3, the paper's; the agents "
+        "use 4)",
+    )
+    p.add_argument(
         "--estimate",
         choices=("best", "mode_mean"),
         default="best",
@@ -111,6 +118,9 @@ def run(args: argparse.Namespace) -> int:
     w = args.obstacle_weight
     if w is not None and not (math.isfinite(w) and w > 0):
         raise CommandLineError(f"--obstacle-weight must be a finite number > 0, got {w}")
+    power = args.obstacle_power
+    if power is not None and not (math.isfinite(power) and 1 <= power <= 6):
+        raise CommandLineError(f"--obstacle-power must be in [1, 6], got {power}")
     if args.step_size is not None and not (math.isfinite(args.step_size) and args.step_size > 0):
         raise CommandLineError(f"--step-size must be a finite number > 0, got {args.step_size}")
     scenes = [load_scene(s) for s in resolve(args.scene)]
@@ -144,6 +154,8 @@ def run(args: argparse.Namespace) -> int:
                     }
                     if w is not None:
                         options["costs"]["obstacle_weight"] = (w, w * 5 / 6)
+                    if power is not None:
+                        options["costs"]["obstacle_power"] = power
                     options["backend"] = args.backend
                     options["estimate"] = args.estimate
                     if args.reseed is not None:
