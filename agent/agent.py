@@ -55,6 +55,9 @@ from runtime.kernel_cache import cache_report
 from runtime.mpc import warm_up
 
 log = logging.getLogger("agent")
+# s between tries to reach a neighbour that is not there (doubling from 0.2 s): a restarted agent's neighbours
+# are back within about this of its bridge answering. A refused connection costs next to nothing.
+RECONNECT_MAX = 0.5
 
 
 class Agent:
@@ -264,7 +267,7 @@ class Agent:
         delay = 0.2
         while link.id not in self.clients:
             client = BridgeClient(
-                link.url, token=self.config.token, request_timeout=2.0, backoff_initial=0.2, backoff_max=2.0
+                link.url, token=self.config.token, request_timeout=2.0, backoff_initial=0.2, backoff_max=RECONNECT_MAX
             )
             throttle = self._throttle_ms(link)
             try:
@@ -277,7 +280,7 @@ class Agent:
                 link.last_error = f"cannot reach robot {link.id}: {exc}"
                 await client.close()
                 await asyncio.sleep(delay * random.uniform(0.5, 1.0))
-                delay = min(2.0, delay * 2)
+                delay = min(RECONNECT_MAX, delay * 2)
                 continue
             self.clients[link.id] = client
             self.rates[link.id] = throttle

@@ -82,6 +82,10 @@ ROUTE_REACH = 0.8
 # round it too, at ROUTE_NEIGHBOUR of the collision factor's radius (where the two robots' repulsion is strong)
 ROUTE_STANDING = 0.3
 ROUTE_NEIGHBOUR = 0.8
+# s a starting robot (a restarted one above all) stands while a neighbourhood robot it hears does not plan with it
+# yet (its summaries' neighbour_ids lack this robot): until then that robot holds this one where it last knew it,
+# or not at all. Bounded, because a neighbour keeping only its k nearest may never list this one.
+JOIN_TIMEOUT = 3.0
 
 
 @dataclass
@@ -183,6 +187,8 @@ class AgentCore:
         self.arrived_at: float | None = None
         self._router: Router | None = None
         self.waypoint: Point | None = None  # the planner's goal this step (`Router.waypoint`; None: no goal)
+        self.join_until: float | None = None  # our clock: the end of the join (`update_join`; None: not started)
+        self.joining: list[int] = []  # neighbourhood robots heard that do not plan with this one yet: stand
 
     # ------------------------------------------------------------------ commands and mode
 
@@ -232,7 +238,7 @@ class AgentCore:
             return "no goal"
         if self.plan is None:
             return "initializing"
-        if self.missing_neighbours() or self.lost_near:
+        if self.missing_neighbours() or self.lost_near or self.joining:
             return "waiting"
         return "arrived" if self.arrived_at is not None else "running"
 
@@ -253,6 +259,9 @@ class AgentCore:
         if self.lost_near:
             ids = ", ".join(map(str, self.lost_near))
             return f"waiting: neighbour(s) {ids} nearby went silent (stale_policy absent)"
+        if self.joining:
+            ids = ", ".join(map(str, self.joining))
+            return f"joining: neighbour(s) {ids} do not plan with this robot yet (at most {JOIN_TIMEOUT:g} s)"
         return "no plan"
 
     # ------------------------------------------------------------------ neighbours
@@ -453,6 +462,26 @@ class AgentCore:
             ln.left += ln.id in left
         return joined, left
 
+    def update_join(self, now: float) -> list[int]:
+        """A starting robot stands (`joining`) until every neighbourhood robot it hears, whose connection is open
+        and whose summary is fresh, lists it among the neighbours it planned with (`neighbour_ids`), or for at
+        most `JOIN_TIMEOUT` s from its first plan. A restarted robot that
+        drove at once would be avoided by the others only where it died, for as long as their summaries of it
+        take to arrive (about 1.4 s measured on the 8-robot circle)."""
+        if self.join_until is None or now >= self.join_until:
+            self.joining = []
+        else:
+            me = self.config.robot_id
+            self.joining = [
+                ln.id
+                for ln in self.links
+                if ln.near
+                and not ln.lost
+                and self._stale_use(ln, now) == "fresh"
+                and me not in ln.latest.neighbour_ids.tolist()
+            ]
+        return self.joining
+
     def neighbour_data(self, now: float, position: Point | None) -> tuple[NeighbourData, list[int]]:
         """The selected neighbours' summaries time-aligned onto this robot's grid, with the divide-out."""
         sums, offsets, predict = self.select_neighbours(now, position)
@@ -483,8 +512,11 @@ class AgentCore:
         if self.goal is None:
             raise AgentError("cannot initialize the planner without a goal")
         self.t0 = now
+        if self.join_until is None:
+            self.join_until = now + JOIN_TIMEOUT
         self.update_neighbourhood(now, position)
         self._update_obstacles(now)
+        self.update_join(now)
         goal = self._row(self._planner_goal(position, now))
         self.state = self.planner.init(self._row(position), goal, self.rng, neighbour_slots=0)
         self.stall = StallWatch.of(self.mpc_config)
@@ -519,6 +551,7 @@ class AgentCore:
         steps shifted."""
         self.update_neighbourhood(now, position)
         self._update_obstacles(now)
+        self.update_join(now)
         c = self.mpc_config
         steps = min(max(round((now - self.t0) / c.dt), 0), c.horizon)
         goal = None if self.goal is None else self._row(self._planner_goal(position, now))
@@ -584,10 +617,10 @@ class AgentCore:
 
     def command(self, now: float, position: Point | None) -> np.ndarray | None:
         """The tracker's world-frame velocity `(2,)` at `now`, or None when the robot must stand still (stopped,
-        no goal, no plan, no pose, an expected neighbour never heard)."""
+        no goal, no plan, no pose, an expected neighbour never heard, joining)."""
         if not self.enabled or self.plan is None or position is None or self.goal is None:
             return None
-        if self.missing_neighbours() or self.lost_near:
+        if self.missing_neighbours() or self.lost_near or self.joining:
             return None
         plan, t0 = self.plan
         v = self.tracker.command(plan, t0, self.mpc_config.dt, now, position, self.goal)
@@ -607,6 +640,7 @@ class AgentCore:
             "mode": self.mode,
             "missing_neighbours": self.missing_neighbours(),
             "lost_neighbours": self.lost_near,
+            "joining_neighbours": self.joining,
             "goal": None if self.goal is None else list(self.goal),
             "distance_to_goal": dist,
             "seq": self.seq,
