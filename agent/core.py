@@ -82,10 +82,12 @@ ROUTE_REACH = 0.8
 # round it too, at ROUTE_NEIGHBOUR of the collision factor's radius (where the two robots' repulsion is strong)
 ROUTE_STANDING = 0.3
 ROUTE_NEIGHBOUR = 0.8
-# s a starting robot (a restarted one above all) stands while a neighbourhood robot it hears does not plan with it
-# yet (its summaries' neighbour_ids lack this robot): until then that robot holds this one where it last knew it,
-# or not at all. Bounded, because a neighbour keeping only its k nearest may never list this one.
+# s a robot joining a running swarm (a restarted one above all) stands while a neighbourhood robot that has planned
+# for JOIN_LEAD s longer than it does not plan with it yet (its summaries' neighbour_ids lack this robot): until
+# then that robot holds this one where it died, or does not know it. Robots that start together do not wait for
+# each other. Bounded, because a neighbour keeping only its k nearest may never list this one.
 JOIN_TIMEOUT = 3.0
+JOIN_LEAD = 1.0
 
 
 @dataclass
@@ -463,21 +465,24 @@ class AgentCore:
         return joined, left
 
     def update_join(self, now: float) -> list[int]:
-        """A starting robot stands (`joining`) until every neighbourhood robot it hears, whose connection is open
-        and whose summary is fresh, lists it among the neighbours it planned with (`neighbour_ids`), or for at
-        most `JOIN_TIMEOUT` s from its first plan. A restarted robot that
-        drove at once would be avoided by the others only where it died, for as long as their summaries of it
-        take to arrive (about 1.4 s measured on the 8-robot circle)."""
-        if self.join_until is None or now >= self.join_until:
-            self.joining = []
-        else:
-            me = self.config.robot_id
+        """A robot joining a running swarm stands (`joining`) until every neighbourhood robot it hears, whose
+        connection is open, whose summary is fresh and which has planned for `JOIN_LEAD` s longer (its summaries'
+        `seq` ahead of ours by that many iterations, at our rate), lists it among the robots it planned with
+        (`neighbour_ids`); for at most `JOIN_TIMEOUT` s from its first plan. A restarted robot that drove at once
+        would be avoided by the others only where it died until its summaries reach them (about 1.4 s measured
+        on the 8-robot circle). Robots that start together do not wait: on the 8-robot circle that cost 1-3 s
+        and uneven starts."""
+        self.joining = []
+        if self.join_until is not None and now < self.join_until:
+            me, c = self.config.robot_id, self.config.planner
+            lead = self.seq + JOIN_LEAD * c.iterations / self.mpc_config.dt
             self.joining = [
                 ln.id
                 for ln in self.links
                 if ln.near
                 and not ln.lost
                 and self._stale_use(ln, now) == "fresh"
+                and ln.latest.seq > lead
                 and me not in ln.latest.neighbour_ids.tolist()
             ]
         return self.joining

@@ -9,7 +9,7 @@ import pytest
 
 from agent import summary as sm
 from agent.config import AgentConfig, CommSettings, Neighbour, PlannerSettings, TrackerSettings
-from agent.core import JOIN_TIMEOUT, AgentCore, Link
+from agent.core import JOIN_LEAD, JOIN_TIMEOUT, AgentCore, Link
 from agent.errors import AgentError
 from agent.metrics import ROBOT_RADIUS
 
@@ -268,39 +268,46 @@ def test_require_neighbours_holds_the_robot_until_every_expected_neighbour_was_h
     assert make_core(require_neighbours=False).missing_neighbours() == []
 
 
-def test_a_starting_robot_stands_until_its_neighbours_plan_with_it():
-    """A starting (above all a restarted) robot stands in mode "waiting" while a neighbourhood robot it hears does
-    not yet list it among the robots it planned with (that robot still holds it where it died, or does not know
-    it), and says which; it drives once listed, or after JOIN_TIMEOUT s at most. A far robot or one whose
-    connection closed is not waited for."""
+def test_a_robot_joining_a_running_swarm_stands_until_its_neighbours_plan_with_it():
+    """A robot joining a running swarm (above all a restarted one) stands in mode "waiting" while a neighbourhood
+    robot that has planned for JOIN_LEAD s longer (summary seq ahead) does not yet list it among the robots it
+    planned with (that robot still holds it where it died, or does not know it), and says which; it drives once
+    listed, or after JOIN_TIMEOUT s at most. Robots that started together, a far robot or one whose connection
+    closed are not waited for."""
     core = make_core(require_neighbours=False, radius=3.0)
     a, b = core.links
-    core.accept(a, summary_msg(1, 10.0, (1.0, 0.5), ids=()), 10.0)
-    core.accept(b, summary_msg(2, 10.0, (9.0, 9.0), ids=()), 10.0)  # far: never in the neighbourhood
+    lead = JOIN_LEAD * core.config.planner.iterations / DT  # iterations in JOIN_LEAD s
+    core.accept(a, summary_msg(1, 10.0, (1.0, 0.5), seq=100, ids=()), 10.0)
+    core.accept(b, summary_msg(2, 10.0, (9.0, 9.0), seq=100, ids=()), 10.0)  # far: never in the neighbourhood
     core.initialize(10.0, (0.0, 0.0))
     core.update_plan()
     assert core.joining == [1] and core.mode == "waiting" and core.command(10.1, (0.0, 0.0)) is None
     assert core.stand_reason().startswith("joining: neighbour(s) 1 do not plan with this robot yet")
     assert core.status(10.1, (0.0, 0.0))["joining_neighbours"] == [1]
-    core.accept(a, summary_msg(1, 10.2, (1.0, 0.5), seq=2, ids=(2, 0)), 10.2)
+    core.accept(a, summary_msg(1, 10.2, (1.0, 0.5), seq=101, ids=(2, 0)), 10.2)
     core.control_step(10.25, (0.0, 0.0))
     assert core.joining == [] and core.mode == "running" and core.command(10.3, (0.0, 0.0)) is not None
 
     core = make_core(require_neighbours=False, radius=3.0)  # a neighbour that never lists it
     a = core.links[0]
-    core.accept(a, summary_msg(1, 10.0, (1.0, 0.5), ids=()), 10.0)
+    core.accept(a, summary_msg(1, 10.0, (1.0, 0.5), seq=100, ids=()), 10.0)
     core.initialize(10.0, (0.0, 0.0))
     core.update_plan()
     end = 10.0 + JOIN_TIMEOUT
-    core.accept(a, summary_msg(1, end - 0.3, (1.0, 0.5), seq=2, ids=(2,)), end - 0.3)
+    core.accept(a, summary_msg(1, end - 0.3, (1.0, 0.5), seq=101, ids=(2,)), end - 0.3)
     core.control_step(end - 0.25, (0.0, 0.0))
     assert core.joining == [1] and core.command(end - 0.2, (0.0, 0.0)) is None
-    core.accept(a, summary_msg(1, end - 0.05, (1.0, 0.5), seq=3, ids=(2,)), end - 0.05)
+    core.accept(a, summary_msg(1, end - 0.05, (1.0, 0.5), seq=102, ids=(2,)), end - 0.05)
     core.control_step(end, (0.0, 0.0))
     assert core.joining == [] and core.command(end + 0.05, (0.0, 0.0)) is not None
 
+    core = make_core(require_neighbours=False, radius=3.0)  # started together: its seq not ahead by JOIN_LEAD
+    core.accept(core.links[0], summary_msg(1, 10.0, (1.0, 0.5), seq=int(lead), ids=()), 10.0)
+    core.initialize(10.0, (0.0, 0.0))
+    assert core.links[0].near and core.joining == []
+
     core = make_core(require_neighbours=False, radius=3.0)
-    core.accept(core.links[0], summary_msg(1, 10.0, (1.0, 0.5), ids=()), 10.0)
+    core.accept(core.links[0], summary_msg(1, 10.0, (1.0, 0.5), seq=100, ids=()), 10.0)
     core.links[0].lost = True  # its connection closed: held as a standing robot, not waited for
     core.initialize(10.0, (0.0, 0.0))
     assert core.joining == [] and core.held_obstacles(10.0) != []
