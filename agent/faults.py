@@ -243,7 +243,7 @@ class FaultRunner:
             self._say(t, f"robot {part.robot} partitioned for {part.duration:g} s")
             self.events.append(ev)
             self._spawn(self._partition(monitor, part, ev))
-        waiting = [e for e in self.events if e.end is not None and e.end <= t and e.rejoined is None and not e.failed]
+        waiting = [e for e in self.events if e.end is not None and e.end <= t and not e.failed and self._watch(e, t)]
         if waiting and t - self._last_poll >= 0.2:
             self._last_poll = t
             await self._check_rejoined(monitor, waiting, t)
@@ -288,11 +288,28 @@ class FaultRunner:
             ev.detail["error"] = f"the fault service refused: {exc}"
             ev.failed = True
 
+    @staticmethod
+    def _watch(ev: _Event, t: float) -> bool:
+        """Still to be polled: not rejoined yet, or a restarted robot that may still stand joining (up to
+        `JOIN_TIMEOUT` s after it was resumed)."""
+        from agent.core import JOIN_TIMEOUT
+
+        if ev.rejoined is None:
+            return True
+        return ev.fault == "kill" and (ev.driving is None or t <= ev.driving + JOIN_TIMEOUT + 0.5)
+
     async def _check_rejoined(self, monitor: Any, waiting: list[_Event], t: float) -> None:
         """A robot rejoined when every other live robot holds a summary of it stamped after its restart (or the
-        end of its partition)."""
+        end of its partition). A restarted robot that stands joining (its status' `joining_neighbours`) notes
+        whom it waited for (`detail["joining"]`) and until when (`detail["joining_until"]`, s after the restart)."""
         status = await monitor.poll()
         for ev in waiting:
+            joining = status.get(ev.robot, {}).get("joining_neighbours") if ev.fault == "kill" else None
+            if joining:
+                ev.detail["joining"] = sorted(set(ev.detail.get("joining", [])) | set(joining))
+                ev.detail["joining_until"] = round(t - ev.end, 3)
+            if ev.rejoined is not None:
+                continue
             since = t - ev.end  # s since the restart / the end of the partition
             fresh = []
             for rid, st in status.items():

@@ -13,7 +13,8 @@ Rows (T in s after the start; robot 1 is the one hit):
 Per row: runs, robots reached (of those not killed for good), robot-runs with a collision, the smallest centre
 distance, missed control deadlines, the time to rejoin (every other robot has a summary of the restarted or
 partitioned robot from after its restart / the partition's end; from the restarted agent's bridge answering),
-the restarted agent's time from process start to driving, with `--watchdog` the time from a kill until the
+the restarted agent's time from process start to driving (resumed), how many restarted robots then stood joining
+(a neighbour did not plan with them yet) and until when after the restart, with `--watchdog` the time from a kill until the
 killed robot stood (its watchdog zeroed the latched command), and the largest resident memory of any agent.
 
     PYTHONPATH=. python benchmarks/fault_campaign.py [--seeds 5] [--rows none kill-restart ...]
@@ -63,6 +64,8 @@ def summarize(results: list[dict]) -> dict:
     driving = [e["driving"] - e["end"] for e in events if e.get("driving") is not None]
     waiting = [e for e in events if e.get("end") is not None]
     stopped = [e["stopped_s"] for e in events if e.get("stopped_s") is not None]
+    restarts = [e for e in events if e["fault"] == "kill" and e.get("end") is not None]
+    joining = [e["joining_until"] for e in restarts if e.get("joining_until") is not None]
     return {
         "runs": len(results),
         "reached": sum(r["reached"] for r in expected),
@@ -75,6 +78,9 @@ def summarize(results: list[dict]) -> dict:
         "rejoin_s_median": statistics.median(rejoin) if rejoin else None,
         "rejoin_s_max": max(rejoin) if rejoin else None,
         "restart_to_driving_s": max(driving) if driving else None,
+        # restarted robots that stood joining (`agent.core.AgentCore.update_join`), and until when after the restart
+        "joining": f"{len(joining)} of {len(restarts)}" if restarts else None,
+        "joining_until_s_max": max(joining) if joining else None,
         "max_rss_mb": max((a.get("peak_rss_mb") or 0 for a in agents), default=None),
         "stopped_s_max": max(stopped) if stopped else None,  # watchdog runs: kill -> the robot stands
     }
@@ -89,17 +95,19 @@ def table_line(scene: str, row: str, s: dict) -> str:
         if s["rejoined"] is None
         else f"{s['rejoined']}: {f(s['rejoin_s_median'], '.2f')} / {f(s['rejoin_s_max'], '.2f')} s"
     )
+    joining = "-" if s["joining"] is None else f"{s['joining']}, until {f(s['joining_until_s_max'], '.1f')}"
     return (
         f"| {scene} | {row} | {s['runs']} | {s['reached']} / {s['expected']} | {s['collisions']} | "
         f"{s['min_separation']:.2f} m | {s['missed']} of {s['steps']} | {rejoin} | "
-        f"{f(s['restart_to_driving_s'], '.1f')} | {f(s['stopped_s_max'], '.2f')} | {f(s['max_rss_mb'], '.0f')} MB |"
+        f"{f(s['restart_to_driving_s'], '.1f')} | {joining} | {f(s['stopped_s_max'], '.2f')} | {f(s['max_rss_mb'], '.0f')} MB |"
     )
 
 
 HEADER = (
     "| scene | fault | runs | robots reached | collisions | min separation | missed deadlines | rejoined: median / max "
-    "| restart to driving, max [s] | killed robot stood after, max [s] | max memory per agent |\n"
-    "|---|---|---|---|---|---|---|---|---|---|---|"
+    "| restart to driving, max [s] | stood joining: runs, until max [s] | killed robot stood after, max [s] "
+    "| max memory per agent |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|"
 )
 
 
