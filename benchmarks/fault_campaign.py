@@ -13,9 +13,10 @@ Rows (T in s after the start; robot 1 is the one hit):
 Per row: runs, robots reached (of those not killed for good), robot-runs with a collision, the smallest centre
 distance, missed control deadlines, the time to rejoin (every other robot has a summary of the restarted or
 partitioned robot from after its restart / the partition's end; from the restarted agent's bridge answering),
-the restarted agent's time from process start to driving (resumed), how many restarted robots then stood joining
-(a neighbour did not plan with them yet) and until when after the restart, with `--watchdog` the time from a kill until the
-killed robot stood (its watchdog zeroed the latched command), and the largest resident memory of any agent.
+the restarted agent's time from process start to driving (resumed), how many restarted robots then stood
+joining (a neighbour did not plan with them yet) and until when after the restart, with `--watchdog` the time
+from a kill until the killed robot stood (its watchdog zeroed the latched command), and the largest resident
+memory of any agent.
 
     PYTHONPATH=. python benchmarks/fault_campaign.py [--seeds 5] [--rows none kill-restart ...]
         [--scenes crossing circle8] [--out fault_campaign_out] [--json FILE] [--reseed N] [--swirl RAD]
@@ -99,7 +100,8 @@ def table_line(scene: str, row: str, s: dict) -> str:
     return (
         f"| {scene} | {row} | {s['runs']} | {s['reached']} / {s['expected']} | {s['collisions']} | "
         f"{s['min_separation']:.2f} m | {s['missed']} of {s['steps']} | {rejoin} | "
-        f"{f(s['restart_to_driving_s'], '.1f')} | {joining} | {f(s['stopped_s_max'], '.2f')} | {f(s['max_rss_mb'], '.0f')} MB |"
+        f"{f(s['restart_to_driving_s'], '.1f')} | {joining} | {f(s['stopped_s_max'], '.2f')} | "
+        f"{f(s['max_rss_mb'], '.0f')} MB |"
     )
 
 
