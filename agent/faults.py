@@ -159,7 +159,7 @@ class _Event:
     robot: int
     t: float  # s after the start
     end: float | None = None  # restart (kill) or end of the partition
-    up: float | None = None  # restarted agent's bridge answered
+    up: float | None = None  # restarted agent's bridge serves (its ready file, or its first answer)
     driving: float | None = None  # restarted agent resumed (initialized, heard its neighbours)
     rejoined: float | None = None  # every other robot had a summary of it from after `end`
     failed: bool = False  # the restart or the partition could not be done (see detail["error"]): no rejoin
@@ -259,7 +259,10 @@ class FaultRunner:
         from bridge.protocol import BridgeError
 
         client = monitor.clients[proc.id]  # reconnects by itself once the new agent listens on the same port
+        ready = getattr(proc, "ready_path", None)  # written by the agent once its bridge serves
         while proc.popen.poll() is None:
+            if ev.up is None and ready is not None and ready.exists():
+                ev.up = time.time() - t_start
             try:
                 st = await client.call("status", timeout=1.0)
             except BridgeError:

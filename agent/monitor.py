@@ -41,7 +41,7 @@ class Monitor:
         from bridge.protocol import BridgeError
 
         while True:
-            c = BridgeClient(url, token=self.token, request_timeout=3.0, backoff_initial=0.2, backoff_max=1.0)
+            c = BridgeClient(url, token=self.token, request_timeout=3.0, backoff_initial=0.2, backoff_max=0.5)
             try:
                 await c.connect()
                 if poses:
