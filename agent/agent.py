@@ -177,9 +177,16 @@ class Agent:
         return self._plan_msg()
 
     def _plan_msg(self) -> dict[str, Any]:
-        """The tracked trajectory as sent: `positions` `(T+1, 2)` float32 from `t0` every `dt`."""
+        """The tracked trajectory as sent: `positions` `(T+1, 2)` float32 from `t0` every `dt`, and `held`: the
+        robots this one holds as standing (a restarted one waits until it is not among them: `update_join`)."""
         plan, t0 = self.core.plan
-        return {"t0": t0, "dt": self.mpc_config.dt, "positions": plan.astype(np.float32), "seq": self.core.seq}
+        return {
+            "t0": t0,
+            "dt": self.mpc_config.dt,
+            "positions": plan.astype(np.float32),
+            "seq": self.core.seq,
+            "held": self.core.held_ids,
+        }
 
     def status(self) -> dict[str, Any]:
         """The core's status with the pose, each neighbour's connection and the robot's last command."""

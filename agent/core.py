@@ -82,12 +82,10 @@ ROUTE_REACH = 0.8
 # round it too, at ROUTE_NEIGHBOUR of the collision factor's radius (where the two robots' repulsion is strong)
 ROUTE_STANDING = 0.3
 ROUTE_NEIGHBOUR = 0.8
-# s a robot joining a running swarm (a restarted one above all) stands while a neighbourhood robot that has planned
-# for JOIN_LEAD s longer than it does not plan with it yet (its summaries' neighbour_ids lack this robot): until
-# then that robot holds this one where it died, or does not know it. Robots that start together do not wait for
-# each other. Bounded, because a neighbour keeping only its k nearest may never list this one.
+# s a starting robot (a restarted one above all) stands at most while a neighbour still holds it as standing (the
+# `held` ids of its `plan` messages): that neighbour avoids it only where it died. Bounded, for a neighbour that
+# never lets go (one running other software, or one that cannot reach it).
 JOIN_TIMEOUT = 3.0
-JOIN_LEAD = 1.0
 
 
 @dataclass
@@ -190,7 +188,8 @@ class AgentCore:
         self._router: Router | None = None
         self.waypoint: Point | None = None  # the planner's goal this step (`Router.waypoint`; None: no goal)
         self.join_until: float | None = None  # our clock: the end of the join (`update_join`; None: not started)
-        self.joining: list[int] = []  # neighbourhood robots heard that do not plan with this one yet: stand
+        self.joining: list[int] = []  # neighbours that still hold this robot as standing (`update_join`): stand
+        self.held_ids: list[int] = []  # the robots held as standing this step (sent with the plan)
 
     # ------------------------------------------------------------------ commands and mode
 
@@ -263,7 +262,7 @@ class AgentCore:
             return f"waiting: neighbour(s) {ids} nearby went silent (stale_policy absent)"
         if self.joining:
             ids = ", ".join(map(str, self.joining))
-            return f"joining: neighbour(s) {ids} do not plan with this robot yet (at most {JOIN_TIMEOUT:g} s)"
+            return f"joining: neighbour(s) {ids} still hold this robot where it stood (at most {JOIN_TIMEOUT:g} s)"
         return "no plan"
 
     # ------------------------------------------------------------------ neighbours
@@ -401,6 +400,7 @@ class AgentCore:
 
     def _update_obstacles(self, now: float) -> None:
         """The planner's obstacles: the config's and the held robots' (re-prepared only when they change)."""
+        self.held_ids = [ln.id for ln in self.links if self._standing(ln, now)]
         held = self.held_obstacles(now)
         if held != self._held:
             self._held = held
@@ -465,25 +465,21 @@ class AgentCore:
         return joined, left
 
     def update_join(self, now: float) -> list[int]:
-        """A robot joining a running swarm stands (`joining`) until every neighbourhood robot it hears, whose
-        connection is open, whose summary is fresh and which has planned for `JOIN_LEAD` s longer (its summaries'
-        `seq` ahead of ours by that many iterations, at our rate), lists it among the robots it planned with
-        (`neighbour_ids`); for at most `JOIN_TIMEOUT` s from its first plan. A restarted robot that drove at once
-        would be avoided by the others only where it died until its summaries reach them (about 1.4 s measured
-        on the 8-robot circle). Robots that start together do not wait: on the 8-robot circle that cost 1-3 s
-        and uneven starts."""
+        """A starting robot stands (`joining`) while a neighbour whose connection is open and whose tracked plan is
+        fresh holds it as standing (`Track.held`), for at most `JOIN_TIMEOUT` s from its first plan. That is a
+        restarted robot: until the others have its summaries, they avoid it where it died (measured on the
+        8-robot circle: about 1.4 s, with one collision when the restarted robot drove at once). Robots that
+        start together hold nobody and do not wait."""
         self.joining = []
         if self.join_until is not None and now < self.join_until:
-            me, c = self.config.robot_id, self.config.planner
-            lead = self.seq + JOIN_LEAD * c.iterations / self.mpc_config.dt
+            me, age = self.config.robot_id, self.config.comm.max_summary_age
             self.joining = [
                 ln.id
                 for ln in self.links
-                if ln.near
-                and not ln.lost
-                and self._stale_use(ln, now) == "fresh"
-                and ln.latest.seq > lead
-                and me not in ln.latest.neighbour_ids.tolist()
+                if not ln.lost
+                and ln.track is not None
+                and me in ln.track.held
+                and now - (ln.track.t0 - ln.offset) <= age
             ]
         return self.joining
 

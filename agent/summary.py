@@ -123,6 +123,7 @@ class Track(NamedTuple):
     t0: float
     dt: float
     positions: np.ndarray  # J 2, float64
+    held: frozenset[int] = frozenset()  # the robots its sender holds as standing (dead or silent ones it avoids)
 
     def at(self, times: np.ndarray) -> np.ndarray:
         """The plan at `times` (sender's clock), interpolated, its ends held: `(n,) -> (n, 2)`."""
@@ -130,8 +131,8 @@ class Track(NamedTuple):
 
 
 def decode_track(msg: Any, robot_id: int) -> Track:
-    """Check a received `plan` message (`{t0, dt, positions (J, 2), seq}`) of robot `robot_id`; `SummaryError`
-    says what is wrong."""
+    """Check a received `plan` message (`{t0, dt, positions (J, 2), seq}`, optionally `held`: the ids of the
+    robots its sender holds as standing) of robot `robot_id`; `SummaryError` says what is wrong."""
     who = f"from robot {robot_id}"
     if not isinstance(msg, dict):
         raise SummaryError(f"plan {who} must be a map, got {type(msg).__name__}")
@@ -147,7 +148,10 @@ def decode_track(msg: Any, robot_id: int) -> Track:
         raise SummaryError(f"plan {who} has positions of shape {pos.shape} {pos.dtype}, expected (J, 2) floats")
     if not np.isfinite(pos).all():
         raise SummaryError(f"plan {who}: positions contain NaN or inf")
-    return Track(seq, t0, dt, pos.astype(np.float64))
+    held = msg.get("held", [])
+    if not isinstance(held, list | tuple) or not all(isinstance(i, int) and not isinstance(i, bool) for i in held):
+        raise SummaryError(f"plan {who}: held must be a list of robot ids (integers), got {held!r}")
+    return Track(seq, t0, dt, pos.astype(np.float64), frozenset(held))
 
 
 def decode(msg: Any, expect_particles: int | None = None) -> BeliefSummary:

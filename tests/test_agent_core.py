@@ -9,7 +9,7 @@ import pytest
 
 from agent import summary as sm
 from agent.config import AgentConfig, CommSettings, Neighbour, PlannerSettings, TrackerSettings
-from agent.core import JOIN_LEAD, JOIN_TIMEOUT, AgentCore, Link
+from agent.core import JOIN_TIMEOUT, AgentCore, Link
 from agent.errors import AgentError
 from agent.metrics import ROBOT_RADIUS
 
@@ -268,49 +268,67 @@ def test_require_neighbours_holds_the_robot_until_every_expected_neighbour_was_h
     assert make_core(require_neighbours=False).missing_neighbours() == []
 
 
-def test_a_robot_joining_a_running_swarm_stands_until_its_neighbours_plan_with_it():
-    """A robot joining a running swarm (above all a restarted one) stands in mode "waiting" while a neighbourhood
-    robot that has planned for JOIN_LEAD s longer (summary seq ahead) does not yet list it among the robots it
-    planned with (that robot still holds it where it died, or does not know it), and says which; it drives once
-    listed, or after JOIN_TIMEOUT s at most. Robots that started together, a far robot or one whose connection
-    closed are not waited for."""
-    core = make_core(require_neighbours=False, radius=3.0)
+def track_msg(t0: float, at: tuple[float, float], held=(), seq: int = 1) -> dict:
+    """An encoded `plan` message of a neighbour standing at `at` that holds the robots `held` as standing."""
+    pos = np.zeros((T + 1, 2), np.float32) + np.asarray(at, np.float32)
+    return {"t0": t0, "dt": DT, "positions": pos, "seq": seq, "held": list(held)}
+
+
+def test_a_restarted_robot_stands_while_a_neighbour_still_holds_it():
+    """A starting robot (a restarted one) stands in mode "waiting" while a neighbour whose connection is open
+    still holds it as standing (the `held` of its fresh `plan` messages), and says which; it drives once let go,
+    or after JOIN_TIMEOUT s at most. A neighbour whose connection closed, or whose plan is stale, is not waited
+    for; robots that start together hold nobody."""
+    core = make_core(require_neighbours=False)
     a, b = core.links
-    lead = JOIN_LEAD * core.config.planner.iterations / DT  # iterations in JOIN_LEAD s
-    core.accept(a, summary_msg(1, 10.0, (1.0, 0.5), seq=100, ids=()), 10.0)
-    core.accept(b, summary_msg(2, 10.0, (9.0, 9.0), seq=100, ids=()), 10.0)  # far: never in the neighbourhood
+    assert core.accept_track(a, track_msg(10.0, (1.0, 0.5), held=[0, 2]))
+    assert core.accept_track(b, track_msg(10.0, (3.0, 0.5), held=[]))
     core.initialize(10.0, (0.0, 0.0))
     core.update_plan()
     assert core.joining == [1] and core.mode == "waiting" and core.command(10.1, (0.0, 0.0)) is None
-    assert core.stand_reason().startswith("joining: neighbour(s) 1 do not plan with this robot yet")
+    assert core.stand_reason().startswith("joining: neighbour(s) 1 still hold this robot")
     assert core.status(10.1, (0.0, 0.0))["joining_neighbours"] == [1]
-    core.accept(a, summary_msg(1, 10.2, (1.0, 0.5), seq=101, ids=(2, 0)), 10.2)
+    core.accept_track(a, track_msg(10.2, (1.0, 0.5), held=[2], seq=2))  # it has this robot's summaries now
     core.control_step(10.25, (0.0, 0.0))
     assert core.joining == [] and core.mode == "running" and core.command(10.3, (0.0, 0.0)) is not None
 
-    core = make_core(require_neighbours=False, radius=3.0)  # a neighbour that never lists it
+    core = make_core(require_neighbours=False)  # a neighbour that never lets go
     a = core.links[0]
-    core.accept(a, summary_msg(1, 10.0, (1.0, 0.5), seq=100, ids=()), 10.0)
+    core.accept_track(a, track_msg(10.0, (1.0, 0.5), held=[0]))
     core.initialize(10.0, (0.0, 0.0))
     core.update_plan()
     end = 10.0 + JOIN_TIMEOUT
-    core.accept(a, summary_msg(1, end - 0.3, (1.0, 0.5), seq=101, ids=(2,)), end - 0.3)
+    core.accept_track(a, track_msg(end - 0.3, (1.0, 0.5), held=[0], seq=2))
     core.control_step(end - 0.25, (0.0, 0.0))
     assert core.joining == [1] and core.command(end - 0.2, (0.0, 0.0)) is None
-    core.accept(a, summary_msg(1, end - 0.05, (1.0, 0.5), seq=102, ids=(2,)), end - 0.05)
+    core.accept_track(a, track_msg(end - 0.05, (1.0, 0.5), held=[0], seq=3))
     core.control_step(end, (0.0, 0.0))
     assert core.joining == [] and core.command(end + 0.05, (0.0, 0.0)) is not None
 
-    core = make_core(require_neighbours=False, radius=3.0)  # started together: its seq not ahead by JOIN_LEAD
-    core.accept(core.links[0], summary_msg(1, 10.0, (1.0, 0.5), seq=int(lead), ids=()), 10.0)
+    core = make_core(require_neighbours=False)
+    core.accept_track(core.links[0], track_msg(10.0, (1.0, 0.5), held=[0]))
+    core.links[0].lost = True  # its connection closed: not waited for
+    core.accept_track(core.links[1], track_msg(8.0, (3.0, 0.5), held=[0]))  # 2 s old: not waited for
     core.initialize(10.0, (0.0, 0.0))
-    assert core.links[0].near and core.joining == []
+    assert core.joining == []
 
-    core = make_core(require_neighbours=False, radius=3.0)
-    core.accept(core.links[0], summary_msg(1, 10.0, (1.0, 0.5), seq=100, ids=()), 10.0)
-    core.links[0].lost = True  # its connection closed: held as a standing robot, not waited for
+
+def test_the_robots_a_core_holds_go_out_with_its_plan():
+    """`held_ids`, sent in the `plan` message, are the neighbourhood robots held as standing this step."""
+    core = make_core(max_summary_age=1.0)
+    a, b = core.links
+    core.accept(a, summary_msg(1, 10.0, (1.0, 0.5)), 10.0)
+    core.accept(b, summary_msg(2, 10.0, (-1.0, 0.0)), 10.0)
     core.initialize(10.0, (0.0, 0.0))
-    assert core.joining == [] and core.held_obstacles(10.0) != []
+    assert core.held_ids == []
+    a.lost = True
+    core.control_step(10.25, (0.0, 0.0))
+    assert core.held_ids == [1]
+    tr = sm.decode_track(track_msg(10.0, (0.0, 0.0), held=core.held_ids), 0)
+    assert tr.held == frozenset({1})
+    assert sm.decode_track({k: v for k, v in track_msg(10.0, (0.0, 0.0)).items() if k != "held"}, 0).held == set()
+    with pytest.raises(sm.SummaryError, match="held must be a list of robot ids"):
+        sm.decode_track({**track_msg(10.0, (0.0, 0.0)), "held": ["x"]}, 0)
 
 
 def _head_on(seed: int, swirl: float, late_steps: int) -> tuple[float, float]:
