@@ -118,14 +118,19 @@ class Agent:
         s = self.server
         s.add_topic("belief", "steinswarm/BeliefSummary", description="belief summary once per control step")
         s.add_topic("pose", "steinswarm/Pose", description="the robot's pose estimate {t, x, y, theta}, tracker rate")
-        s.add_topic("plan", "steinswarm/Plan", description="the tracked trajectory after every control step")
+        s.add_topic(
+            "plan",
+            "steinswarm/Plan",
+            description="the tracked trajectory {t0, dt, positions, seq} after every control step, and the robots "
+            "held as standing (held)",
+        )
         s.add_service(
             "goal", self._svc_goal, commanding=True, args=Schema({"x": float, "y": float}), description="set a goal"
         )
         s.add_service("stop", self._svc_stop, commanding=True, description="stop the robot and hold")
         s.add_service("resume", self._svc_resume, commanding=True, description="resume driving")
         s.add_service("belief", self._svc_belief, description="the latest belief summary")
-        s.add_service("plan", self._svc_plan, description="the tracked trajectory (t0, dt, positions)")
+        s.add_service("plan", self._svc_plan, description="the tracked trajectory (t0, dt, positions, seq, held)")
         s.add_service("status", lambda args: self.status(), description="mode, neighbours, loop timing")
         if self.config.comm.allow_faults:
             s.add_service(
