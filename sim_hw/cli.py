@@ -68,6 +68,7 @@ def _sim(args: argparse.Namespace) -> int:
     from hw.lcm_adapter import LcmAdapter
     from hw.record import LcmRecorder
     from sim_hw.mbot import NoiseConfig, SimConfig, SimMBot
+    from sim_hw.world import World
 
     async def main() -> int:
         noise = NoiseConfig(
@@ -88,7 +89,9 @@ def _sim(args: argparse.Namespace) -> int:
         )
         adapter = LcmAdapter(args.lcm)
         try:
-            sim = SimMBot(adapter, config, robot_id=args.id, start=tuple(args.start))
+            # the true trajectory is kept only to be written (it grows with the run)
+            world = World(dt=1.0 / config.control_hz, record_every=1 if args.trajectory_out else None)
+            sim = SimMBot(adapter, config, robot_id=args.id, start=tuple(args.start), world=world)
             recorder = LcmRecorder(adapter, args.record, overwrite=True) if args.record else None
         except BaseException:
             adapter.close()

@@ -107,7 +107,8 @@ class Contact(NamedTuple):
 
 
 class World:
-    """Several simulated robots in one plane, stepped at a fixed `dt`."""
+    """Several simulated robots in one plane, stepped at a fixed `dt`. Each body's true trajectory is kept every
+    `record_every` ticks (`trajectory`); `record_every=None` keeps only the start, for long runs."""
 
     def __init__(
         self,
@@ -115,12 +116,12 @@ class World:
         obstacles: Sequence[Obstacle] = (),
         *,
         epoch_utime: int | None = None,
-        record_every: int = 1,
+        record_every: int | None = 1,
     ) -> None:
         if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
             raise SimConfigError(f"world dt must be a positive number of seconds, got {dt!r}")
-        if not (isinstance(record_every, int) and record_every >= 1):
-            raise SimConfigError(f"record_every must be an int >= 1, got {record_every!r}")
+        if record_every is not None and not (isinstance(record_every, int) and record_every >= 1):
+            raise SimConfigError(f"record_every must be an int >= 1 or None (no trajectory), got {record_every!r}")
         for ob in obstacles:
             if not isinstance(ob, Rect | Circle):
                 raise SimConfigError(f"obstacles must be Rect or Circle, got {type(ob).__name__}")
@@ -173,7 +174,7 @@ class World:
             for body in self.bodies.values():
                 body.x, body.y, body.theta = integrate_pose(body.x, body.y, body.theta, body.twist, self.dt)
             self.tick += 1
-            if self.tick % self.record_every == 0:
+            if self.record_every is not None and self.tick % self.record_every == 0:
                 for body in self.bodies.values():
                     body.trajectory.append((self.t, body.x, body.y, body.theta))
             self._check_contacts()

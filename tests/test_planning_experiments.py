@@ -169,6 +169,7 @@ def test_plan_command_end_to_end(tmp_path):
         (["--step-size", "0"], "--step-size must be a finite number > 0"),
         (["--obstacle-swirl", "-1.6"], "--obstacle-swirl must be in (-pi/2, pi/2) rad"),
         (["--obstacle-weight", "nan"], "--obstacle-weight must be a finite number > 0"),
+        (["--obstacle-power", "0.5"], "--obstacle-power must be in [1, 6]"),
     ]:
         bad = subprocess.run([*cmd, *flags], env=env, capture_output=True, text=True, timeout=60, check=False)
         assert bad.returncode == 2 and message in bad.stderr, bad.stderr

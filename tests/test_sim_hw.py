@@ -238,6 +238,20 @@ def test_world_detects_robot_collision_at_the_right_time() -> None:
         bb.adapter.close()
 
 
+def test_a_world_without_recording_keeps_no_trajectory() -> None:
+    """`record_every=None` (the agent's in-process simulator, a long soak): only the start pose is kept, while
+    stepping and contacts work as before; a bad value is refused naming what is expected."""
+    world = World(dt=0.01, record_every=None)
+    bus = Bus()
+    sim = SimMBot(bus.adapter, robot_id=0, start=(0.0, 0.0, 0.0), world=world)
+    bus.command(0.25)
+    world.step(200)
+    assert world.trajectory(0).shape == (1, 4) and sim.true_pose[0] > 0.3
+    bus.adapter.close()
+    with pytest.raises(SimConfigError, match="record_every must be an int >= 1 or None"):
+        World(record_every=0)
+
+
 def test_world_obstacle_penetration_depth() -> None:
     """Driving into a wall and through a pillar records contact onsets and the deepest penetration exactly."""
     world = World(dt=0.02, obstacles=[Rect(1.0, -1.0, 2.0, 1.0), Circle(0.0, 3.0, 0.2)])
