@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -315,3 +318,16 @@ def test_robot_built_outside_a_loop_obeys_commands_in_real_time() -> None:
         assert sim.commands_received == 1 and sim.true_pose[0] > 0.1 * UNIT
     finally:
         adapter.close()
+
+
+def test_the_sim_cli_writes_its_true_trajectory_when_asked(tmp_path):
+    """`steinswarm sim --trajectory-out CSV` keeps and writes the true trajectory (t, x, y, theta) at its rate;
+    without the flag it keeps none."""
+    out = tmp_path / "truth.csv"
+    cmd = [sys.executable, "-m", "steinswarm", "sim", "--lcm", "memq://", "--duration", "0.4", "--status-every", "0"]
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([*cmd, "--trajectory-out", str(out)], cwd=root, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    rows = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert out.read_text().startswith("t,x,y,theta") and rows.shape[1] == 4 and len(rows) >= 5
+    assert np.all(np.diff(rows[:, 0]) == pytest.approx(1 / 25))
