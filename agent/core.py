@@ -332,8 +332,12 @@ class AgentCore:
         share: its measured position then), a row along the stretch where a dead one may stand (`_held_at`), each
         of `held_radius`. A stopped robot does not dodge, so it is avoided as an obstacle rather than shared
         through the collision factor."""
+        return self._circles([ln for ln in self.links if self._standing(ln, now)])
+
+    def _circles(self, held: list[Link]) -> list[tuple[tuple[float, float], float]]:
+        """The obstacle circles of the held links (`held_obstacles`)."""
         r = self.held_radius
-        return [(c, r) for ln in self.links if self._standing(ln, now) for c in self._held_at(ln)]
+        return [(c, r) for ln in held for c in self._held_at(ln)]
 
     @property
     def held_radius(self) -> float:
@@ -400,8 +404,9 @@ class AgentCore:
 
     def _update_obstacles(self, now: float) -> None:
         """The planner's obstacles: the config's and the held robots' (re-prepared only when they change)."""
-        self.held_ids = [ln.id for ln in self.links if self._standing(ln, now)]
-        held = self.held_obstacles(now)
+        standing = [ln for ln in self.links if self._standing(ln, now)]
+        self.held_ids = [ln.id for ln in standing]
+        held = self._circles(standing)
         if held != self._held:
             self._held = held
             self.planner.set_obstacles(self.obstacles.with_circles(held))

@@ -46,7 +46,8 @@ async def run_agent(
                 obstacles.append(Rect(cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2))
             else:
                 obstacles.append(Circle(ob.center[0], ob.center[1], ob.radius))
-        # no trajectory kept: the truth goes out on the true_pose topic, and a kept one grows ~1.5 MB per 10 min
+        # no trajectory kept: the truth goes out on the true_pose topic, and a kept one grows with the run (a few MB
+        # per agent in the 10-minute soak)
         world = World(dt=1 / 25, obstacles=obstacles, record_every=None)
         sim = SimMBot(adapter, SimConfig(seed=sim_seed), robot_id=config.robot_id, start=sim_start, world=world)
     robot_cfg = RobotConfig(
