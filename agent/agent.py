@@ -8,7 +8,8 @@ bytes and time around it. One asyncio process per robot:
   `comm.discover`), subscribed to its `belief` topic with a callback that only validates and stores the newest
   summary (never blocking the control loop), at full rate while the robot is in this one's neighbourhood and
   throttled to one summary per `comm.far_period` otherwise (re-subscribed in the background when that changes),
-  and to its small `plan` topic at full rate (where a far robot is when it dies, `AgentCore.held_obstacles`),
+  and to its small `plan` topic once per `comm.plan_period` (where a far robot is when it dies,
+  `AgentCore.held_obstacles`),
   plus a periodic `time` call that estimates the clock offset (sender clock - ours, from the lowest-RTT sample);
 - the planner loop at `dt`: `planner.init_iterations` initialization iterations when a goal first arrives, then
   per control step a warm-start shift to the measured pose and `planner.iterations` calls of `Planner.robot_step`
@@ -301,10 +302,12 @@ class Agent:
             await asyncio.sleep(self.config.comm.clock_sync_period)
 
     async def _subscribe_plan(self, client: BridgeClient, link: Link) -> None:
-        """The neighbour's small `plan` topic at full rate, even from a far robot: where it is when it dies. A
-        bridge without it (another program's) is still planned with, on its summaries alone."""
+        """The neighbour's small `plan` topic, one per `comm.plan_period` from every robot: where a far one is when
+        it dies (its summaries come every `comm.far_period`). A bridge without it (another program's) is still
+        planned with, on its summaries alone."""
+        ms = self.config.comm.plan_period * 1000.0
         try:
-            await client.subscribe("plan", 0.0, queue_length=1, callback=lambda m: self._on_belief(link, m, "plan"))
+            await client.subscribe("plan", ms, queue_length=1, callback=lambda m: self._on_belief(link, m, "plan"))
         except RequestRefused as exc:
             log.info("robot %d has no plan topic (%s): a far one is placed by its summaries alone", link.id, exc)
 

@@ -95,7 +95,7 @@ class Link:
     id: int
     url: str
     latest: sm.BeliefSummary | None = None
-    track: sm.Track | None = None  # its newest tracked plan (`plan` topic, full rate even when far)
+    track: sm.Track | None = None  # its newest tracked plan (`plan` topic, every `comm.plan_period`)
     received_at: float = -math.inf  # our clock
     received: int = 0
     invalid: int = 0
@@ -189,7 +189,7 @@ class AgentCore:
         self.waypoint: Point | None = None  # the planner's goal this step (`Router.waypoint`; None: no goal)
         self.join_until: float | None = None  # our clock: the end of the join (`update_join`; None: not started)
         self.joining: list[int] = []  # neighbours that still hold this robot as standing (`update_join`): stand
-        self.held_ids: list[int] = []  # the robots held as standing this step (sent with the plan)
+        self.held_ids: list[int] = []  # the robots held as standing this step (sent with the summary and plan)
 
     # ------------------------------------------------------------------ commands and mode
 
@@ -349,7 +349,7 @@ class AgentCore:
     def _held_at(ln: Link) -> list[Point]:
         """Where a held robot may stand, as circle centres `HELD_SPACING` apart on its newest plan (its last
         summary's mean plan, or its tracked plan when that is newer: a far robot's summaries come every
-        `comm.far_period` s, its tracked plan every control step), from where that plan began: until
+        `comm.far_period` s, its tracked plan every `comm.plan_period` s), from where that plan began: until
         `HELD_COAST` s after its connection closed (its agent died somewhere after that plan, and its robot may
         coast on until its watchdog stops it); or, for a silent robot, to the plan's end (a partitioned robot
         drives on)."""
@@ -470,22 +470,22 @@ class AgentCore:
         return joined, left
 
     def update_join(self, now: float) -> list[int]:
-        """A starting robot stands (`joining`) while a neighbour whose connection is open and whose tracked plan is
-        fresh holds it as standing (`Track.held`), for at most `JOIN_TIMEOUT` s from its first plan. That is a
-        restarted robot: until the others have its summaries, they avoid it where it died (measured on the
-        8-robot circle: about 1.4 s, with one collision when the restarted robot drove at once). Robots that
-        start together hold nobody and do not wait."""
+        """A starting robot stands (`joining`) while a neighbour whose connection is open holds it as standing
+        (`held` of its newest summary or tracked plan, when that is fresh: within `comm.max_summary_age`, or
+        `comm.plan_period` more for a far robot's throttled plans), for at most `JOIN_TIMEOUT` s from its first
+        plan. That is a restarted robot: until the others have its summaries, they avoid it where it died
+        (measured on the 8-robot circle: about 1.4 s, with one collision when the restarted robot drove at
+        once). Robots that start together hold nobody and do not wait."""
         self.joining = []
         if self.join_until is not None and now < self.join_until:
-            me, age = self.config.robot_id, self.config.comm.max_summary_age
-            self.joining = [
-                ln.id
-                for ln in self.links
-                if not ln.lost
-                and ln.track is not None
-                and me in ln.track.held
-                and now - (ln.track.t0 - ln.offset) <= age
-            ]
+            me, c = self.config.robot_id, self.config.comm
+            for ln in self.links:
+                s, tr = ln.latest, ln.track
+                newest = tr if s is None or (tr is not None and tr.t0 > s.t0) else s
+                if ln.lost or newest is None or me not in newest.held:
+                    continue
+                if now - (newest.t0 - ln.offset) <= c.max_summary_age + (c.plan_period if newest is tr else 0.0):
+                    self.joining.append(ln.id)
         return self.joining
 
     def neighbour_data(self, now: float, position: Point | None) -> tuple[NeighbourData, list[int]]:
@@ -548,6 +548,7 @@ class AgentCore:
             summ.log_unary.astype(np.float32),
             summ.log_in.reshape(len(self.state_ids), self.mpc_config.particles).astype(np.float32),
             np.array(self.state_ids, dtype=np.int64),
+            frozenset(self.held_ids),
         )
         return self.summary
 

@@ -2,15 +2,16 @@
 
 A summary is robot t's belief after one SVBP iteration: its particle trajectory positions `(M, T+1, 2)`, log phi_t
 at each particle `(M,)`, log m_{u->t} at each particle for each of its neighbours u `(K, M)` with their ids `(K,)`,
-the time of the first state `t0` (wall clock of the sender, seconds), `dt`, a sequence number and the robot id.
+the time of the first state `t0` (wall clock of the sender, seconds), `dt`, a sequence number and the robot id,
+and the ids of the robots its sender holds as standing (`held`; a restarted robot waits while it is among them).
 
 - `encode` / `decode`: summary <-> bridge message (a msgpack map; arrays travel as numpy arrays). `decode`
   validates everything and raises `SummaryError` naming what was expected and what arrived.
 - `align`: resample a neighbour's positions onto the receiver's time grid (linear interpolation, holding the
   first state before t0 and the last state past the horizon, or extrapolating the last segment's velocity).
 - `Track` / `decode_track`: a neighbour's tracked plan, its `plan` topic (`(T+1, 2)` positions from `t0`): small,
-  sent every control step to every subscriber, so a robot knows where a far robot is (whose summaries come
-  throttled) when it dies.
+  and subscribed to every `comm.plan_period` (1 s) from every robot, so a robot knows where a far robot is
+  (whose summaries come every `comm.far_period`, 2 s) when it dies.
 - `neighbour_data`: stack aligned summaries into the planner's `NeighbourData`, picking in each summary the row
   of the message from the receiver (the divide-out that forms the "all but me" product).
 
@@ -42,6 +43,7 @@ class BeliefSummary:
     log_unary: np.ndarray  # M
     log_in: np.ndarray  # K M: log m_{u->t} at t's particles, row i from neighbour_ids[i]
     neighbour_ids: np.ndarray  # K, int64
+    held: frozenset[int] = frozenset()  # the robots its sender holds as standing (as in its `plan` messages)
 
     @property
     def particles(self) -> int:
@@ -89,6 +91,7 @@ def encode(s: BeliefSummary) -> dict[str, Any]:
         "log_unary": np.ascontiguousarray(s.log_unary, dtype=np.float32),
         "log_in": np.ascontiguousarray(s.log_in, dtype=np.float32),
         "neighbour_ids": np.ascontiguousarray(s.neighbour_ids, dtype=np.int64),
+        "held": sorted(s.held),
     }
 
 
@@ -148,10 +151,15 @@ def decode_track(msg: Any, robot_id: int) -> Track:
         raise SummaryError(f"plan {who} has positions of shape {pos.shape} {pos.dtype}, expected (J, 2) floats")
     if not np.isfinite(pos).all():
         raise SummaryError(f"plan {who}: positions contain NaN or inf")
+    return Track(seq, t0, dt, pos.astype(np.float64), _held(msg, who, "plan"))
+
+
+def _held(msg: dict[str, Any], who: str, what: str) -> frozenset[int]:
+    """The optional `held` ids of a `plan` or `belief` message (absent: none)."""
     held = msg.get("held", [])
     if not isinstance(held, list | tuple) or not all(isinstance(i, int) and not isinstance(i, bool) for i in held):
-        raise SummaryError(f"plan {who}: held must be a list of robot ids (integers), got {held!r}")
-    return Track(seq, t0, dt, pos.astype(np.float64), frozenset(held))
+        raise SummaryError(f"{what} {who}: held must be a list of robot ids (integers), got {held!r}")
+    return frozenset(held)
 
 
 def decode(msg: Any, expect_particles: int | None = None) -> BeliefSummary:
@@ -206,6 +214,7 @@ def decode(msg: Any, expect_particles: int | None = None) -> BeliefSummary:
         log_unary.astype(np.float32, copy=False),
         log_in.astype(np.float32, copy=False),
         ids.astype(np.int64, copy=False),
+        _held(msg, who, "belief"),
     )
 
 

@@ -29,6 +29,7 @@ COMM = {
     "radius": float,
     "max_neighbours": int,
     "far_period": float,
+    "plan_period": float,
     "hysteresis": float,
     "rank_margin": float,
     "publish": str,

@@ -20,9 +20,9 @@ handler calls pile up (`Session.paused`).
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import itertools
 import logging
+import math
 import socket
 import time
 from collections.abc import Awaitable, Callable
@@ -55,6 +55,9 @@ class _Connection:
     tasks: set[asyncio.Task] = field(default_factory=set)
     sending: bool = False  # the reader or the writer is sending: one at a time
     writer_parked: bool = False  # the writer waits for the reader's send to finish
+    # when the writer looks again by itself (loop clock): a frame due later needs no wake-up (inf: it waits
+    # for one; -inf: it is not waiting)
+    wake_at: float = -math.inf
 
 
 class BridgeServer:
@@ -158,9 +161,12 @@ class BridgeServer:
         cache: dict[tuple[str, str], bytes | str] = {}  # one encoding per codec and spelling, shared
         count = 0
         for conn in self._conns.values():
-            if conn.session.offer(topic, msg, cache):
+            due = conn.session.offer(topic, msg, cache)
+            if due is None:
+                continue
+            if due < conn.wake_at:
                 conn.wake.set()
-                count += 1
+            count += 1
         self._published += 1
         return count
 
@@ -324,7 +330,6 @@ class BridgeServer:
 
     async def _writer(self, conn: _Connection) -> None:
         """Sends what the reader does not: subscription frames, async replies, throttled frames when due."""
-        loop = asyncio.get_running_loop()
         session = conn.session
         try:
             while True:
@@ -341,10 +346,13 @@ class BridgeServer:
                 if session.closing:
                     return
                 due = session.next_wakeup()
-                if due is None:
-                    await conn.wake.wait()
-                else:
-                    with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(conn.wake.wait(), max(0.0, due - loop.time()))
+                conn.wake_at = math.inf if due is None else due
+                try:
+                    async with asyncio.timeout_at(None if due is None else due):
+                        await conn.wake.wait()
+                except TimeoutError:
+                    pass
+                finally:
+                    conn.wake_at = -math.inf
         except ConnectionClosed:
             pass

@@ -199,14 +199,17 @@ class Session:
         """Whether the pump should stop reading from this client until replies drain or handlers finish."""
         return len(self.control) >= CONTROL_LIMIT or self.in_flight >= MAX_IN_FLIGHT
 
-    def offer(self, topic: str, msg: Any, cache: dict[tuple[str, str], bytes | str]) -> bool:
+    def offer(self, topic: str, msg: Any, cache: dict[tuple[str, str], bytes | str]) -> float | None:
         """Queue `msg` of `topic` if subscribed, dropping the oldest; `cache` shares the encodings between sessions.
+        Returns None when not subscribed, else when the subscription may next send (the clock of `frames_to_send`;
+        0 when at once): a writer that will look by then need not be woken, so a throttled subscriber costs
+        nothing per publish but the queueing.
 
         In JSON, NaN and inf go out as null; a message the JSON codec cannot encode at all reaches a JSON
         subscriber as a status warning in its place. One msgpack cannot encode raises UsageError to the publisher."""
         sub = self.subs.get(topic)
         if sub is None:
-            return False
+            return None
         key = (sub.codec.name, sub.name)
         frame = cache.get(key)
         if frame is None:
@@ -220,7 +223,7 @@ class Session:
         if len(sub.queue) == sub.queue.maxlen:
             sub.dropped += 1
         sub.queue.append(frame)
-        return True
+        return sub.next_send
 
     def finish(self, pending: Pending, result: Any = None, exc: BaseException | None = None) -> None:
         """Queue the reply to a handler that the I/O layer awaited (`exc`: what it raised)."""

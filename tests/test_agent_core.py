@@ -28,11 +28,19 @@ def make_core(**comm) -> AgentCore:
     return AgentCore(cfg)
 
 
-def summary_msg(robot: int, t0: float, at: tuple[float, float], seq: int = 1, ids=(0,)) -> dict:
-    """An encoded summary of a neighbour whose particles all sit still at `at`."""
+def summary_msg(robot: int, t0: float, at: tuple[float, float], seq: int = 1, ids=(0,), held=()) -> dict:
+    """An encoded summary of a neighbour whose particles all sit still at `at` (holding `held` as standing)."""
     pos = np.zeros((N, T + 1, 2), np.float32) + np.asarray(at, np.float32)
     s = sm.BeliefSummary(
-        robot, seq, t0, DT, pos, np.zeros(N, np.float32), np.zeros((len(ids), N), np.float32), np.array(ids)
+        robot,
+        seq,
+        t0,
+        DT,
+        pos,
+        np.zeros(N, np.float32),
+        np.zeros((len(ids), N), np.float32),
+        np.array(ids),
+        frozenset(held),
     )
     return sm.encode(s)
 
@@ -276,9 +284,9 @@ def track_msg(t0: float, at: tuple[float, float], held=(), seq: int = 1) -> dict
 
 def test_a_restarted_robot_stands_while_a_neighbour_still_holds_it():
     """A starting robot (a restarted one) stands in mode "waiting" while a neighbour whose connection is open
-    still holds it as standing (the `held` of its fresh `plan` messages), and says which; it drives once let go,
-    or after JOIN_TIMEOUT s at most. A neighbour whose connection closed, or whose plan is stale, is not waited
-    for; robots that start together hold nobody."""
+    still holds it as standing (the `held` of its newest fresh summary or `plan` message), and says which; it
+    drives once let go, or after JOIN_TIMEOUT s at most. A neighbour whose connection closed, or whose plan is
+    stale, is not waited for; robots that start together hold nobody."""
     core = make_core(require_neighbours=False)
     a, b = core.links
     assert core.accept_track(a, track_msg(10.0, (1.0, 0.5), held=[0, 2]))
@@ -308,8 +316,21 @@ def test_a_restarted_robot_stands_while_a_neighbour_still_holds_it():
     core = make_core(require_neighbours=False)
     core.accept_track(core.links[0], track_msg(10.0, (1.0, 0.5), held=[0]))
     core.links[0].lost = True  # its connection closed: not waited for
-    core.accept_track(core.links[1], track_msg(8.0, (3.0, 0.5), held=[0]))  # 2 s old: not waited for
+    # 2.5 s old: beyond max_summary_age (1 s) + plan_period (1 s), the most a far robot's plan may be
+    core.accept_track(core.links[1], track_msg(7.5, (3.0, 0.5), held=[0]))
     core.initialize(10.0, (0.0, 0.0))
+    assert core.joining == []
+
+    core = make_core(require_neighbours=False)  # a neighbourhood robot says it in every summary
+    a, b = core.links
+    core.accept(a, summary_msg(1, 10.0, (1.0, 0.5), held=[0]), 10.0)
+    core.accept_track(b, track_msg(8.5, (3.0, 0.5), held=[0]))  # a far one's throttled plan, 1.5 s old
+    core.initialize(10.0, (0.0, 0.0))
+    assert core.joining == [1, 2]
+    core.accept_track(a, track_msg(9.9, (1.0, 0.5), held=[0]))  # older than its summary: the summary counts
+    core.accept(a, summary_msg(1, 10.2, (1.0, 0.5), seq=2), 10.2)  # let go
+    core.accept(b, summary_msg(2, 10.2, (3.0, 0.5)), 10.2)  # newer than its plan, which still held it
+    core.control_step(10.25, (0.0, 0.0))
     assert core.joining == []
 
 

@@ -31,14 +31,16 @@ def _summary(m: int = 4, t: int = 3, k: int = 2, seed: int = 0) -> sm.BeliefSumm
         rng.standard_normal(m).astype(np.float32),
         rng.standard_normal((k, m)).astype(np.float32),
         np.arange(k, dtype=np.int64),
+        frozenset({3, 5}),
     )
 
 
 def test_encode_decode_round_trip():
-    """A summary survives encode -> bridge frame bytes -> decode exactly."""
+    """A summary survives encode -> bridge frame bytes -> decode exactly; one without `held` holds nobody."""
     s = _summary()
     d = sm.decode(_wire(s), expect_particles=4)
-    assert (d.robot_id, d.seq, d.t0, d.dt) == (7, 12, 1000.25, 0.25)
+    assert (d.robot_id, d.seq, d.t0, d.dt, d.held) == (7, 12, 1000.25, 0.25, {3, 5})
+    assert sm.decode({k: v for k, v in _wire(s).items() if k != "held"}).held == frozenset()
     for name in ("positions", "log_unary", "log_in", "neighbour_ids"):
         np.testing.assert_array_equal(getattr(d, name), getattr(s, name))
 
@@ -57,6 +59,8 @@ def test_encode_decode_round_trip():
         (lambda m: m.update(seq=-1), "seq must be a non-negative integer"),
         (lambda m: m.update(neighbour_ids=np.array([1, 1])), "duplicates"),
         (lambda m: m.update(positions=[[0, 0]]), "positions must be an array"),
+        (lambda m: m.update(held=[1, "2"]), "held must be a list of robot ids"),
+        (lambda m: m.update(held=3), "held must be a list of robot ids"),
     ],
 )
 def test_decode_rejects_bad_summaries(mutate, text):

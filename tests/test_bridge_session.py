@@ -87,7 +87,7 @@ def test_keep_newest_queue_throttle_and_next_wakeup():
     send(s, {"op": "subscribe", "topic": "belief", "queue_length": 2, "throttle_rate": 100, "id": 1})
     cache: dict = {}
     for i in range(5):
-        assert s.offer("belief", i, cache) is True
+        assert s.offer("belief", i, cache) == 0.0  # never sent: due at once
         cache.clear()
     assert s.subs["belief"].dropped == 3
     assert [f["msg"] for f in decoded(s.frames_to_send(10.0))] == [3]
@@ -95,6 +95,7 @@ def test_keep_newest_queue_throttle_and_next_wakeup():
     sent = s.frames_to_send(10.1)
     assert [f["msg"] for f in decoded(sent)] == [4]
     assert s.next_wakeup() is None
+    assert s.offer("belief", 5, {}) == pytest.approx(10.2)  # due when the throttle allows
     topic = ep.topics["belief"]  # the endpoint counts what all its sessions sent of each topic
     assert topic.sent_frames == 2 and topic.sent_bytes == 2 * len(sent[0])
 
@@ -118,7 +119,8 @@ def test_json_and_msgpack_subscriptions_share_one_encoding_each():
     send(sessions[2], {"op": "subscribe", "topic": "/belief"}, codec=p.JSON)
     cache: dict = {}
     msg = {"positions": np.arange(6, dtype=np.float32).reshape(3, 2), "img": np.array([1, 2, 255], np.uint8)}
-    assert all(s.offer("belief", msg, cache) for s in sessions)
+    assert all(s.offer("belief", msg, cache) is not None for s in sessions)
+    assert Session(ep).offer("belief", msg, cache) is None  # not subscribed
     assert len(cache) == 2
     (binary,), (text1,), (text2,) = (s.frames_to_send(0.0) for s in sessions)
     assert text1 is text2
