@@ -32,6 +32,7 @@ from hw.lcm_support import import_lcm
 lcm = import_lcm()  # a missing system library is named here, in one line
 
 log = logging.getLogger(__name__)
+READ_BATCH = 64  # messages handled per wake-up of the event loop at most
 
 
 class LcmMessage(Protocol):
@@ -208,9 +209,12 @@ class LcmAdapter:
             self._loop = None
 
     def _on_readable(self) -> None:
-        if self._lc is not None:
-            # handle_timeout(0) rather than handle(): a spurious wake-up must never block the loop.
-            self._lc.handle_timeout(0)
+        # handle_timeout(0) rather than handle(): a spurious wake-up must never block the loop. Everything already
+        # pending (a simulator tick publishes odometry and velocity together) in one wake-up, at most
+        # READ_BATCH, so that a flood cannot starve the loop.
+        for _ in range(READ_BATCH):
+            if self._lc is None or self._lc.handle_timeout(0) <= 0:
+                break
 
     def drain(self, max_messages: int = 100_000) -> int:
         """Handle every message already pending (synchronously, on the caller's thread); returns the count."""

@@ -48,6 +48,7 @@ log = logging.getLogger(__name__)
 
 KINEMATICS = ("omni", "differential")
 POSE_SOURCES = {"slam": SLAM_POSE, "odometry": MBOT_ODOMETRY}
+DEADMAN_MAX_SLEEP = 0.1  # s: the longest the deadman sleeps (while stopped, or with a far deadline)
 
 
 def now_utime() -> int:
@@ -65,7 +66,7 @@ class RobotConfig:
     max_angular: float = 2.0  # rad/s, limit on |wz|
     stale_pose_s: float | None = 0.5  # pose older than this stops the robot; None: drive without a pose
     command_timeout_s: float | None = 0.5  # no drive() for this long zeroes a moving robot; None: off
-    deadman_period_s: float = 0.02  # how often the deadman task checks
+    deadman_period_s: float = 0.02  # the least time between two deadman checks (`MBotInterface.deadman_delay`)
     heartbeat_hz: float = 10.0  # heartbeat rate for `steinswarm watchdog`; 0 disables
     heartbeat_channel: str = STEINSWARM_HEARTBEAT
     command_channel: str = MBOT_VEL_CMD
@@ -322,13 +323,26 @@ class MBotInterface:
             self.stop(reason)
         return reason
 
+    def deadman_delay(self) -> float:
+        """s until the deadman needs to look again: when a moving robot's pose or command would go stale, at
+        least `deadman_period_s` and at most `DEADMAN_MAX_SLEEP` (a command may start the robot meanwhile). At
+        20 commands a second the check runs about 10 times a second, not once per period."""
+        c, now = self.config, self._clock()
+        due = DEADMAN_MAX_SLEEP
+        if self.last_command != ZERO_TWIST:
+            if c.stale_pose_s is not None:
+                due = min(due, c.stale_pose_s - self.pose_age)
+            if c.command_timeout_s is not None:
+                due = min(due, self.last_command_time + c.command_timeout_s - now)
+        return max(c.deadman_period_s, due)
+
     async def _deadman_loop(self) -> None:
         while True:
             try:
                 self.check_deadman()
             except Exception:  # publishing failed: keep trying, never let the deadman die
                 log.exception("deadman check failed")
-            await asyncio.sleep(self.config.deadman_period_s)
+            await asyncio.sleep(self.deadman_delay())
 
     async def _heartbeat_loop(self) -> None:
         period = 1.0 / self.config.heartbeat_hz

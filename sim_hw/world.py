@@ -239,7 +239,8 @@ class World:
                     await asyncio.sleep(delay)
                 else:
                     try:
-                        await asyncio.wait_for(stop.wait(), timeout=delay)
+                        async with asyncio.timeout(delay):  # cheaper than wait_for: no task per tick
+                            await stop.wait()
                         break
                     except TimeoutError:
                         pass

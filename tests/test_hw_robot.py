@@ -8,12 +8,12 @@ import math
 
 import pytest
 
-from hw.channels import MBOT_VEL_CMD, STEINSWARM_HEARTBEAT
+from hw.channels import MBOT_VEL_CMD, SLAM_POSE, STEINSWARM_HEARTBEAT
 from hw.errors import CommandError, ConfigError, PoseTimeout
 from hw.kinematics import ZERO_TWIST
 from hw.lcm_adapter import LcmAdapter
-from hw.mbot_lcm_msgs import timestamp_t, twist2D_t
-from hw.robot import MBotInterface, RobotConfig
+from hw.mbot_lcm_msgs import pose2D_t, timestamp_t, twist2D_t
+from hw.robot import DEADMAN_MAX_SLEEP, MBotInterface, RobotConfig
 from hw.watchdog import WatchdogCore, run_watchdog
 from sim_hw.mbot import SimConfig, SimMBot
 from sim_hw.world import World
@@ -303,3 +303,34 @@ async def test_diagnostics_report_pose_rate_and_stop_reason(rig: Rig) -> None:
         assert d["pose_rate_hz"] == pytest.approx(10.0, rel=0.15)
         assert d["pose_age_s"] < 0.2 * UNIT
         assert d["channels"]["SLAM_POSE"]["received"] >= 5
+
+
+async def test_deadman_sleeps_until_a_command_or_pose_could_go_stale() -> None:
+    """The deadman looks again when a moving robot's command or pose would go stale (known answers on a fake
+    clock), never sooner than deadman_period_s, and at most DEADMAN_MAX_SLEEP while the robot stands."""
+    now = [100.0]
+    adapter = LcmAdapter("memq://")
+    cfg = RobotConfig(stale_pose_s=0.5, command_timeout_s=0.3, deadman_period_s=0.02)
+    try:
+        robot = await MBotInterface(adapter, cfg, clock=lambda: now[0]).start()  # no await below: its tasks wait
+        assert robot.deadman_delay() == DEADMAN_MAX_SLEEP  # standing: nothing can go stale
+        pose = pose2D_t()
+        pose.utime = 1
+        adapter.publish(SLAM_POSE, pose)
+        assert adapter.drain() == 1 and robot.pose_age == 0.0
+        robot.drive(0.2)
+        assert robot.last_command != ZERO_TWIST
+        assert robot.deadman_delay() == DEADMAN_MAX_SLEEP  # both deadlines farther than that
+        now[0] += 0.25
+        assert robot.deadman_delay() == pytest.approx(0.05)  # the command times out first (0.3 s)
+        robot.drive(0.2)  # a new command: now the pose (0.5 s) goes stale first
+        assert robot.deadman_delay() == pytest.approx(DEADMAN_MAX_SLEEP)
+        now[0] += 0.2
+        assert robot.deadman_delay() == pytest.approx(0.05)
+        now[0] += 0.049
+        assert robot.deadman_delay() == 0.02  # never sooner than deadman_period_s
+        now[0] += 0.01
+        assert robot.check_deadman() == "stale pose" and robot.deadman_delay() == DEADMAN_MAX_SLEEP
+        await robot.close()
+    finally:
+        adapter.close()
