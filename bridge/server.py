@@ -348,8 +348,11 @@ class BridgeServer:
                 due = session.next_wakeup()
                 conn.wake_at = math.inf if due is None else due
                 try:
-                    async with asyncio.timeout_at(None if due is None else due):
+                    if due is None:
                         await conn.wake.wait()
+                    else:
+                        async with asyncio.timeout_at(due):
+                            await conn.wake.wait()
                 except TimeoutError:
                     pass
                 finally:
