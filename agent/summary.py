@@ -43,7 +43,7 @@ class BeliefSummary:
     log_unary: np.ndarray  # M
     log_in: np.ndarray  # K M: log m_{u->t} at t's particles, row i from neighbour_ids[i]
     neighbour_ids: np.ndarray  # K, int64
-    held: frozenset[int] = frozenset()  # the robots its sender holds as standing (as in its `plan` messages)
+    held: frozenset[int] = frozenset()  # the robots its sender holds as standing (also in its `plan` messages)
 
     @property
     def particles(self) -> int:
