@@ -83,8 +83,8 @@ ROUTE_REACH = 0.8
 ROUTE_STANDING = 0.3
 ROUTE_NEIGHBOUR = 0.8
 # s a starting robot (a restarted one above all) stands at most while a neighbour still holds it as standing (the
-# `held` ids of its summaries and `plan` messages): that neighbour avoids it only where it died. Bounded, for a neighbour that
-# never lets go (one running other software, or one that cannot reach it).
+# `held` ids of its summaries and `plan` messages): that neighbour avoids it only where it died. Bounded, for a
+# neighbour that never lets go (one running other software, or one that cannot reach it).
 JOIN_TIMEOUT = 3.0
 
 
