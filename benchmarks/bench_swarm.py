@@ -3,12 +3,13 @@
 For each N: every robot reached its goal without collision; the control step's median (of the agents' medians) and
 worst p95; missed deadlines as a share of all control steps; CPU per agent process as a fraction of one core and
 resident memory per agent (medians over the agents, over the driving phase); belief summaries received and KB of
-summaries sent per second per robot (medians); time to goal (median, max). The load average is printed before and
-after each run: the machine may be shared.
+summaries sent per second per robot (medians); time to goal (median, max); neighbourhood joins and leaves per
+robot and second (a crowd's churn). The load average is printed before and after each run: the machine may be
+shared.
 
     PYTHONPATH=. python benchmarks/bench_swarm.py [--robots 4 8 16 32] [--timeout 90] [--out bench_swarm_out]
         [--json FILE] [--iterations I] [comm.* overrides: --radius R --max-neighbours K --far-period S
-        --hysteresis H --rank-margin M --publish iteration|step --stale-policy absent|predict]
+        --plan-period S --hysteresis H --rank-margin M --publish iteration|step --stale-policy absent|predict]
 """
 
 from __future__ import annotations
@@ -64,6 +65,12 @@ def row(n: int, result: dict) -> dict:
         "received_per_s": med("traffic", "received_per_s"),
         "sent_kB_per_s": med("traffic", "sent_kB_per_s"),
         "neighbourhood_max": max((len(a["neighbourhood"] or []) for a in agents), default=0),
+        # neighbourhood joins and leaves per robot and second (each agent's counts since its start)
+        "changes_per_s": sum((ln["joined"] or 0) + (ln["left"] or 0) for a in agents for ln in a["links"].values())
+        / max(len(agents), 1)
+        / result["duration"]
+        if result["duration"]
+        else None,
         "ttg_median": statistics.median(ttg) if ttg else None,
         "ttg_max": max(ttg) if len(ttg) == len(robots) else None,
         "duration": result["duration"],
@@ -78,8 +85,8 @@ def table(rows: list[dict]) -> str:
     lines = [
         "| robots | all reached, no collision | step ms median / worst p95 | missed deadlines | CPU per agent "
         "[core] | memory per agent [MB] | beliefs received per robot [/s] | sent per robot [KB/s] | time to goal "
-        "median / max [s] | load before / after |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "median / max [s] | neighbourhood changes per robot [/s] | load before / after |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ok = "yes" if r["ok"] else f"**no** ({r['reached']} reached, {r['collisions']} collided)"
@@ -87,7 +94,8 @@ def table(rows: list[dict]) -> str:
             f"| {r['robots']} | {ok} | {fmt(r['step_ms_median'])} / {fmt(r['step_ms_p95_worst'])} | "
             f"{r['missed']} of {r['steps']} ({fmt(r['missed_pct'], '.2f')} %) | {fmt(r['cpu_fraction'], '.3f')} | "
             f"{fmt(r['rss_mb'], '.0f')} | {fmt(r['received_per_s'])} | {fmt(r['sent_kB_per_s'], '.0f')} | "
-            f"{fmt(r['ttg_median'])} / {fmt(r['ttg_max'])} | {r['load_before']:.1f} / {r['load_after']:.1f} |"
+            f"{fmt(r['ttg_median'])} / {fmt(r['ttg_max'])} | {fmt(r['changes_per_s'])} | "
+            f"{r['load_before']:.1f} / {r['load_after']:.1f} |"
         )
     return "\n".join(lines)
 
