@@ -114,6 +114,12 @@ class Link:
     lost_at: float = math.inf  # our clock: when its connection was found closed
     near_since: float = -math.inf  # our clock: when it last joined the neighbourhood
 
+    def newest(self) -> sm.BeliefSummary | sm.Track | None:
+        """Its newer message that says where it goes: the last summary, or the tracked plan when that began later
+        (a far robot's plans come every `comm.plan_period`, its summaries every `comm.far_period`)."""
+        s, tr = self.latest, self.track
+        return tr if s is None or (tr is not None and tr.t0 > s.t0) else s
+
     def add_clock_sample(self, rtt: float, offset: float) -> None:
         """One `time` call: round trip and offset estimate; the lowest-RTT sample of the last 8 is kept, since it
         bounds the offset most tightly."""
@@ -353,11 +359,11 @@ class AgentCore:
         `HELD_COAST` s after its connection closed (its agent died somewhere after that plan, and its robot may
         coast on until its watchdog stops it); or, for a silent robot, to the plan's end (a partitioned robot
         drives on)."""
-        s, tr = ln.latest, ln.track
-        if tr is None or tr.t0 <= s.t0:
-            t0, last, at = s.t0, s.t0 + s.horizon * s.dt, s.mean_path_at
+        m = ln.newest()
+        if isinstance(m, sm.BeliefSummary):
+            t0, last, at = m.t0, m.t0 + m.horizon * m.dt, m.mean_path_at
         else:
-            t0, last, at = tr.t0, tr.t0 + (len(tr.positions) - 1) * tr.dt, tr.at
+            t0, last, at = m.t0, m.t0 + (len(m.positions) - 1) * m.dt, m.at
         if ln.lost and math.isfinite(ln.lost_at):
             end = max(ln.lost_at + ln.offset + HELD_COAST, t0)
         elif ln.lost:  # closed, time unknown
@@ -480,11 +486,10 @@ class AgentCore:
         if self.join_until is not None and now < self.join_until:
             me, c = self.config.robot_id, self.config.comm
             for ln in self.links:
-                s, tr = ln.latest, ln.track
-                newest = tr if s is None or (tr is not None and tr.t0 > s.t0) else s
-                if ln.lost or newest is None or me not in newest.held:
+                m = ln.newest()
+                if ln.lost or m is None or me not in m.held:
                     continue
-                if now - (newest.t0 - ln.offset) <= c.max_summary_age + (c.plan_period if newest is tr else 0.0):
+                if now - (m.t0 - ln.offset) <= c.max_summary_age + (c.plan_period if m is ln.track else 0.0):
                     self.joining.append(ln.id)
         return self.joining
 

@@ -20,6 +20,8 @@ import time
 
 import numpy as np
 
+from agent import summary as sm
+from benchmarks.bench_messages import make_summary
 from bridge.client import BridgeClient
 from bridge.server import BridgeServer
 
@@ -27,16 +29,7 @@ from bridge.server import BridgeServer
 def message(kind: str) -> dict:
     if kind == "plan":
         return {"t0": time.time(), "dt": 0.25, "positions": np.zeros((11, 2), np.float32), "seq": 1, "held": []}
-    return {  # a belief summary's arrays: 50 particles, horizon 10, 6 neighbours
-        "robot_id": 1,
-        "seq": 1,
-        "t0": time.time(),
-        "dt": 0.25,
-        "positions": np.zeros((50, 11, 2), np.float32),
-        "log_unary": np.zeros(50, np.float32),
-        "log_in": np.zeros((6, 50), np.float32),
-        "neighbour_ids": np.arange(6),
-    }
+    return sm.encode(make_summary(particles=50, horizon=10, k=6))  # as an agent publishes it
 
 
 async def serve(args: argparse.Namespace, ports: mp.Queue, results: mp.Queue) -> None:

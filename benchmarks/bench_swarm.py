@@ -43,6 +43,8 @@ def row(n: int, result: dict) -> dict:
     steps = sum(a["steps"] or 0 for a in agents)
     missed = sum(a["missed_deadlines"] or 0 for a in agents)
     ttg = [r["time_to_goal"] for r in robots if r["time_to_goal"] is not None]
+    # neighbourhood joins and leaves (each agent counts them from its start)
+    changes = sum((ln["joined"] or 0) + (ln["left"] or 0) for a in agents for ln in a["links"].values())
 
     def med(key: str, sub: str | None = None) -> float | None:
         vals = [(a.get(key) or {}).get(sub) if sub else a.get(key) for a in agents]
@@ -65,12 +67,7 @@ def row(n: int, result: dict) -> dict:
         "received_per_s": med("traffic", "received_per_s"),
         "sent_kB_per_s": med("traffic", "sent_kB_per_s"),
         "neighbourhood_max": max((len(a["neighbourhood"] or []) for a in agents), default=0),
-        # neighbourhood joins and leaves per robot and second (each agent's counts since its start)
-        "changes_per_s": sum((ln["joined"] or 0) + (ln["left"] or 0) for a in agents for ln in a["links"].values())
-        / max(len(agents), 1)
-        / result["duration"]
-        if result["duration"]
-        else None,
+        "changes_per_s": changes / len(agents) / result["duration"] if agents and result["duration"] else None,
         "ttg_median": statistics.median(ttg) if ttg else None,
         "ttg_max": max(ttg) if len(ttg) == len(robots) else None,
         "duration": result["duration"],
