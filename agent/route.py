@@ -128,8 +128,15 @@ class Router:
                 mask = self._masks[one] = single.signed_distance(self.centres)[..., 0] < self.clearance  # H W
             self.blocked |= mask
         gi = self._index(goal)
+        if self.blocked[gi] and len(obstacles):
+            # a goal in the grown obstacles (next to a held robot or a wall): open the disc round it out to where
+            # the cells are free, away from the nearest obstacle (its cells stay off the obstacle itself while the
+            # goal lies in the outer half of the clearance), so that the paths lead to it and it can come in sight
+            s = float(obstacles.astype(np.float64).signed_distance(np.asarray(goal, float)).min())
+            reach = self.clearance - s + self.cell
+            self.blocked &= np.hypot(*(self.centres - np.asarray(goal, float)).transpose(2, 0, 1)) > reach
         free = ~self.blocked
-        free[gi] = True  # a goal inside the grown obstacles is still where the paths lead
+        free[gi] = True  # a goal inside the obstacles themselves is still where the paths lead
         self.dist = distance_field(free, gi[0], gi[1], float(self.cell))
 
     def _clear(self, a: np.ndarray, b: np.ndarray) -> bool:

@@ -79,6 +79,26 @@ def test_a_walled_in_goal_or_start():
     assert len(path) > 2 and WALL.signed_distance(path[:1])[0, 0] >= 0.15 - 0.05
 
 
+def test_a_goal_next_to_a_held_robot_is_reached_round_it():
+    """A dead robot held along a row of circles (x = 0, y -0.2..0.2, radius 0.105: the agent's held radius) and a
+    goal 0.24 m beyond it, inside the row's grown cells: the path from the near side leads round the row to the
+    goal, no cell of it but the last few near the goal comes within the clearance of the row, and from the far
+    side the goal is in sight (before, its own cell was blocked and it never was: the robot followed waypoints)."""
+    row = Obstacles.make(circles=[((0.0, y), 0.105) for y in (-0.2, -0.1, 0.0, 0.1, 0.2)], dtype=np.float64)
+    clearance = 0.1525
+    r = Router((-1.5, 1.5, -1.5, 1.5), clearance=clearance, cell=0.05)
+    start, goal = (0.5, 0.0), (-0.24, 0.0)
+    path = r.path(row, start, goal)
+    assert len(path) > 2 and np.allclose(path[-1], goal)
+    sd = row.signed_distance(path).min(-1)
+    far = np.hypot(*(path - goal).T) > clearance - 0.135 + 0.05 + 0.05  # beyond the opened disc (to a cell)
+    assert (sd[far] >= clearance - 0.05).all() and sd.min() > 0.0
+    assert np.abs(path[:, 1]).max() > 0.2 + 0.105 + clearance - 0.05  # round an end of the row
+    w = r.waypoint(row, start, goal, reach=1.0)
+    assert w != goal and abs(w[1]) > 0.2
+    assert r.waypoint(row, (-0.6, 0.0), goal, reach=1.0) == goal  # in sight from the far side
+
+
 def test_bad_router_bounds_are_refused():
     with pytest.raises(ValueError, match="x0 < x1"):
         Router((1.0, 0.0, 0.0, 1.0), clearance=0.1)
