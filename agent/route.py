@@ -134,7 +134,7 @@ class Router:
             # goal lies in the outer half of the clearance), so that the paths lead to it and it can come in sight
             s = float(obstacles.astype(np.float64).signed_distance(np.asarray(goal, float)).min())
             reach = self.clearance - s + self.cell
-            self.blocked &= np.hypot(*(self.centres - np.asarray(goal, float)).transpose(2, 0, 1)) > reach
+            self.blocked &= np.linalg.norm(self.centres - np.asarray(goal, float), axis=-1) > reach  # H W
         free = ~self.blocked
         free[gi] = True  # a goal inside the obstacles themselves is still where the paths lead
         self.dist = distance_field(free, gi[0], gi[1], float(self.cell))
