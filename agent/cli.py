@@ -164,7 +164,7 @@ def _swarm(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from agent.faults import FaultError, parse_faults
-    from agent.launcher import in_private_netns, netns_command, run_swarms
+    from agent.launcher import in_private_netns, netns_command, run_swarms, steinswarm_command
     from agent.scene import load_swarm_scene
 
     planner, comm = swarm_settings(args)
@@ -191,12 +191,11 @@ def _swarm(args: argparse.Namespace) -> int:
         raise CommandLineError(str(exc)) from None
     if args.watchdog and not in_private_netns():  # the same command again, inside a namespace of its own
         import subprocess
-        import sys
 
         from agent.errors import AgentError
 
         try:
-            cmd = netns_command([sys.executable, "-m", "steinswarm", *args.argv])
+            cmd = netns_command(steinswarm_command(args.argv))
         except AgentError as exc:
             raise CommandLineError(str(exc)) from None
         if not args.quiet:

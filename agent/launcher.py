@@ -106,12 +106,19 @@ class Proc:
     start: tuple[float, float, float]
 
 
+def steinswarm_command(args: list[str]) -> list[str]:
+    """`python -P -m steinswarm ARGS`: `-P` keeps the working directory off the module path, so that a swarm
+    started from inside another checkout runs the code it was started with (with `PYTHONPATH` at `REPO_ROOT`)
+    rather than that checkout's."""
+    return [sys.executable, "-P", "-m", "steinswarm", *args]
+
+
 def _steinswarm(args: list[str], log_path: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
     """`python -m steinswarm ARGS` from this checkout, in a session of its own, its output in log_path."""
     env = dict(env or os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     with open(log_path, "w") as logf:
         return subprocess.Popen(
-            [sys.executable, "-m", "steinswarm", *args],
+            steinswarm_command(args),
             stdout=logf,
             stderr=subprocess.STDOUT,
             env=env,

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from agent.config import CommSettings
-from agent.launcher import respawn_agent, run_swarm
+from agent.launcher import _steinswarm, respawn_agent, run_swarm
 from agent.metrics import heading_reversals, metrics
 from agent.scene import circle_scene
 
@@ -176,3 +176,18 @@ def test_two_robot_swarm_with_the_torch_backend(tmp_path):
     result = asyncio.run(run_swarm(scene, tmp_path, planner=planner, timeout=30, progress=False, plots=False))
     _check(result, 2)
     assert all(a["step_ms_median"] < 250 for a in result["agents"])  # inside the control period
+
+
+def test_agents_run_the_launchers_code_whatever_the_working_directory(tmp_path, monkeypatch):
+    """A swarm started from inside another checkout (here a folder with a decoy `steinswarm` package) still starts
+    its agents from the launcher's own code: `python -P -m steinswarm`, the working directory off the path."""
+    decoy = tmp_path / "steinswarm"
+    decoy.mkdir()
+    (decoy / "__init__.py").write_text("")
+    (decoy / "__main__.py").write_text("print('the decoy ran')\n")
+    monkeypatch.chdir(tmp_path)
+    log = tmp_path / "out.log"
+    proc = _steinswarm(["--help"], log)
+    assert proc.wait(timeout=60) == 0
+    text = log.read_text()
+    assert "the decoy ran" not in text and "usage: steinswarm" in text, text
