@@ -37,6 +37,7 @@ from agent.monitor import Monitor
 from agent.scene import SwarmScene
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+CLOSE_TIMEOUT = 10.0  # s for the monitor's, the view's and the fault runner's connections to close at the end
 
 
 def free_ports(n: int) -> list[int]:
@@ -216,6 +217,20 @@ def netns_command(command: list[str]) -> list[str]:
         "--watchdog runs each robot's LCM bus as multicast inside a private network namespace, and this machine "
         f"refused to make one ({probe.stderr.strip() or probe.returncode}); run as root or allow user namespaces"
     )
+
+
+async def _close_within(timeout: float, runner: FaultRunner | None, view: Any, monitor: Monitor) -> None:
+    """Close the fault runner's clients, the view and the monitor, giving up after `timeout` s (saying so): a
+    connection that never finishes closing must not keep a run, or Ctrl-C, from ending."""
+    try:
+        async with asyncio.timeout(timeout):
+            if runner is not None:
+                await runner.close()
+            if view is not None:
+                await view.stop()
+            await monitor.close()
+    except TimeoutError:
+        print(f"closing the run's connections took over {timeout:g} s; left them", file=sys.stderr, flush=True)
 
 
 def stop_agents(procs: list[Proc], timeout: float = 5.0) -> None:
@@ -441,11 +456,7 @@ async def run_swarm(
         usage1 = [proc_usage(p.popen.pid) for p in procs]
         usage0 = [u if p.popen.pid == pid else None for u, p, pid in zip(usage0, procs, pids0, strict=True)]
     finally:
-        if runner is not None:
-            await runner.close()
-        if view is not None:
-            await view.stop()
-        await monitor.close()
+        await _close_within(CLOSE_TIMEOUT, runner, view, monitor)
         stop_agents(procs)
         stop_processes([p for hw in robots_hw for p in hw])
     tracks = {i: np.array(monitor.tracks[i], dtype=np.float64).reshape(-1, 3) for i in range(n)}

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from agent.config import CommSettings
-from agent.launcher import _steinswarm, respawn_agent, run_swarm
+from agent.launcher import _close_within, _steinswarm, respawn_agent, run_swarm
 from agent.metrics import heading_reversals, metrics
 from agent.scene import circle_scene
 
@@ -191,3 +191,28 @@ def test_agents_run_the_launchers_code_whatever_the_working_directory(tmp_path, 
     assert proc.wait(timeout=60) == 0
     text = log.read_text()
     assert "the decoy ran" not in text and "usage: steinswarm" in text, text
+
+
+def test_the_end_of_a_run_does_not_wait_forever_for_a_connection_to_close(capsys):
+    """A monitor whose close never returns (a stuck connection): the run's closing gives up after its timeout and
+    says so, and a quick close is simply awaited."""
+
+    class Closing:
+        def __init__(self, hang: bool) -> None:
+            self.hang, self.closed = hang, False
+
+        async def close(self) -> None:
+            if self.hang:
+                await asyncio.Event().wait()
+            self.closed = True
+
+    async def main() -> tuple[float, bool]:
+        t = asyncio.get_running_loop().time()
+        await _close_within(0.2, None, None, Closing(hang=True))
+        quick = Closing(hang=False)
+        await _close_within(0.2, None, None, quick)
+        return asyncio.get_running_loop().time() - t, quick.closed
+
+    took, closed = asyncio.run(main())
+    assert 0.2 <= took < 1.0 and closed
+    assert "closing the run's connections took over 0.2 s" in capsys.readouterr().err

@@ -239,10 +239,9 @@ class ViewServer:
             t.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
         self._tasks.clear()
-        for link in self._links.values():
-            if link.client is not None:
-                with contextlib.suppress(Exception):
-                    await link.client.close()
+        # all at once: each close may wait out its close handshake (websockets' close_timeout, 10 s)
+        clients = [link.client for link in self._links.values() if link.client is not None]
+        await asyncio.gather(*(c.close() for c in clients), return_exceptions=True)
         await self.server.stop()
 
     async def __aenter__(self) -> ViewServer:
