@@ -71,12 +71,23 @@ def _click(page, x: float, y: float) -> None:
     page.mouse.click(pt["x"], pt["y"])
 
 
+def _ctrl_c_works() -> None:
+    """In the child before exec: SIGINT at its default, so that the test's SIGINT is a Ctrl-C even where this test
+    runs with SIGINT ignored (a background job of a non-interactive shell ignores it, and exec keeps that)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_view_in_chromium_against_a_three_robot_swarm(tmp_path):
     out = tmp_path / "swarm"
     env = dict(os.environ, PYTHONPATH=str(REPO))
     cmd = [sys.executable, "-m", "steinswarm", "swarm", "--view", "--view-port", "0", "--out", str(out)]
     proc = subprocess.Popen(
-        [*cmd, "--no-plots", "--timeout", "300"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+        [*cmd, "--no-plots", "--timeout", "300"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+        preexec_fn=_ctrl_c_works,
     )
     lines: list[str] = []
     try:
@@ -157,7 +168,9 @@ def test_view_in_chromium_against_a_three_robot_swarm(tmp_path):
 
 def _serve_replay(out: Path, env: dict, port: int = 0) -> tuple[subprocess.Popen, str]:
     cmd = [sys.executable, "-m", "steinswarm", "view", "--replay", str(out), "--port", str(port)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, preexec_fn=_ctrl_c_works
+    )
     line = proc.stdout.readline()
     assert line.startswith("view: "), line + proc.stdout.read()
     return proc, line.split()[1]
