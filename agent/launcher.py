@@ -115,7 +115,7 @@ def steinswarm_command(args: list[str]) -> list[str]:
 
 
 def _steinswarm(args: list[str], log_path: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
-    """`python -m steinswarm ARGS` from this checkout, in a session of its own, its output in log_path."""
+    """`steinswarm_command(ARGS)` from this checkout, in a session of its own, its output in log_path."""
     env = dict(env or os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     with open(log_path, "w") as logf:
         return subprocess.Popen(

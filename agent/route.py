@@ -120,7 +120,8 @@ class Router:
         self.blocked = np.zeros(self.shape, bool)
         if len(self._masks) > 512:  # obstacles come and go (neighbours that creep): forget the old ones
             self._masks.clear()
-        for c, h, r in zip(*obstacles.astype(np.float64), strict=True):
+        obstacles = obstacles.astype(np.float64)
+        for c, h, r in zip(*obstacles, strict=True):
             one = (*c.tolist(), *h.tolist(), float(r))
             mask = self._masks.get(one)
             if mask is None:
@@ -132,7 +133,7 @@ class Router:
             # a goal in the grown obstacles (next to a held robot or a wall): open the disc round it out to where
             # the cells are free, away from the nearest obstacle (its cells stay off the obstacle itself while the
             # goal lies in the outer half of the clearance), so that the paths lead to it and it can come in sight
-            s = float(obstacles.astype(np.float64).signed_distance(np.asarray(goal, float)).min())
+            s = float(obstacles.signed_distance(np.asarray(goal, float)).min())
             reach = self.clearance - s + self.cell
             self.blocked &= np.linalg.norm(self.centres - np.asarray(goal, float), axis=-1) > reach  # H W
         free = ~self.blocked

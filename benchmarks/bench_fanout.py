@@ -25,11 +25,13 @@ from benchmarks.bench_messages import make_summary
 from bridge.client import BridgeClient
 from bridge.server import BridgeServer
 
+SUMMARY = make_summary(particles=50, horizon=10, k=6)  # built once: the loop pays what an agent's publish does
+
 
 def message(kind: str) -> dict:
     if kind == "plan":
         return {"t0": time.time(), "dt": 0.25, "positions": np.zeros((11, 2), np.float32), "seq": 1, "held": []}
-    return sm.encode(make_summary(particles=50, horizon=10, k=6))  # as an agent publishes it
+    return sm.encode(SUMMARY)  # as an agent publishes it: one encode per publish
 
 
 async def serve(args: argparse.Namespace, ports: mp.Queue, results: mp.Queue) -> None:
