@@ -190,6 +190,7 @@ def _swarm(args: argparse.Namespace) -> int:
     except FaultError as exc:
         raise CommandLineError(str(exc)) from None
     if args.watchdog and not in_private_netns():  # the same command again, inside a namespace of its own
+        import os
         import subprocess
 
         from agent.errors import AgentError
@@ -200,7 +201,10 @@ def _swarm(args: argparse.Namespace) -> int:
             raise CommandLineError(str(exc)) from None
         if not args.quiet:
             print("running the swarm in a private network namespace (its robots' LCM is multicast)", flush=True)
-        return subprocess.call(cmd)
+        from steinswarm.cli import PARENT_ENV
+
+        # the launcher inside ends with this one (steinswarm.cli.end_with_parent), and its agents with it
+        return subprocess.call(cmd, env=dict(os.environ, **{PARENT_ENV: str(os.getpid())}))
     return run_swarms(
         scene,
         Path(args.out),

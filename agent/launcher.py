@@ -35,6 +35,7 @@ from agent.fleet import Fleet, FleetEntry, fleet_to_toml
 from agent.metrics import GOAL_TOLERANCE, metrics, run_line, stopped_after
 from agent.monitor import Monitor
 from agent.scene import SwarmScene
+from steinswarm.cli import PARENT_ENV
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CLOSE_TIMEOUT = 10.0  # s for the monitor's, the view's and the fault runner's connections to close at the end
@@ -115,8 +116,14 @@ def steinswarm_command(args: list[str]) -> list[str]:
 
 
 def _steinswarm(args: list[str], log_path: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
-    """`steinswarm_command(ARGS)` from this checkout, in a session of its own, its output in log_path."""
-    env = dict(env or os.environ, PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    """`steinswarm_command(ARGS)` from this checkout, in a session of its own (so a Ctrl-C reaches the launcher
+    alone, which stops it), its output in log_path; it ends when this process ends, however that happens
+    (`steinswarm.cli.end_with_parent`)."""
+    env = dict(
+        env or os.environ,
+        PYTHONPATH=str(REPO_ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+        **{PARENT_ENV: str(os.getpid())},
+    )
     with open(log_path, "w") as logf:
         return subprocess.Popen(
             steinswarm_command(args),

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
 
 from steinswarm import PROTOCOL_VERSION, __version__
@@ -92,7 +94,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Set by a launcher (`steinswarm swarm`) in the environment of each process it starts: the launcher's pid.
+PARENT_ENV = "STEINSWARM_PARENT_PID"
+PR_SET_PDEATHSIG = 1  # Linux prctl option: the signal this process gets when its parent ends
+
+
+def end_with_parent() -> None:
+    """A process a launcher started (`PARENT_ENV` in its environment) ends with that launcher: Linux sends it
+    SIGTERM when its parent dies (prctl PR_SET_PDEATHSIG), so a swarm launcher killed with SIGKILL leaves no
+    agent, simulator or watchdog behind. The variable is removed, so that processes this one starts do not
+    inherit a parent that is not theirs. Where prctl is missing (not Linux), nothing changes."""
+    pid = os.environ.pop(PARENT_ENV, None)
+    if pid is None or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return
+    prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    if str(os.getppid()) != pid:  # the launcher ended before prctl took effect: no signal will come
+        raise SystemExit(f"steinswarm: the launcher (pid {pid}) that started this process has ended")
+
+
 def main(argv: list[str] | None = None) -> int:
+    end_with_parent()
     parser = build_parser()
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)  # for a command that runs itself again elsewhere

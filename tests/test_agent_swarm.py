@@ -9,15 +9,17 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from agent.config import CommSettings
-from agent.launcher import _close_within, _steinswarm, respawn_agent, run_swarm
+from agent.launcher import REPO_ROOT, _close_within, _steinswarm, respawn_agent, run_swarm, steinswarm_command
 from agent.metrics import heading_reversals, metrics
 from agent.scene import circle_scene
+from steinswarm.cli import PARENT_ENV
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -191,6 +193,63 @@ def test_agents_run_the_launchers_code_whatever_the_working_directory(tmp_path, 
     assert proc.wait(timeout=60) == 0
     text = log.read_text()
     assert "the decoy ran" not in text and "usage: steinswarm" in text, text
+
+
+def _alive(pid: int) -> bool:
+    """pid is a running process (not gone, not a zombie left for a parent that does not reap it)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's prctl")
+def test_processes_a_launcher_started_end_when_it_is_killed(tmp_path):
+    """A launcher killed with SIGKILL (no chance to stop its children) leaves nothing running: each process it
+    started with `_steinswarm` (here a real `steinswarm watchdog` on an in-process LCM bus) gets SIGTERM from the
+    kernel as its parent dies, and one started by a process that is no longer its parent does not start at all."""
+    launcher = tmp_path / "launcher.py"
+    launcher.write_text(
+        "import sys, time\n"
+        "from pathlib import Path\n"
+        "from agent.launcher import _steinswarm\n"
+        "p = _steinswarm(['watchdog', '--lcm', 'memq://', '--timeout', '0.4'], Path(sys.argv[1]))\n"
+        "print(p.pid, flush=True)\n"
+        "time.sleep(120)\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    parent = subprocess.Popen(
+        [sys.executable, str(launcher), str(tmp_path / "watchdog.log")], stdout=subprocess.PIPE, text=True, env=env
+    )
+    child = 0
+    try:
+        child = int(parent.stdout.readline())
+        deadline = time.monotonic() + 60
+        while "watchdog" not in (tmp_path / "watchdog.log").read_text() and time.monotonic() < deadline:
+            time.sleep(0.1)  # the child is up (its first log line) and past end_with_parent
+        assert _alive(child), (tmp_path / "watchdog.log").read_text()
+        parent.kill()
+        parent.wait()
+        deadline = time.monotonic() + 10
+        while _alive(child) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _alive(child), "the watchdog outlived its killed launcher"
+    finally:
+        parent.kill()
+        parent.wait()
+        parent.stdout.close()
+        if child and _alive(child):
+            os.kill(child, signal.SIGKILL)
+    # a process told its launcher is a pid that is not its parent refuses to run
+    orphan = subprocess.run(
+        steinswarm_command(["--help"]),
+        env=dict(env, **{PARENT_ENV: "1" if os.getppid() != 1 else "2"}),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert orphan.returncode != 0 and "has ended" in orphan.stderr, orphan
 
 
 def test_the_end_of_a_run_does_not_wait_forever_for_a_connection_to_close(capsys):
