@@ -34,7 +34,9 @@ from experiments.perception.problem import SHAPES, ProblemSettings, generate
 from experiments.perception.sweep import MethodSpec, evaluate, instance_seed, load_records, solve
 from runtime.svbp import SVBPOptions
 
-RESET = {"reset_every": 20, "reset_threshold": 0.01}
+# "reset": as infer first had it, re-seeded next to particles drawn by belief weight; "by importance" variants
+# override the source (and some the threshold)
+RESET = {"reset_every": 20, "reset_threshold": 0.01, "reset_source": "belief"}
 NO_RESET = {"reset_every": 0}
 VARIANTS: dict[str, dict] = {
     "default": {},  # whatever infer's defaults are when this runs (the options used are recorded)
@@ -59,6 +61,76 @@ VARIANTS: dict[str, dict] = {
         "step_size": 0.1,
         "reset_every": 10,
         "reset_threshold": 0.05,
+        "reset_source": "belief",
+    },
+    "density+reset, step 0.1, anneal 50": {"weighting": "density", "step_size": 0.1, **RESET, "anneal": 50},
+    "density+reset by importance, step 0.1": {
+        "weighting": "density",
+        "step_size": 0.1,
+        **RESET,
+        "reset_source": "importance",
+    },
+    "density+reset by importance, step 0.1, anneal 30": {
+        "weighting": "density",
+        "step_size": 0.1,
+        **RESET,
+        "reset_source": "importance",
+        "anneal": 30,
+    },
+    "density+reset by importance, step 0.1, anneal 50": {
+        "weighting": "density",
+        "step_size": 0.1,
+        **RESET,
+        "reset_source": "importance",
+        "anneal": 50,
+    },
+    "density+reset by importance at 5 %, step 0.1, anneal 50": {
+        "weighting": "density",
+        "step_size": 0.1,
+        **RESET,
+        "reset_threshold": 0.05,
+        "reset_source": "importance",
+        "anneal": 50,
+    },
+    "density+reset by importance at 5 %, step 0.1": {
+        "weighting": "density",
+        "step_size": 0.1,
+        **RESET,
+        "reset_threshold": 0.05,
+        "reset_source": "importance",
+        "anneal": 0,
+    },
+    "density+reset by importance at 5 %, step 0.1, anneal 30": {
+        "weighting": "density",
+        "step_size": 0.1,
+        **RESET,
+        "reset_threshold": 0.05,
+        "reset_source": "importance",
+        "anneal": 30,
+    },
+    "density+reset by importance at 10 %, step 0.1, anneal 50": {
+        "weighting": "density",
+        "step_size": 0.1,
+        **RESET,
+        "reset_threshold": 0.1,
+        "reset_source": "importance",
+        "anneal": 50,
+    },
+    "density+reset by importance at 5 %, step 0.1, anneal 70": {
+        "weighting": "density",
+        "step_size": 0.1,
+        **RESET,
+        "reset_threshold": 0.05,
+        "reset_source": "importance",
+        "anneal": 70,
+    },
+    "density+reset by importance at 2 %, step 0.1, anneal 50": {
+        "weighting": "density",
+        "step_size": 0.1,
+        **RESET,
+        "reset_threshold": 0.02,
+        "reset_source": "importance",
+        "anneal": 50,
     },
 }
 NODES = {"spider": 7}  # others: 8
@@ -100,11 +172,12 @@ def run(args: argparse.Namespace) -> list[dict]:
             t0 = time.perf_counter()
             gt, cached = cached_ground_truth(inst, gibbs, cache)
             halves = max(gt.diagnostics["halves_mmd2"])
+            drift = max(gt.diagnostics.get("drift_mmd2", [math.nan]))
             floor = float(np.mean(gt.diagnostics["floor_mmd2"]))
             took = "cached" if cached else f"{time.perf_counter() - t0:.1f} s"
             print(
                 f"ground truth {shape} clutter={clutter} seed#{r}: {took}, halves MMD^2 max {halves:.4f}, "
-                f"50-sample floor {floor:.4f}",
+                f"drift max {drift:.4f}, 50-sample floor {floor:.4f}",
                 file=sys.stderr,
                 flush=True,
             )
@@ -127,6 +200,7 @@ def run(args: argparse.Namespace) -> list[dict]:
                     "seconds": float(b.info["seconds"]),
                     "options": b.info["options"],
                     "gt_halves_mmd2_max": float(halves),
+                    "gt_drift_mmd2_max": float(drift),
                     "gt_floor_mmd2": floor,
                 }
                 fh.write(json.dumps(rec) + "\n")
@@ -192,10 +266,12 @@ def summarize(records: list[dict], shapes: list[str], clutter: list[int], varian
         )
     gt = {
         "halves_mmd2_max": max(r["gt_halves_mmd2_max"] for r in records),
+        "drift_mmd2_max": max(r.get("gt_drift_mmd2_max", math.nan) for r in records),
         "floor_mmd2_range": [min(r["gt_floor_mmd2"] for r in records), max(r["gt_floor_mmd2"] for r in records)],
     }
     lines.append(
-        f"\nground truth: worst per-node halves MMD^2 {gt['halves_mmd2_max']:.4f}, 50-sample floor "
+        f"\nground truth: worst per-node halves MMD^2 {gt['halves_mmd2_max']:.4f}, drift (half the sweeps against "
+        f"all) {gt['drift_mmd2_max']:.4f}, 50-sample floor "
         f"{gt['floor_mmd2_range'][0]:.4f} .. {gt['floor_mmd2_range'][1]:.4f}"
     )
     payload = {
@@ -216,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=3, help="instances per shape and clutter level (default 3)")
     p.add_argument("--seed", type=int, default=0, help="base seed (instance seeds as in steinswarm perception)")
     p.add_argument("--variants", type=_list, default=list(VARIANTS), help="comma-separated variant names")
-    p.add_argument("--gibbs-sweeps", type=int, default=300)
+    p.add_argument("--gibbs-sweeps", type=int, default=GibbsSettings.sweeps, help="default %(default)s")
     p.add_argument("--out", default="results/infer-defaults")
     p.add_argument("--cache", default=None, help="ground-truth cache folder (default OUT/gibbs)")
     args = p.parse_args(argv)

@@ -35,9 +35,10 @@ class SVBPOptions(SteinOptions):
     """SVBP's options: the shared Stein options (weighting, optimizer and its constants, bandwidth) and these.
 
     Defaults (chosen from the sweep over cluttered graphs of six shapes in docs/perception.md, "Defaults of
-    `infer`"): density-corrected messages, Adam with step 0.1, particles under 1 % of the best weight re-seeded
-    every 20 iterations. They override the shared `SteinOptions` defaults here only; the planner's `MPCConfig`
-    keeps its own (uniform weighting, step 0.01, no resets).
+    `infer`"): density-corrected messages, Adam with step 0.1, and every 20 iterations the particles under 5 % of
+    the best weight re-seeded next to particles drawn by belief over particle density (so into modes that hold
+    fewer particles than their mass). They override the shared `SteinOptions` defaults here only; the planner's
+    `MPCConfig` keeps its own (uniform weighting, step 0.05, no resets).
     """
 
     WEIGHTINGS: ClassVar[tuple[str, ...]] = msg.WEIGHTINGS
@@ -50,12 +51,20 @@ class SVBPOptions(SteinOptions):
     # Re-seed particles whose weight is below reset_threshold x the best weight next to high-weight particles
     # every reset_every iterations (0: never). The paper notes such particles "could be reset in practice".
     reset_every: int = 20
-    reset_threshold: float = 0.01
+    reset_threshold: float = 0.05
+    # where reset particles go: next to particles drawn by their belief weight ("belief"), or by belief weight
+    # over the particles' own density ("importance"), i.e. to a mode that holds fewer particles than its mass
+    reset_source: str = "importance"
+    anneal: int = 0  # iterations over which the score's weight in the Stein direction rises from 1/anneal to 1
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.reset_every < 0 or not (0 < self.reset_threshold < 1):
             raise GraphError("reset_every must be >= 0 and reset_threshold in (0, 1)")
+        if self.reset_source not in ("belief", "importance"):
+            raise GraphError(f"reset_source must be 'belief' or 'importance', got {self.reset_source!r}")
+        if isinstance(self.anneal, bool) or not isinstance(self.anneal, int) or self.anneal < 0:
+            raise GraphError(f"anneal must be an integer >= 0 (iterations), got {self.anneal!r}")
 
 
 class SVBPState(NamedTuple):
@@ -126,12 +135,19 @@ class SVBP:
 
     def step(self, state: SVBPState) -> tuple[SVBPState, dict]:
         o = self.opt
+        # resets come before a move, never after the last one: a particle re-seeded at the end would be returned
+        # where it was dropped, next to a copy of its source, without a Stein step to spread it
+        if o.reset_every and state.iteration and state.iteration % o.reset_every == 0:
+            state = self._reset(state)
         grads, log_msgs, log_belief = self.scores(state)
         check_finite(self.cg, log_belief)
         h = None if o.bandwidth == "median" else float(o.bandwidth)
+        # annealing: the score's share of the Stein direction rises linearly over the first `anneal` iterations
+        # while the kernel's repulsion keeps its full weight, so the particles spread over the modes first
+        drive = min(1.0, (state.iteration + 1) / o.anneal) if o.anneal else 1.0
         directions, bandwidths = [], []
         for x, gr in zip(state.xs, grads, strict=True):
-            d, hb = svgd_direction(x, gr, h)  # G N D
+            d, hb = svgd_direction(x, gr * drive if drive < 1.0 else gr, h)  # G N D
             directions.append(d)
             bandwidths.append(hb.reshape(-1))
         new_xs, opt_state = ascent_step(state.xs, directions, state.opt, o.optimizer, o.step_size, o.betas, o.eps)
@@ -139,13 +155,11 @@ class SVBP:
         if o.tol is not None:
             info["max_move"] = max(float((a - b).abs().max()) for a, b in zip(new_xs, state.xs, strict=True))
         lw = normalize_log_weights(log_belief)
-        state = SVBPState(new_xs, log_msgs, lw, opt_state, state.iteration + 1, state.gen)
-        if o.reset_every and state.iteration % o.reset_every == 0:
-            state = self._reset(state)
-        return state, info
+        return SVBPState(new_xs, log_msgs, lw, opt_state, state.iteration + 1, state.gen), info
 
     def _reset(self, state: SVBPState) -> SVBPState:
-        """Move particles far below the best weight next to particles drawn by weight (same node)."""
+        """Move particles far below the best weight next to particles of the same node drawn by their belief weight,
+        or (`reset_source="importance"`) by belief weight over the particles' own kernel density estimate."""
         cg = self.cg
         xs = [x.clone() for x in state.xs]
         log_msgs = state.log_msgs.clone()
@@ -154,6 +168,9 @@ class SVBP:
         dead = lw < lw.max(-1, keepdim=True).values + math.log(self.opt.reset_threshold)  # V N
         if not bool(dead.any()):
             return state
+        if self.opt.reset_source == "importance":  # belief / particle density: where particles are too few
+            lw = lw - msg.log_particle_density(cg, xs)
+            lw = lw - lw.logsumexp(-1, keepdim=True)
         src = torch.multinomial(lw.exp(), n, replacement=True, generator=state.gen)  # V N
         idx = torch.where(dead, src, torch.arange(n).expand_as(src))  # V N
         for v in range(cg.num_nodes):

@@ -15,7 +15,8 @@ from experiments.perception.problem import ProblemSettings, build_graph, generat
 from experiments.perception.sweep import instance_seed
 from runtime import infer
 
-OLD_DEFAULT = {"weighting": "belief", "step_size": 0.05, "reset_every": 0}  # infer's defaults before issue 14
+# infer's defaults before the sweep of docs/perception.md ("Defaults of `infer`")
+OLD_DEFAULT = {"weighting": "belief", "step_size": 0.05, "reset_every": 0}
 
 
 def _mmd2(inst, beliefs, kernels) -> float:
@@ -45,17 +46,20 @@ def test_default_infer_matches_the_ground_truth_on_cluttered_shapes(shape, clutt
 
 
 def test_svbp_defaults_and_the_planners_are_separate():
-    """infer's SVBP defaults changed (density, Adam 0.1, resets every 20); the planner's MPCConfig has its own."""
+    """infer's SVBP defaults changed (density, Adam 0.1, particles under 5 % of the best re-seeded every 20
+    iterations where the particles are too few for the belief, no annealing); the planner's MPCConfig has its own."""
     from runtime.mpc import MPCConfig
     from runtime.svbp import SVBPOptions
 
     o = SVBPOptions()
-    assert (o.weighting, o.optimizer, o.step_size, o.reset_every, o.reset_threshold) == (
+    assert (o.weighting, o.optimizer, o.step_size, o.reset_every, o.reset_threshold, o.reset_source, o.anneal) == (
         "density",
         "adam",
         0.1,
         20,
-        0.01,
+        0.05,
+        "importance",
+        0,
     )
     m = MPCConfig()
     assert (m.weighting, m.optimizer, m.step_size) == ("uniform", "adam", 0.05)  # its own, set from planning runs

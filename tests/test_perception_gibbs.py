@@ -63,11 +63,14 @@ def test_gaussian_chain_marginals_match_the_exact_ones():
 
 
 def test_convergence_check_flags_chains_that_have_not_mixed():
-    """After too few sweeps the uniformly started half still disagrees with the other; after enough it does not."""
+    """After too few sweeps the uniformly started half still disagrees with the other, and the chains still move
+    between half the sweeps and the end (drift); after enough sweeps neither."""
     short = sample(chain_mrf(0.5, 2.0), GibbsSettings(chains=1000, sweeps=15, block_moves=False), seed=4)
     long = sample(chain_mrf(0.5, 2.0), GibbsSettings(chains=1000, sweeps=100), seed=4)
     assert max(short.diagnostics["halves_mmd2"]) > 0.05
     assert max(long.diagnostics["halves_mmd2"]) < 0.01
+    assert max(short.diagnostics["drift_mmd2"]) > 0.004
+    assert max(long.diagnostics["drift_mmd2"]) < 0.001
 
 
 def test_mode_weights_of_a_mixture_are_reproduced():

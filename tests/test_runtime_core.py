@@ -181,14 +181,36 @@ def test_tol_stops_early():
 
 
 def test_particle_reset_moves_dead_particles_to_good_ones():
-    """reset_every re-seeds particles far below the best weight next to high-weight particles."""
+    """reset_every re-seeds particles far below the best weight next to high-weight particles, before the next move
+    (so never after the last one: one iteration has no reset, two have one)."""
     g = FactorGraph()
     g.add_node("x", 1, GaussianMixture([[0.0]], cov=0.1))
     init = torch.cat([torch.zeros(8, 1), torch.full((2, 1), 6.0)])
-    no_reset = infer(g, "svbp", num_particles=10, iterations=1, init=init_dict(init), step_size=1e-4)
-    reset = infer(g, "svbp", num_particles=10, iterations=1, init=init_dict(init), step_size=1e-4, reset_every=1)
+    kw = dict(num_particles=10, init=init_dict(init), step_size=1e-4, reset_every=1)
+    no_reset = infer(g, "svbp", iterations=2, **{**kw, "reset_every": 0})
+    last = infer(g, "svbp", iterations=1, **kw)
+    reset = infer(g, "svbp", iterations=2, **kw)
     assert float(no_reset.particles["x"].max()) > 5.0
+    assert float(last.particles["x"].max()) > 5.0
     assert float(reset.particles["x"].abs().max()) < 1.0
+
+
+def test_resets_by_importance_fill_the_mode_that_lacks_particles():
+    """A 50/50 two-mode unary with 40 particles in mode A (x = 0), 8 in mode B (x = 4) and 80 dead ones at x = 10.
+    Drawn by belief weight, the dead particles go to B in proportion to B's particles (8/48, about 13 of 80);
+    by belief over the particles' own density (`reset_source="importance"`) each of B's particles counts several
+    times more (the particles' kernel density is several times higher at A), so 36-43 of 80 go there (seeds 0-3)."""
+    g = FactorGraph()
+    g.add_node("x", 1, GaussianMixture([[0.0], [4.0]], cov=0.1))
+    init = torch.cat([torch.zeros(40, 1), torch.full((8, 1), 4.0), torch.full((80, 1), 10.0)])
+    kw = dict(num_particles=128, iterations=2, step_size=1e-4, reset_every=1, seed=0)
+    in_b = {}
+    for source in ("belief", "importance"):
+        x = infer(g, "svbp", init=init_dict(init), reset_source=source, **kw).particles["x"][:, 0]
+        assert float(x.max()) < 7.0  # every dead particle was re-seeded
+        in_b[source] = int(((x > 2.0) & (x < 7.0)).sum()) - 8
+    assert 5 <= in_b["belief"] <= 22, in_b
+    assert 28 <= in_b["importance"] <= 60, in_b
 
 
 def init_dict(x):
@@ -246,6 +268,10 @@ def test_bad_potentials_and_options_name_the_problem():
     g = _graph_2d()
     with pytest.raises(ValueError, match="num_particles must be an int >= 2, got 1"):
         infer(g, num_particles=1)
+    with pytest.raises(ValueError, match="reset_source must be 'belief' or 'importance', got 'mass'"):
+        infer(g, num_particles=5, reset_source="mass")
+    with pytest.raises(ValueError, match=r"anneal must be an integer >= 0 \(iterations\), got -1"):
+        infer(g, num_particles=5, anneal=-1)
     with pytest.raises(ValueError, match=r"init\['a'\] has shape \(4, 2\), expected \(5, 2\)"):
         infer(g, num_particles=5, init={"a": torch.zeros(4, 2)})
     with pytest.raises(ValueError, match="NaN or inf"):

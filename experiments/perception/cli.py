@@ -77,7 +77,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--reset-every", type=int, default=20, help="SVBP: re-seed particles under 1%% of the best weight (0: off)"
     )
     p.add_argument("--gibbs-chains", type=int, default=1000, help="ground-truth chains = samples per node")
-    p.add_argument("--gibbs-sweeps", type=int, default=300, help="ground-truth sweeps per chain")
+    p.add_argument("--gibbs-sweeps", type=int, default=3000, help="ground-truth sweeps per chain (default %(default)s)")
     p.add_argument("--out", default="results/perception", help="results folder (default results/perception)")
     p.add_argument("--cache", default=None, help="ground-truth cache folder (default OUT/gibbs)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the summary as JSON to FILE")

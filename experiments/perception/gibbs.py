@@ -11,9 +11,12 @@ After each sweep one neighbourhood (a node and its neighbours, in turn) is redra
 accepted on the pairwise terms: that move lets a group of robots leave a consistently misplaced joint mode, which
 single-site moves only escape after thousands of sweeps.
 
-Convergence check: the chains are split into two halves started differently (half A from the unaries, half B
-uniformly over the map); `SampleSet.diagnostics` holds the MMD^2 between the two halves per node, next to the MMD^2
-of `floor_n` samples of one half against the other (the noise level a perfect `floor_n`-particle set would reach).
+Convergence checks, in `SampleSet.diagnostics` per node: the chains are split into two halves started differently
+(half A from the unaries, half B uniformly over the map), and `halves_mmd2` is the MMD^2 between the halves;
+`drift_mmd2` is the MMD^2 between all chains at half the sweeps and at the end, which catches what the halves
+cannot: both halves equally far from a mode that takes long to fill (a group of robots consistently displaced,
+seen at 300 sweeps on an 8-robot chain at clutter 16: drift 0.06 there). Next to them, the MMD^2 of `floor_n`
+samples of one half against the other (the noise level a perfect `floor_n`-particle set would reach).
 
 Pure torch; `cached_ground_truth` is the one function that touches files (an .npz per instance).
 """
@@ -39,7 +42,9 @@ from experiments.perception.problem import Instance, PerceptionError
 @dataclass(frozen=True)
 class GibbsSettings:
     chains: int = 1000  # total; two halves of chains/2 with different starts
-    sweeps: int = 400  # every sweep updates every node once; the final state of each chain is one sample
+    # every sweep updates every node once; the final state of each chain is one sample. 300-400 sweeps left some
+    # cluttered 8-robot graphs unmixed (a displaced joint mode under-weighted; drift check below), 3000 do not
+    sweeps: int = 3000
     rw_std: float = 0.3
     p_independent: float = 0.5
     floor_n: int = 50
@@ -177,8 +182,11 @@ def _plans(mrf: MixtureMRF) -> list[_ClassPlan]:
     return plans
 
 
-def run_chains(mrf: MixtureMRF, x: torch.Tensor, sweeps: int, settings: GibbsSettings, gen: torch.Generator):
+def run_chains(
+    mrf: MixtureMRF, x: torch.Tensor, sweeps: int, settings: GibbsSettings, gen: torch.Generator, offset: int = 0
+):
     """Advance chains `x (C, V, D)` by `sweeps` sweeps; returns the final states and the acceptance rate `(V,)`.
+    `offset`: sweeps already run (where the neighbourhood moves' rotation continues).
 
     Per colour class: propose for its nodes, evaluate the unary and the incident range factors (neighbours fixed)
     at the current and proposed positions, accept per chain and node.
@@ -208,7 +216,7 @@ def run_chains(mrf: MixtureMRF, x: torch.Tensor, sweeps: int, settings: GibbsSet
             x[:, p.nodes] = torch.where(take.unsqueeze(-1), prop, cur)
             accepted[p.nodes] += take.sum(0)
         if settings.block_moves:
-            x = _block_move(mrf, x, blocks[sweep % len(blocks)], gen)
+            x = _block_move(mrf, x, blocks[(offset + sweep) % len(blocks)], gen)
     return x, accepted / (c * sweeps)
 
 
@@ -254,15 +262,20 @@ def sample(mrf: MixtureMRF, settings: GibbsSettings, seed: int = 0) -> SampleSet
     lo, hi = mrf.box
     start_a = mrf.sample_unary(half, gen)
     start_b = lo + (hi - lo) * torch.rand(start_a.shape, generator=gen, dtype=start_a.dtype)
-    x, acc = run_chains(mrf, torch.cat([start_a, start_b]), settings.sweeps, settings, gen)  # C V D
+    first = settings.sweeps // 2
+    mid, acc_a = run_chains(mrf, torch.cat([start_a, start_b]), first, settings, gen)  # C V D
+    x, acc_b = run_chains(mrf, mid, settings.sweeps - first, settings, gen, offset=first)  # C V D
+    acc = (acc_a * first + acc_b * (settings.sweeps - first)) / settings.sweeps
     v = mrf.num_nodes
     bandwidth = torch.stack([median_sq_bandwidth(x[:, i]) for i in range(v)])  # V
     halves = [mmd2_unbiased(x[:half, i], x[half:, i], bandwidth[i]) for i in range(v)]
+    drift = [mmd2_unbiased(mid[:, i], x[:, i], bandwidth[i]) for i in range(v)]
     floor = [mmd2_unbiased(x[half : half + settings.floor_n, i], x[:half, i], bandwidth[i]) for i in range(v)]
     diagnostics = {
         "settings": asdict(settings),
         "seed": int(seed),
         "halves_mmd2": halves,
+        "drift_mmd2": drift,
         "floor_mmd2": floor,
         "acceptance": acc.tolist(),
     }

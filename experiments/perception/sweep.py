@@ -61,7 +61,15 @@ def method_specs(
     `-uniform` variants use the paper's equal-weight messages, `-density` the runtime's density-corrected ones
     (proposal = the particles' kernel density), the others importance-corrected (belief) ones.
     """
-    svbp = {"optimizer": optimizer, "step_size": step_size, "reset_every": reset_every, "reset_threshold": 0.01}
+    # every option given, so that a change of infer's defaults does not change this experiment's methods
+    svbp = {
+        "optimizer": optimizer,
+        "step_size": step_size,
+        "reset_every": reset_every,
+        "reset_threshold": 0.01,
+        "reset_source": "belief",
+        "anneal": 0,
+    }
     return {
         "svbp": MethodSpec("svbp", "svbp", svbp_iterations, {**svbp, "weighting": "belief"}),
         "svbp-uniform": MethodSpec("svbp-uniform", "svbp", svbp_iterations, {**svbp, "weighting": "uniform"}),
