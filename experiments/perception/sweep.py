@@ -250,10 +250,11 @@ def run_sweep(
             t0 = time.perf_counter()
             gt, cached = cached_ground_truth(inst, cfg.gibbs, cache_dir)
             halves = max(gt.diagnostics["halves_mmd2"])
+            drift = max(gt.diagnostics.get("drift_mmd2", [math.nan]))  # caches from before the drift check lack it
             took = "cached" if cached else f"{time.perf_counter() - t0:.1f} s"
             log(
-                f"  ground truth clutter={clutter} run={run}: {took}"
-                f", halves MMD^2 max {halves:.4f}, 50-sample floor {np.mean(gt.diagnostics['floor_mmd2']):.4f}"
+                f"  ground truth clutter={clutter} run={run}: {took}, halves MMD^2 max {halves:.4f}, drift max "
+                f"{drift:.4f}, 50-sample floor {np.mean(gt.diagnostics['floor_mmd2']):.4f}"
             )
             kernels = [GroundTruthKernel(gt.node(v), gt.bandwidth[v]) for v in range(inst.num_nodes)]
             for t in group:
@@ -273,6 +274,7 @@ def run_sweep(
                     "iterations": spec.iterations,
                     "options": spec.options,
                     "gt_halves_mmd2_max": float(halves),
+                    "gt_drift_mmd2_max": float(drift),
                     "gt_floor_mmd2": float(np.mean(gt.diagnostics["floor_mmd2"])),
                 }
                 fh.write(json.dumps(rec) + "\n")
