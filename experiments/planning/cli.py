@@ -9,8 +9,9 @@ import sys
 DESCRIPTION = """\
 Simulate multi-robot planning on the paper's scenes with SVBP-MPC and the baselines, and write metrics and figures.
 
-Each run steps all robots of a scene (double integrators, acceleration clipped to 5 m/s^2, speed to 3 m/s) until
-every robot has arrived within 0.30 m and slowed down, or the time limit passes. A robot succeeds if it ends within
+Each run steps all robots of a scene (double integrators, acceleration clipped to 5 m/s^2, speed to 3 m/s: the
+paper's limits; --sim-limits changes them) until every robot has arrived within 0.30 m and slowed down, or the time
+limit passes. A robot succeeds if it ends within
 0.30 m of its goal and never collided (centre distance <= 2 x robot radius). Results are written as runs finish:
 DIR/results.json (and --json FILE), DIR/pass_rate.png, DIR/path_time.png, one DIR/traj_<scene>_<method>.png per
 scene and method (its first run), and with --animate DIR/anim_<scene>_<method>.gif.
@@ -83,6 +84,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--step-size", type=float, default=None, help="SVBP's Adam step (default 0.05)")
     p.add_argument("--time-limit", type=float, default=None, help="simulated seconds per run (default: scene's, 60)")
+    p.add_argument(
+        "--sim-limits",
+        default="5,3",
+        metavar="ACCEL,SPEED",
+        help="the simulated robots' acceleration [m/s^2] and speed [m/s] limits, the same for every method (default "
+        "5,3, the paper's; 3,2 are the planners' soft bounds)",
+    )
     p.add_argument("--out", default="results/planning", help="output folder (default results/planning)")
     p.add_argument("--json", default=None, help="also write the results JSON here")
     p.add_argument("--animate", action="store_true", help="write an animated GIF per scene and method")
@@ -123,10 +131,16 @@ def run(args: argparse.Namespace) -> int:
         raise CommandLineError(f"--obstacle-power must be in [1, 6], got {power}")
     if args.step_size is not None and not (math.isfinite(args.step_size) and args.step_size > 0):
         raise CommandLineError(f"--step-size must be a finite number > 0, got {args.step_size}")
+    try:
+        limits = tuple(float(v) for v in args.sim_limits.split(","))
+    except ValueError:
+        limits = ()
+    if len(limits) != 2 or not all(math.isfinite(v) and v > 0 for v in limits):
+        raise CommandLineError(f"--sim-limits must be ACCEL,SPEED, two numbers > 0, got {args.sim_limits!r}")
     scenes = [load_scene(s) for s in resolve(args.scene)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    results: dict = {"command": " ".join(sys.argv), "runs": []}
+    results: dict = {"command": " ".join(sys.argv), "sim_limits": {"accel": limits[0], "speed": limits[1]}, "runs": []}
 
     def save() -> None:
         text = json.dumps(results, indent=1)
@@ -174,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
                             flush=True,
                         )
 
-                rec = simulate(scene, ctrl, seed, args.time_limit, progress, record_plans=args.animate)
+                rec = simulate(scene, ctrl, seed, args.time_limit, progress, args.animate, limits)
                 summary = run_summary(scene, rec)
                 summary["wall_s"] = round(time.time() - t0, 2)
                 results["runs"].append(summary)

@@ -2,7 +2,9 @@
 robot-robot collisions and obstacle penetration, stops when every robot has arrived or at the time limit.
 
 Robots are double integrators (state [px, py, vx, vy], control = acceleration) with the paper's limits: the
-acceleration is clipped to norm 5 and the velocity to norm 3; start at rest; no noise.
+acceleration is clipped to norm 5 and the velocity to norm 3 (`simulate(limits=...)` sets others); start at rest;
+no noise. The planners' costs bound speed and acceleration more tightly (soft bounds 2 m/s and 3 m/s^2,
+`runtime.problem.CostWeights`); the metrics say how long each robot drove beyond them.
 """
 
 from __future__ import annotations
@@ -18,6 +20,10 @@ from experiments.planning.scenes import Scene
 
 MAX_ACCEL = 5.0
 MAX_SPEED = 3.0
+# the costs' soft bounds (CostWeights.max_speed, .max_control), with 2 % for the penalty's give
+SPEED_BOUND = 2.0
+ACCEL_BOUND = 3.0
+BOUND_TOLERANCE = 1.02
 SETTLE_SPEED = 0.25  # the run ends once every robot is within tolerance and slower than this
 
 
@@ -38,11 +44,13 @@ def clip_norm(x: np.ndarray, limit: float) -> np.ndarray:
     return x * np.minimum(1.0, limit / np.maximum(n, 1e-12))
 
 
-def step_double_integrator(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
-    """One simulator step with the paper's limits; exact zero-order hold where no limit is hit."""
-    u = clip_norm(u, MAX_ACCEL)
+def step_double_integrator(
+    x: np.ndarray, u: np.ndarray, dt: float, max_accel: float = MAX_ACCEL, max_speed: float = MAX_SPEED
+) -> np.ndarray:
+    """One simulator step with the limits (the paper's by default); exact zero-order hold where none is hit."""
+    u = clip_norm(u, max_accel)
     v = x[:, 2:]
-    v_new = clip_norm(v + dt * u, MAX_SPEED)
+    v_new = clip_norm(v + dt * u, max_speed)
     p_new = x[:, :2] + 0.5 * dt * (v + v_new)
     return np.concatenate([p_new, v_new], 1)
 
@@ -89,8 +97,13 @@ def simulate(
     time_limit: float | None = None,
     progress: Callable[[int, float, np.ndarray], None] | None = None,
     record_plans: bool = False,
+    limits: tuple[float, float] = (MAX_ACCEL, MAX_SPEED),
 ) -> Record:
-    """Run one episode; `progress(step, sim_time, distances)` is called every 50 steps."""
+    """Run one episode; `progress(step, sim_time, distances)` is called every 50 steps; `limits`: the robots'
+    (acceleration, speed) norms, the paper's by default."""
+    max_accel, max_speed = limits
+    if not (max_accel > 0 and max_speed > 0 and np.isfinite(max_accel) and np.isfinite(max_speed)):
+        raise ValueError(f"limits must be two finite numbers > 0 (acceleration, speed), got {limits!r}")
     r = scene.num_robots
     dt = scene.dt
     limit = scene.time_limit if time_limit is None else time_limit
@@ -114,7 +127,7 @@ def simulate(
             rec.plans.append(controller.plan())
         if u.shape != (r, 2) or not np.isfinite(u).all():
             raise RuntimeError(f"controller {controller.name} returned {u.shape} or non-finite controls")
-        x = step_double_integrator(x, u, dt)
+        x = step_double_integrator(x, u, dt, max_accel, max_speed)
         rec.states.append(x.copy())
         p = x[:, :2]
         d = np.linalg.norm(p[:, None] - p[None], axis=-1)
@@ -139,10 +152,13 @@ def simulate(
 
 def robot_metrics(scene: Scene, rec: Record) -> list[dict]:
     """Per robot: reached (within tolerance at the end, never collided), time to goal, path length, final distance,
-    minimum separation, collided, and obstacle penetration (robot body overlapping an obstacle)."""
+    minimum separation, collided, obstacle penetration (robot body overlapping an obstacle), and how it honoured
+    the costs' soft bounds: top speed and acceleration, and the time spent above 1.02 x each bound."""
     traj = rec.trajectory()  # K R 4
     goals = np.asarray(scene.goals)
     steps = np.linalg.norm(np.diff(traj[:, :, :2], axis=0), axis=-1)  # K-1 R
+    speed = np.linalg.norm(traj[:, :, 2:], axis=-1)  # K R
+    accel = np.linalg.norm(np.diff(traj[:, :, 2:], axis=0), axis=-1) / rec.dt  # K-1 R: as executed (clipped)
     final = np.linalg.norm(traj[-1, :, :2] - goals, axis=1)
     out = []
     for i in range(scene.num_robots):
@@ -157,6 +173,10 @@ def robot_metrics(scene: Scene, rec: Record) -> list[dict]:
                 "collided": bool(rec.collided[i]),
                 "min_obstacle_clearance": float(rec.min_clearance[i]),
                 "hit_obstacle": bool(rec.min_clearance[i] < scene.robot_radius),
+                "max_speed": float(speed[:, i].max()),
+                "max_accel": float(accel[:, i].max()) if len(accel) else 0.0,
+                "time_over_speed_bound": float((speed[1:, i] > BOUND_TOLERANCE * SPEED_BOUND).sum() * rec.dt),
+                "time_over_accel_bound": float((accel[:, i] > BOUND_TOLERANCE * ACCEL_BOUND).sum() * rec.dt),
             }
         )
     return out
