@@ -102,6 +102,39 @@ def test_simulator_limits_and_collision_detection():
     s = run_summary(scene, rec)
     assert [r["collided"] for r in s["robots"]] == [True, True]
     assert s["collision_events"] >= 1 and not any(r["reached"] for r in s["robots"])
+    # 3 m/s^2 from rest for 1 s (10 steps): speed 0.3 k after step k, above 1.02 x the 2 m/s bound at steps 7-10;
+    # the 3 m/s^2 bound met exactly (not above 1.02 x)
+    rb = s["robots"][0]
+    assert len(rec.step_ms) == 10 and rb["max_speed"] == pytest.approx(3.0)
+    assert rb["max_accel"] == pytest.approx(3.0)
+    assert rb["time_over_speed_bound"] == pytest.approx(0.4) and rb["time_over_accel_bound"] == 0.0
+
+
+def test_simulator_limits_can_be_set_and_bound_excess_is_timed():
+    """`limits` replaces the paper's (5, 3): a robot pushed at 100 m/s^2 from rest accelerates at the limit and
+    is held at the speed limit; the metrics time what lies above the costs' bounds (2 m/s, 3 m/s^2)."""
+
+    class Push:
+        name = "push"
+
+        def reset(self, scene, starts, goals, seed):
+            pass
+
+        def act(self, states):
+            return np.array([[100.0, 0.0], [-100.0, 0.0]])
+
+    scene = parse_scene(TINY)
+    for (accel, speed), over_speed in (((5.0, 3.0), 0.6), ((3.0, 2.0), 0.0)):
+        rec = simulate(scene, Push(), time_limit=1.0, limits=(accel, speed))
+        rb = run_summary(scene, rec)["robots"][0]
+        assert rb["max_speed"] == pytest.approx(speed)
+        assert rb["max_accel"] == pytest.approx(accel)
+        # 5 m/s^2: above 2.04 m/s from step 5 (2.5 m/s) on, 6 of 10 steps; the acceleration above 3.06 for the
+        # 6 steps until 3 m/s, then 0
+        assert rb["time_over_speed_bound"] == pytest.approx(over_speed)
+        assert rb["time_over_accel_bound"] == pytest.approx(0.6 if accel == 5.0 else 0.0)
+    with pytest.raises(ValueError, match="limits must be two finite numbers > 0"):
+        simulate(scene, Push(), time_limit=0.1, limits=(0.0, 2.0))
 
 
 def test_orca_reaches_goal_in_free_space():
@@ -170,6 +203,7 @@ def test_plan_command_end_to_end(tmp_path):
         (["--obstacle-swirl", "-1.6"], "--obstacle-swirl must be in (-pi/2, pi/2) rad"),
         (["--obstacle-weight", "nan"], "--obstacle-weight must be a finite number > 0"),
         (["--obstacle-power", "0.5"], "--obstacle-power must be in [1, 6]"),
+        (["--sim-limits", "3"], "--sim-limits must be ACCEL,SPEED"),
     ]:
         bad = subprocess.run([*cmd, *flags], env=env, capture_output=True, text=True, timeout=60, check=False)
         assert bad.returncode == 2 and message in bad.stderr, bad.stderr
