@@ -14,9 +14,10 @@ single-site moves only escape after thousands of sweeps.
 Convergence checks, in `SampleSet.diagnostics` per node: the chains are split into two halves started differently
 (half A from the unaries, half B uniformly over the map), and `halves_mmd2` is the MMD^2 between the halves;
 `drift_mmd2` is the MMD^2 between all chains at half the sweeps and at the end, which catches what the halves
-cannot: both halves equally far from a mode that takes long to fill (a group of robots consistently displaced,
-seen at 300 sweeps on an 8-robot chain at clutter 16: drift 0.06 there). Next to them, the MMD^2 of `floor_n`
-samples of one half against the other (the noise level a perfect `floor_n`-particle set would reach).
+cannot: both halves equally far from a mode that takes long to fill (a group of robots consistently displaced: on
+an 8-robot chain at clutter 16, 400 sweeps were 0.059 off 6400 at the worst node while the halves agreed within
+0.004). Next to them, the MMD^2 of `floor_n` samples of one half against the other (the noise level a perfect
+`floor_n`-particle set would reach).
 
 Pure torch; `cached_ground_truth` is the one function that touches files (an .npz per instance).
 """
