@@ -136,6 +136,11 @@ VARIANTS: dict[str, dict] = {
 NODES = {"spider": 7}  # others: 8
 
 
+def _variants(text: str) -> list[str]:
+    """One variant name, or several separated by ';' (names such as "density+reset, step 0.1" hold commas)."""
+    return [text.strip()] if text.strip() in VARIANTS else [v.strip() for v in text.split(";") if v.strip()]
+
+
 def _list(text: str) -> list[str]:
     return [v.strip() for v in text.split(",") if v.strip()]
 
@@ -291,7 +296,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clutter", type=lambda t: [int(v) for v in _list(t)], default=[8, 16], help="default 8,16")
     p.add_argument("--seeds", type=int, default=3, help="instances per shape and clutter level (default 3)")
     p.add_argument("--seed", type=int, default=0, help="base seed (instance seeds as in steinswarm perception)")
-    p.add_argument("--variants", type=_list, default=list(VARIANTS), help="comma-separated variant names")
+    p.add_argument(
+        "--variants",
+        type=_variants,
+        default=list(VARIANTS),
+        help="variant names separated by ';' (most names hold commas), or one name (default: all)",
+    )
     p.add_argument("--gibbs-sweeps", type=int, default=GibbsSettings.sweeps, help="default %(default)s")
     p.add_argument("--out", default="results/infer-defaults")
     p.add_argument("--cache", default=None, help="ground-truth cache folder (default OUT/gibbs)")
