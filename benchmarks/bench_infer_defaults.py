@@ -37,6 +37,7 @@ from runtime.svbp import SVBPOptions
 # "reset": as infer first had it, re-seeded next to particles drawn by belief weight; "by importance" variants
 # override the source (and some the threshold)
 RESET = {"reset_every": 20, "reset_threshold": 0.01, "reset_source": "belief"}
+BY_IMPORTANCE = {"weighting": "density", "step_size": 0.1, **RESET, "reset_source": "importance"}
 NO_RESET = {"reset_every": 0}
 VARIANTS: dict[str, dict] = {
     "default": {},  # whatever infer's defaults are when this runs (the options used are recorded)
@@ -64,73 +65,17 @@ VARIANTS: dict[str, dict] = {
         "reset_source": "belief",
     },
     "density+reset, step 0.1, anneal 50": {"weighting": "density", "step_size": 0.1, **RESET, "anneal": 50},
-    "density+reset by importance, step 0.1": {
-        "weighting": "density",
-        "step_size": 0.1,
-        **RESET,
-        "reset_source": "importance",
-    },
-    "density+reset by importance, step 0.1, anneal 30": {
-        "weighting": "density",
-        "step_size": 0.1,
-        **RESET,
-        "reset_source": "importance",
-        "anneal": 30,
-    },
-    "density+reset by importance, step 0.1, anneal 50": {
-        "weighting": "density",
-        "step_size": 0.1,
-        **RESET,
-        "reset_source": "importance",
-        "anneal": 50,
-    },
-    "density+reset by importance at 5 %, step 0.1, anneal 50": {
-        "weighting": "density",
-        "step_size": 0.1,
-        **RESET,
-        "reset_threshold": 0.05,
-        "reset_source": "importance",
-        "anneal": 50,
-    },
-    "density+reset by importance at 5 %, step 0.1": {
-        "weighting": "density",
-        "step_size": 0.1,
-        **RESET,
-        "reset_threshold": 0.05,
-        "reset_source": "importance",
-        "anneal": 0,
-    },
-    "density+reset by importance at 5 %, step 0.1, anneal 30": {
-        "weighting": "density",
-        "step_size": 0.1,
-        **RESET,
-        "reset_threshold": 0.05,
-        "reset_source": "importance",
-        "anneal": 30,
-    },
-    "density+reset by importance at 10 %, step 0.1, anneal 50": {
-        "weighting": "density",
-        "step_size": 0.1,
-        **RESET,
-        "reset_threshold": 0.1,
-        "reset_source": "importance",
-        "anneal": 50,
-    },
-    "density+reset by importance at 5 %, step 0.1, anneal 70": {
-        "weighting": "density",
-        "step_size": 0.1,
-        **RESET,
-        "reset_threshold": 0.05,
-        "reset_source": "importance",
-        "anneal": 70,
-    },
-    "density+reset by importance at 2 %, step 0.1, anneal 50": {
-        "weighting": "density",
-        "step_size": 0.1,
-        **RESET,
-        "reset_threshold": 0.02,
-        "reset_source": "importance",
-        "anneal": 50,
+    # re-seeded next to particles drawn by belief over particle density (runtime.svbp, reset_source)
+    "density+reset by importance, step 0.1": BY_IMPORTANCE,
+    "density+reset by importance, step 0.1, anneal 30": {**BY_IMPORTANCE, "anneal": 30},
+    "density+reset by importance, step 0.1, anneal 50": {**BY_IMPORTANCE, "anneal": 50},
+    **{
+        f"density+reset by importance at {pct:g} %, step 0.1" + (f", anneal {k}" if k else ""): {
+            **BY_IMPORTANCE,
+            "reset_threshold": pct / 100,
+            "anneal": k,
+        }
+        for pct, k in ((5, 50), (5, 0), (5, 30), (10, 50), (5, 70), (2, 50))
     },
 }
 NODES = {"spider": 7}  # others: 8

@@ -81,6 +81,21 @@ def test_missing_scene_file_is_named(tmp_path):
         load_scene(tmp_path / "missing.toml")
 
 
+class Constant:
+    """A controller that sends the same accelerations (one row per robot) at every step."""
+
+    name = "constant"
+
+    def __init__(self, controls):
+        self.controls = np.asarray(controls, dtype=np.float64)
+
+    def reset(self, scene, starts, goals, seed):
+        pass
+
+    def act(self, states):
+        return self.controls.copy()
+
+
 def test_simulator_limits_and_collision_detection():
     """The simulator clips acceleration (5) and speed (3), and flags robots whose centres come within 0.4 m."""
     x = np.array([[0.0, 0.0, 2.9, 0.0]])
@@ -88,17 +103,8 @@ def test_simulator_limits_and_collision_detection():
     assert np.linalg.norm(out[0, 2:]) == pytest.approx(3.0)
     assert out[0, 0] == pytest.approx(0.1 * (2.9 + 3.0) / 2)
 
-    class Ram:
-        name = "ram"
-
-        def reset(self, scene, starts, goals, seed):
-            pass
-
-        def act(self, states):
-            return np.array([[3.0, 0.0], [-3.0, 0.0]])
-
     scene = parse_scene(TINY.replace("[5.0, 1.5]", "[3.0, 1.0]").replace("[4.0, 1.5]", "[1.0, 1.0]"))
-    rec = simulate(scene, Ram(), time_limit=1.0)
+    rec = simulate(scene, Constant([[3.0, 0.0], [-3.0, 0.0]]), time_limit=1.0)
     s = run_summary(scene, rec)
     assert [r["collided"] for r in s["robots"]] == [True, True]
     assert s["collision_events"] >= 1 and not any(r["reached"] for r in s["robots"])
@@ -114,18 +120,10 @@ def test_simulator_limits_can_be_set_and_bound_excess_is_timed():
     """`limits` replaces the paper's (5, 3): a robot pushed at 100 m/s^2 from rest accelerates at the limit and
     is held at the speed limit; the metrics time what lies above the costs' bounds (2 m/s, 3 m/s^2)."""
 
-    class Push:
-        name = "push"
-
-        def reset(self, scene, starts, goals, seed):
-            pass
-
-        def act(self, states):
-            return np.array([[100.0, 0.0], [-100.0, 0.0]])
-
+    push = Constant([[100.0, 0.0], [-100.0, 0.0]])
     scene = parse_scene(TINY)
     for (accel, speed), over_speed in (((5.0, 3.0), 0.6), ((3.0, 2.0), 0.0)):
-        rec = simulate(scene, Push(), time_limit=1.0, limits=(accel, speed))
+        rec = simulate(scene, push, time_limit=1.0, limits=(accel, speed))
         rb = run_summary(scene, rec)["robots"][0]
         assert rb["max_speed"] == pytest.approx(speed)
         assert rb["max_accel"] == pytest.approx(accel)
@@ -134,7 +132,7 @@ def test_simulator_limits_can_be_set_and_bound_excess_is_timed():
         assert rb["time_over_speed_bound"] == pytest.approx(over_speed)
         assert rb["time_over_accel_bound"] == pytest.approx(0.6 if accel == 5.0 else 0.0)
     with pytest.raises(ValueError, match="limits must be two finite numbers > 0"):
-        simulate(scene, Push(), time_limit=0.1, limits=(0.0, 2.0))
+        simulate(scene, push, time_limit=0.1, limits=(0.0, 2.0))
 
 
 def test_orca_reaches_goal_in_free_space():
