@@ -237,6 +237,7 @@ SWARM_FLAGS = {
     "--obstacle-weight": ("planner", "obstacle_weight"),
     "--route": ("planner", "route"),
     "--reseed": ("planner", "reseed"),
+    "--make-way": ("planner", "make_way"),
 }
 
 
@@ -287,6 +288,14 @@ def add_planner_flags(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="particles per robot replaced each control step by fresh ones at a random heading and speed (ways "
         "out of a local minimum; default 0)",
+    )
+    p.add_argument(
+        "--make-way",
+        type=on_off,
+        default=None,
+        metavar="on|off",
+        help="a robot at its goal steps aside, away from a neighbour stalled near it, until that one moves on "
+        "(default on)",
     )
 
 

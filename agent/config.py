@@ -232,6 +232,10 @@ class PlannerSettings:
     # goal lies behind one, instead of straight at the goal (`agent.route`; not in the paper). Off by default: in
     # the measured scenes it helped nowhere and slowed the crossing round the box (docs/design.md)
     route: bool = field(default=False, metadata=checked(_bool))
+    # a robot at its goal steps `MAKE_WAY_STEP` aside, away from a neighbour that says it is stalled near it, and
+    # returns when that one has not been stalled for a while (`AgentCore.update_make_way`; not in the paper): a
+    # robot parked beside a gap no longer closes it to one that must pass
+    make_way: bool = field(default=True, metadata=checked(_bool))
 
     def __post_init__(self) -> None:
         _check_fields(self)

@@ -74,6 +74,21 @@ HELD_CLEARANCE = 0.15  # m between a held (standing) robot's body and ours where
 # stops it (0.4 s in the loopback swarm's --watchdog mode; the watchdog's bound is 0.5 s)
 HELD_COAST = 0.5
 HELD_SPACING = 0.1  # m between the circles along the stretch where a dead robot may stand
+# a connection that closed while the robot was still talking (within its next message's due time plus
+# HELD_PROMPT s of the newest plan's start: an agent's process dying closes its sockets at once) says when the
+# robot was last driven: the stretch then begins HELD_LEAD s before the close (clock offset, the tracker's lag)
+# instead of where that plan began, which the robot had left. A close after a silence (power or network lost:
+# found by a ping timeout) keeps the whole stretch from the plan's start.
+HELD_PROMPT = 0.5  # s
+HELD_LEAD = 0.1  # s
+# making way (`planner.make_way`, `AgentCore.update_make_way`): a robot parked at its goal steps
+# MAKE_WAY_STEP aside, away from a stalled neighbour whose position lies within MAKE_WAY_RANGE of that goal, and
+# returns MAKE_WAY_HOLD s after the last summary of a stalled neighbour near it (the passing one has moved on), or
+# after MAKE_WAY_MAX s aside (the stalled one found no way through)
+MAKE_WAY_RANGE = 1.5  # m
+MAKE_WAY_STEP = 0.4  # m: below the stall test's distance (0.5 m), so a robot aside never counts as stalled itself
+MAKE_WAY_HOLD = 3.0  # s
+MAKE_WAY_MAX = 15.0  # s
 # the route round obstacles (`agent.route`): cells whose centre comes within this of an obstacle (a held robot's
 # circle: 0.1 m is touching) are blocked; the waypoint lies at most ROUTE_REACH of the horizon's reach ahead
 ROUTE_CLEARANCE = ROBOT_RADIUS + 0.05
@@ -196,6 +211,12 @@ class AgentCore:
         self.join_until: float | None = None  # our clock: the end of the join (`update_join`; None: not started)
         self.joining: list[int] = []  # neighbours that still hold this robot as standing (`update_join`): stand
         self.held_ids: list[int] = []  # the robots held as standing this step (sent with the summary and plan)
+        self.stalled = False  # stalled short of the goal this step (`StallWatch`; sent with the summary)
+        self.aside: Point | None = None  # where this robot stands aside while it makes way (None: at its goal)
+        self.making_way_for: list[int] = []  # the stalled neighbours it makes way for (`update_make_way`)
+        self._aside_since = self._stalled_seen = -math.inf  # our clock: stepped aside; a stalled neighbour last seen
+        self._make_way_spent = False  # gave up making way (`MAKE_WAY_MAX`) while stalled neighbours stay near
+        self.has_arrived = False  # arrived at the goal since it was set
 
     # ------------------------------------------------------------------ commands and mode
 
@@ -228,6 +249,7 @@ class AgentCore:
         self.check_goal(float(x), float(y))
         self.goal = (float(x), float(y))
         self.arrived_at = None
+        self.aside, self.making_way_for, self.has_arrived, self._make_way_spent = None, [], False, False
         return self.goal
 
     def stop(self) -> None:
@@ -351,11 +373,12 @@ class AgentCore:
         2 robot radii apart), so that a goal next to a stopped robot stays reachable."""
         return max(2 * ROBOT_RADIUS + HELD_CLEARANCE - self.config.planner.obstacle_margin, 1e-3)
 
-    @staticmethod
-    def _held_at(ln: Link) -> list[Point]:
+    def _held_at(self, ln: Link) -> list[Point]:
         """Where a held robot may stand, as circle centres `HELD_SPACING` apart on its newest plan (its last
         summary's mean plan, or its tracked plan when that is newer: a far robot's summaries come every
-        `comm.far_period` s, its tracked plan every `comm.plan_period` s), from where that plan began: until
+        `comm.far_period` s, its tracked plan every `comm.plan_period` s), from where that plan began (or, when
+        its connection closed before its next message was `HELD_PROMPT` s late, from `HELD_LEAD` s before the
+        close): until
         `HELD_COAST` s after its connection closed (its agent died somewhere after that plan, and its robot may
         coast on until its watchdog stops it); or, for a silent robot, to the plan's end (a partitioned robot
         drives on)."""
@@ -365,7 +388,11 @@ class AgentCore:
         else:
             t0, last, at = m.t0, m.t0 + (len(m.positions) - 1) * m.dt, m.at
         if ln.lost and math.isfinite(ln.lost_at):
-            end = max(ln.lost_at + ln.offset + HELD_COAST, t0)
+            died = ln.lost_at + ln.offset  # its clock
+            end = max(died + HELD_COAST, t0)
+            due = max(self.mpc_config.dt, self.config.comm.plan_period)  # its next summary or plan by then
+            if died - t0 <= due + HELD_PROMPT:  # closed while it was still talking: it was about there
+                t0 = min(max(t0, died - HELD_LEAD), end)
         elif ln.lost:  # closed, time unknown
             return [tuple(at(np.array([t0]))[0].tolist())]
         else:
@@ -554,6 +581,7 @@ class AgentCore:
             summ.log_in.reshape(len(self.state_ids), self.mpc_config.particles).astype(np.float32),
             np.array(self.state_ids, dtype=np.int64),
             frozenset(self.held_ids),
+            self.stalled,
         )
         return self.summary
 
@@ -566,21 +594,76 @@ class AgentCore:
         self.update_join(now)
         c = self.mpc_config
         steps = min(max(round((now - self.t0) / c.dt), 0), c.horizon)
+        self.update_make_way(now, position)
         goal = None if self.goal is None else self._row(self._planner_goal(position, now))
-        stalled = self.stall.update(self._row(position), self._row(self.goal), now - self.t0)
+        stalled = self.stall.update(self._row(position), self._row(self.target), now - self.t0)
+        # a robot made to stand (an expected neighbour missing, one holding it while it joins) is not stalled
+        self.stalled = bool(stalled[0]) and not (self.missing_neighbours() or self.lost_near or self.joining)
         self.state = self.planner.shift(self.state, self._row(position), goal, steps, self.rng, stalled)
         self.t0 = now
         return steps
+
+    @property
+    def target(self) -> Point | None:
+        """Where the robot drives: its goal, or the spot aside while it makes way (`update_make_way`)."""
+        return self.goal if self.aside is None else self.aside
+
+    def update_make_way(self, now: float, position: Point) -> None:
+        """`planner.make_way`: a robot that has arrived at its goal (and stands within twice the goal tolerance of
+        it) while its neighbourhood holds a robot that says it is stalled (a fresh summary with `stalled`) within
+        `MAKE_WAY_RANGE` of that goal steps `MAKE_WAY_STEP` aside, straight away from the nearest such robot, to a
+        spot that is a valid goal (in the arena, clear of obstacles). It goes back `MAKE_WAY_HOLD` s after the
+        last such summary, or after `MAKE_WAY_MAX` s aside; then it makes way again only once no stalled robot
+        has been near. A parked robot beside a gap so opens it to a robot that must pass, which the costs (its
+        collision factor plus the gap's other side) would otherwise close."""
+        self.making_way_for = []
+        if not self.config.planner.make_way or self.goal is None:
+            self.aside = None
+            return
+        g = np.asarray(self.goal, dtype=np.float64)
+        parked = self.has_arrived and math.dist(position, self.goal) <= 2 * self.config.tracker.goal_tolerance
+        if self.aside is None and not parked:
+            return
+        near = []
+        for ln in self.links:
+            s = ln.latest
+            if ln.near and s is not None and s.stalled and self._stale_use(ln, now) == "fresh":
+                p = s.position_now(now + ln.offset)
+                d = float(np.hypot(*(p - g)))
+                if d <= MAKE_WAY_RANGE:
+                    near.append((d, ln.id, p))
+        if near:
+            self._stalled_seen = now
+        if self.aside is not None:
+            if now - self._stalled_seen >= MAKE_WAY_HOLD or now - self._aside_since >= MAKE_WAY_MAX:
+                self.aside, self._make_way_spent = None, bool(near)
+            else:
+                self.making_way_for = sorted(i for _, i, _ in near)
+            return
+        if not near:
+            self._make_way_spent = False
+            return
+        if self._make_way_spent:
+            return
+        d, _, p = min(near, key=lambda x: x[:2])
+        away = (g - p) / max(d, 1e-6)
+        spot = (float(g[0] + MAKE_WAY_STEP * away[0]), float(g[1] + MAKE_WAY_STEP * away[1]))
+        try:
+            self.check_goal(*spot)
+        except AgentError:
+            return  # no room there: stay
+        self.aside, self._aside_since = spot, now
+        self.making_way_for = sorted(i for _, i, _ in near)
 
     def _planner_goal(self, position: Point, now: float) -> Point:
         """The goal the planner is given this step: with `planner.route` and obstacles (the config's or held
         robots), a waypoint on the route round them and round the neighbourhood robots that stand or creep (at
         their goals: their plans span under `ROUTE_STANDING` m; the planner avoids them through the collision
-        factor as before), `agent.route`; else the goal."""
-        obs = self.planner.obstacles
-        self.waypoint = self.goal
+        factor as before), `agent.route`; else the goal (or, making way, the spot aside: `target`)."""
+        obs, target = self.planner.obstacles, self.target
+        self.waypoint = target
         if not self.config.planner.route or not len(obs):
-            return self.goal
+            return target
         standing = []
         radius = ROUTE_NEIGHBOUR * self.config.planner.collision_radius - ROUTE_CLEARANCE
         for ln in self.links:
@@ -590,11 +673,11 @@ class AgentCore:
                     standing.append((tuple(ln.latest.position_now(now + ln.offset).tolist()), radius))
         route_obs = obs.with_circles(standing)
         r = self._router
-        if r is None or not r.covers(position) or not r.covers(self.goal):
+        if r is None or not r.covers(position) or not r.covers(target):
             r = self._router = Router(self._route_bounds(position, route_obs), ROUTE_CLEARANCE)
         c = self.mpc_config
         reach = ROUTE_REACH * self.config.max_speed * c.horizon * c.dt
-        self.waypoint = r.waypoint(route_obs, position, self.goal, reach)
+        self.waypoint = r.waypoint(route_obs, position, target, reach)
         return self.waypoint
 
     def _route_bounds(self, position: Point, obs: Obstacles) -> tuple[float, float, float, float]:
@@ -622,6 +705,7 @@ class AgentCore:
         d = math.hypot(position[0] - self.goal[0], position[1] - self.goal[1])
         tol = self.config.tracker.goal_tolerance
         if d < tol:
+            self.has_arrived = True
             if self.arrived_at is None:
                 self.arrived_at = now
         elif d > 2 * tol:
@@ -635,7 +719,7 @@ class AgentCore:
         if self.missing_neighbours() or self.lost_near or self.joining:
             return None
         plan, t0 = self.plan
-        v = self.tracker.command(plan, t0, self.mpc_config.dt, now, position, self.goal)
+        v = self.tracker.command(plan, t0, self.mpc_config.dt, now, position, self.target)
         self.commands.add(v)
         return v
 
@@ -660,6 +744,9 @@ class AgentCore:
             "neighbourhood": sorted(self.near),
             "held_obstacles": [[*c, r] for c, r in self._held],
             "waypoint": None if self.waypoint is None or self.waypoint == self.goal else list(self.waypoint),
+            "stalled": self.stalled,
+            "making_way_for": self.making_way_for,  # stalled neighbours it stands aside for (at `aside`)
+            "aside": None if self.aside is None else list(self.aside),
             "neighbours": [
                 {
                     "id": ln.id,

@@ -44,6 +44,7 @@ class BeliefSummary:
     log_in: np.ndarray  # K M: log m_{u->t} at t's particles, row i from neighbour_ids[i]
     neighbour_ids: np.ndarray  # K, int64
     held: frozenset[int] = frozenset()  # the robots its sender holds as standing (also in its `plan` messages)
+    stalled: bool = False  # its sender is stalled short of its goal (robots at their goals near it make way)
 
     @property
     def particles(self) -> int:
@@ -92,6 +93,7 @@ def encode(s: BeliefSummary) -> dict[str, Any]:
         "log_in": np.ascontiguousarray(s.log_in, dtype=np.float32),
         "neighbour_ids": np.ascontiguousarray(s.neighbour_ids, dtype=np.int64),
         "held": sorted(s.held),
+        "stalled": bool(s.stalled),
     }
 
 
@@ -215,7 +217,16 @@ def decode(msg: Any, expect_particles: int | None = None) -> BeliefSummary:
         log_in.astype(np.float32, copy=False),
         ids.astype(np.int64, copy=False),
         _held(msg, who, "belief"),
+        _stalled(msg, who),
     )
+
+
+def _stalled(msg: dict[str, Any], who: str) -> bool:
+    """The optional `stalled` flag of a `belief` message (absent: False, as from a sender that predates it)."""
+    v = msg.get("stalled", False)
+    if not isinstance(v, bool):
+        raise SummaryError(f"belief {who}: stalled must be true or false, got {v!r}")
+    return v
 
 
 def align(

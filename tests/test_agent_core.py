@@ -28,8 +28,11 @@ def make_core(**comm) -> AgentCore:
     return AgentCore(cfg)
 
 
-def summary_msg(robot: int, t0: float, at: tuple[float, float], seq: int = 1, ids=(0,), held=()) -> dict:
-    """An encoded summary of a neighbour whose particles all sit still at `at` (holding `held` as standing)."""
+def summary_msg(
+    robot: int, t0: float, at: tuple[float, float], seq: int = 1, ids=(0,), held=(), stalled: bool = False
+) -> dict:
+    """An encoded summary of a neighbour whose particles all sit still at `at` (holding `held` as standing; saying
+    it is `stalled`)."""
     pos = np.zeros((N, T + 1, 2), np.float32) + np.asarray(at, np.float32)
     s = sm.BeliefSummary(
         robot,
@@ -41,6 +44,7 @@ def summary_msg(robot: int, t0: float, at: tuple[float, float], seq: int = 1, id
         np.zeros((len(ids), N), np.float32),
         np.array(ids),
         frozenset(held),
+        stalled,
     )
     return sm.encode(s)
 
@@ -505,9 +509,11 @@ def test_with_stale_policy_absent_a_robot_stands_while_a_near_neighbour_is_silen
 def test_a_robot_lost_while_far_is_held_along_its_plan_until_it_may_have_stopped():
     """A far robot's last (throttled) summary can be seconds older than its death, and a dead agent's robot coasts
     until its watchdog stops it. When its connection closes it is held as a row of circles HELD_SPACING apart
-    along that summary's mean plan, from where the summary began until HELD_COAST s after the close; each
-    circle's cost begins HELD_CLEARANCE beyond touching."""
-    from agent.core import HELD_CLEARANCE, HELD_COAST, HELD_SPACING
+    along that summary's mean plan until HELD_COAST s after the close: from HELD_LEAD s before the close when that
+    came while the robot was still talking (before its next plan was HELD_PROMPT s late: a crashed agent), else
+    from where the summary began (a close after a silence); each circle's cost begins HELD_CLEARANCE beyond
+    touching."""
+    from agent.core import HELD_CLEARANCE, HELD_COAST, HELD_LEAD, HELD_PROMPT, HELD_SPACING
 
     core = make_core(max_summary_age=1.0, radius=1.0, hysteresis=0.0)
     a = core.links[0]
@@ -524,7 +530,7 @@ def test_a_robot_lost_while_far_is_held_along_its_plan_until_it_may_have_stopped
     held = core.held_obstacles(11.5)
     centers = np.array([c for c, _ in held])
     assert a.near
-    np.testing.assert_allclose(centers[0], [3.0, 0.0], atol=1e-5)  # where its last summary began
+    np.testing.assert_allclose(centers[0], [3.0 - 0.4 * (1.0 - HELD_LEAD), 0.0], atol=1e-5)  # before the close
     coasted = min(1.0 + HELD_COAST, T * DT)  # s of its plan it may have driven (its plan ends at T dt)
     np.testing.assert_allclose(centers[-1], [3.0 - 0.4 * coasted, 0.0], atol=1e-5)
     steps = np.diff(centers[:, 0])
@@ -533,13 +539,20 @@ def test_a_robot_lost_while_far_is_held_along_its_plan_until_it_may_have_stopped
     assert all(r == pytest.approx(want) for _, r in held)
     core.set_lost(a, False, 12.0)  # back (its agent restarted)
     assert not a.lost and a.lost_at == math.inf
+    late = 10.0 + core.config.comm.plan_period + HELD_PROMPT + 0.1  # closed after a silence
+    core.set_lost(a, True, late)
+    centers = np.array([c for c, _ in core.held_obstacles(late)])
+    np.testing.assert_allclose(centers[0], [3.0, 0.0], atol=1e-5)  # where its last summary began
+    np.testing.assert_allclose(centers[-1], [3.0 - 0.4 * T * DT, 0.0], atol=1e-5)  # to its plan's end
 
 
 def test_a_robot_lost_while_far_is_held_along_its_newer_tracked_plan():
     """A far robot's summaries come throttled, its tracked plan (`plan` topic) every control step. When its
     connection closes, the newer of the two places it: here a tracked plan that began 0.75 s after the summary,
-    after the robot had turned off the summary's line. A bad or an older tracked plan is not used."""
-    from agent.core import HELD_COAST
+    after the robot had turned off the summary's line. The connection closed 0.25 s after that plan began, within
+    HELD_PROMPT steps: the robot had driven on, so the row begins HELD_LEAD s before the close. A bad or an older
+    tracked plan is not used."""
+    from agent.core import HELD_COAST, HELD_LEAD
 
     core = make_core(max_summary_age=1.0, radius=1.0, hysteresis=0.0)
     a = core.links[0]
@@ -557,7 +570,7 @@ def test_a_robot_lost_while_far_is_held_along_its_newer_tracked_plan():
     core.set_lost(a, True, 11.0)
     core.control_step(11.1, (2.2, 0.5))
     centers = np.array([c for c, _ in core.held_obstacles(11.1)])
-    np.testing.assert_allclose(centers[0], [2.7, 0.3], atol=1e-5)  # where the tracked plan began
+    np.testing.assert_allclose(centers[0], [2.7, 0.3 + 0.4 * (11.0 - HELD_LEAD - 10.75)], atol=1e-5)  # before the close
     np.testing.assert_allclose(centers[-1], [2.7, 0.3 + 0.4 * (11.0 + HELD_COAST - 10.75)], atol=1e-5)
     np.testing.assert_allclose(centers[:, 0], 2.7, atol=1e-5)  # none on the summary's older line
 
@@ -604,3 +617,116 @@ def test_a_silent_robot_is_held_along_the_whole_of_its_last_plan():
     centers = np.array([c for c, _ in core.held_obstacles(11.5)])
     np.testing.assert_allclose(centers[[0, -1]], [[0.0, 0.5], [0.0, 0.5 + 0.4 * T * DT]], atol=1e-5)
     assert np.all(np.diff(centers[:, 1]) <= HELD_SPACING + 0.01) and len(centers) >= 0.4 * T * DT / HELD_SPACING
+
+
+def _parked(**planner) -> AgentCore:
+    """A core that has arrived at its goal (1, 0) at t = 10 (one neighbour link in the neighbourhood radius)."""
+    cfg = AgentConfig(
+        robot_id=0,
+        goal=(1.0, 0.0),
+        neighbours=(Neighbour(1, "ws://127.0.0.1:1"),),
+        planner=PlannerSettings(particles=N, horizon=T, dt=DT, init_iterations=2, iterations=1, **planner),
+        tracker=TrackerSettings(goal_tolerance=0.1),
+        arena=(-3.0, 3.0, -3.0, 3.0),
+    )
+    core = AgentCore(cfg)
+    core.initialize(10.0, (1.0, 0.0))
+    core.finish_step(5.0, 10.0, (1.0, 0.0))
+    assert core.has_arrived
+    return core
+
+
+def test_a_parked_robot_makes_way_for_a_stalled_neighbour_and_returns_after_it_moved_on():
+    """planner.make_way: a robot at its goal steps MAKE_WAY_STEP straight away from a neighbour that says it is
+    stalled within MAKE_WAY_RANGE, plans and tracks towards that spot, and goes back MAKE_WAY_HOLD s after the last
+    stalled summary. A neighbour that is not stalled, or one beyond the range, moves nobody."""
+    from agent.core import MAKE_WAY_HOLD, MAKE_WAY_RANGE, MAKE_WAY_STEP
+
+    core = _parked()
+    a = core.links[0]
+    core.accept(a, summary_msg(1, 10.0, (0.2, 0.0), seq=1), 10.0)  # near, not stalled
+    core.control_step(10.25, (1.0, 0.0))
+    assert core.aside is None and core.target == core.goal
+    far = (1.0 - MAKE_WAY_RANGE - 0.1, 0.0)
+    core.accept(a, summary_msg(1, 10.3, far, seq=2, stalled=True), 10.3)  # stalled, but too far from our goal
+    core.control_step(10.5, (1.0, 0.0))
+    assert core.aside is None
+    core.accept(a, summary_msg(1, 10.6, (1.0, -0.8), seq=3, stalled=True), 10.6)  # stalled 0.8 m below our goal
+    core.control_step(10.75, (1.0, 0.0))
+    np.testing.assert_allclose(core.aside, (1.0, MAKE_WAY_STEP))  # straight away from it
+    assert core.target == core.aside and core.waypoint == core.aside  # the planner's goal
+    st = core.status(10.75, (1.0, 0.0))
+    assert st["making_way_for"] == [1] and st["aside"] == list(core.aside) and st["goal"] == [1.0, 0.0]
+    for _ in range(20):
+        core.iterate(10.75, (1.0, 0.0))
+    core.update_plan()
+    core.enabled = True
+    v = core.command(10.8, (1.0, 0.0))
+    assert v is not None and v[1] > max(0.1, abs(v[0]))  # the tracker drives towards the spot aside
+    # it moves on (no longer stalled): the robot stays aside for MAKE_WAY_HOLD s after the last step that saw it
+    # stalled (10.75)
+    core.accept(a, summary_msg(1, 11.0, (1.0, -0.5), seq=4), 11.0)
+    core.control_step(11.0, (1.0, 0.3))
+    assert core.aside is not None and core.making_way_for == []
+    core.accept(a, summary_msg(1, 10.5 + MAKE_WAY_HOLD, (1.0, -0.3), seq=5), 10.5 + MAKE_WAY_HOLD)
+    core.control_step(10.5 + MAKE_WAY_HOLD, (1.0, 0.35))
+    assert core.aside is not None
+    core.control_step(10.75 + MAKE_WAY_HOLD, (1.0, 0.35))
+    assert core.aside is None and core.target == core.goal
+
+
+def test_making_way_needs_arrival_room_and_the_option_and_ends_after_make_way_max():
+    """Only a robot that has arrived makes way; not to a spot outside the arena; not with planner.make_way off.
+    A neighbour stalled for good gets MAKE_WAY_MAX s: then the robot goes back, and makes way again only after no
+    stalled robot was near."""
+    from agent.core import MAKE_WAY_MAX
+
+    def stalled_next_to(core: AgentCore, t: float, at=(1.0, -0.8), seq: int = 1) -> None:
+        core.accept(core.links[0], summary_msg(1, t, at, seq=seq, stalled=True), t)
+        core.control_step(t + 0.1, core.aside or core.goal)
+
+    core = _parked(make_way=False)
+    stalled_next_to(core, 10.5)
+    assert core.aside is None
+    core = _parked()
+    core.set_goal(2.0, 0.0)  # a new goal: not arrived there
+    stalled_next_to(core, 10.5, at=(2.0, -0.8))
+    assert core.aside is None
+    core = _parked()
+    core.set_goal(1.0, 2.85)  # 0.05 m from the arena's usable edge (2.9): stepping away from (1, 2.05) leaves it
+    core.finish_step(5.0, 10.2, (1.0, 2.85))
+    stalled_next_to(core, 10.5, at=(1.0, 2.05))
+    assert core.aside is None and core.making_way_for == []
+    core = _parked()
+    t, seq = 10.5, 1
+    stalled_next_to(core, t)
+    assert core.aside is not None
+    while t < 10.5 + MAKE_WAY_MAX + 0.5:
+        t, seq = t + 0.25, seq + 1
+        stalled_next_to(core, t, seq=seq)
+    assert core.aside is None  # gave up: the stalled one found no way through
+    stalled_next_to(core, t + 0.25, seq=seq + 1)
+    assert core.aside is None  # and not again while it stays stalled near
+    core.accept(core.links[0], summary_msg(1, t + 0.5, (1.0, -0.8), seq=seq + 2), t + 0.5)  # it moved
+    core.control_step(t + 0.6, core.goal)
+    stalled_next_to(core, t + 0.75, seq=seq + 3)  # stalled again: the robot makes way again
+    assert core.aside is not None
+
+
+def test_a_robot_says_it_is_stalled_in_its_summary():
+    """A robot far from its goal that stood within the stall radius for the stall time says `stalled` in its
+    summary (it travels encoded; a non-boolean value is refused, naming the key); one made to stand does not."""
+    core = make_core(require_neighbours=False)
+    core.initialize(10.0, (0.0, 0.0))
+    t = 10.0
+    for _ in range(6):  # 1.5 s standing 1 m from the goal
+        t += DT
+        core.control_step(t, (0.0, 0.0))
+    assert core.stalled and core.make_summary().stalled
+    msg = sm.encode(core.summary)
+    assert msg["stalled"] is True and sm.decode(msg).stalled
+    with pytest.raises(sm.SummaryError, match="stalled must be true or false"):
+        sm.decode({**msg, "stalled": 1})
+    assert not sm.decode({k: v for k, v in msg.items() if k != "stalled"}).stalled  # an older sender: not stalled
+    core.control_step(t + DT, (0.5, 0.0))  # it moved
+    assert not core.stalled
