@@ -286,8 +286,8 @@ def add_planner_flags(p: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="particles per robot replaced each control step by fresh ones at a random heading and speed (ways "
-        "out of a local minimum; default 0)",
+        help="particles of a stalled robot replaced each control step by fresh ones at a random heading and speed "
+        "(ways out of a local minimum; default 3, 0 = never)",
     )
     p.add_argument(
         "--make-way",

@@ -225,9 +225,11 @@ class PlannerSettings:
     # rad: the obstacle cost's push turned the same way, so a robot whose goal lies behind a standing robot (or an
     # obstacle) goes round it on its right instead of stopping in front of it (`CostWeights.obstacle_swirl`)
     obstacle_swirl: float = field(default=0.0, metadata=checked(_nonneg(hi=1.5)))
-    # particles replaced each control step by fresh ones driving at a random heading and speed (the lowest-weight
-    # ones; `runtime.mpc.Planner.seed_controls`): ways out of a local minimum, e.g. behind a stopped robot
-    reseed: int = field(default=0, metadata=checked(_int_in(0, 10_000)))
+    # particles of a stalled robot (`runtime.mpc.StallWatch`: far from its goal, standing for a second) replaced
+    # each control step by fresh ones driving at a random heading and speed (the lowest-weight ones;
+    # `runtime.mpc.Planner.seed_controls`): ways out of a local minimum, e.g. behind a stopped robot, once a robot
+    # beside it has made way (`make_way`); 0: never (the paper's planner)
+    reseed: int = field(default=3, metadata=checked(_int_in(0, 10_000)))
     # plan towards a waypoint on a grid route round the obstacles (the config's and standing robots) while the
     # goal lies behind one, instead of straight at the goal (`agent.route`; not in the paper). Off by default: in
     # the measured scenes it helped nowhere and slowed the crossing round the box (docs/design.md)

@@ -596,10 +596,14 @@ class AgentCore:
         steps = min(max(round((now - self.t0) / c.dt), 0), c.horizon)
         self.update_make_way(now, position)
         goal = None if self.goal is None else self._row(self._planner_goal(position, now))
+        # a robot made to stand (stopped, an expected neighbour missing or lost, one holding it while it joins) is
+        # not stalled, and its stay begins when it may drive again
+        standing = not self.enabled or self.missing_neighbours() or self.lost_near or self.joining
+        if standing:
+            self.stall = StallWatch.of(self.mpc_config)
         stalled = self.stall.update(self._row(position), self._row(self.target), now - self.t0)
-        # a robot made to stand (an expected neighbour missing, one holding it while it joins) is not stalled
-        self.stalled = bool(stalled[0]) and not (self.missing_neighbours() or self.lost_near or self.joining)
-        self.state = self.planner.shift(self.state, self._row(position), goal, steps, self.rng, stalled)
+        self.stalled = bool(stalled[0]) and not standing
+        self.state = self.planner.shift(self.state, self._row(position), goal, steps, self.rng, [self.stalled])
         self.t0 = now
         return steps
 
