@@ -728,11 +728,11 @@ def test_a_robot_says_it_is_stalled_in_its_summary():
     with pytest.raises(sm.SummaryError, match="stalled must be true or false"):
         sm.decode({**msg, "stalled": 1})
     assert not sm.decode({k: v for k, v in msg.items() if k != "stalled"}).stalled  # an older sender: not stalled
-    core.control_step(t + DT, (0.5, 0.0))  # it moved
+    core.control_step(t + DT, (0.4, 0.0))  # it moved
     assert not core.stalled
     for k in range(2, 8):
-        core.control_step(t + k * DT, (0.5, 0.0))
+        core.control_step(t + k * DT, (0.4, 0.0))
     assert core.stalled
     core.stop()  # told to stand: not stalled
-    core.control_step(t + 8 * DT, (0.5, 0.0))
+    core.control_step(t + 8 * DT, (0.4, 0.0))
     assert not core.stalled and not core.make_summary().stalled
