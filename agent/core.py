@@ -260,7 +260,8 @@ class AgentCore:
 
     @property
     def mode(self) -> str:
-        """stopped | no goal | initializing | waiting (for an expected neighbour) | running | arrived."""
+        """stopped | no goal | initializing | waiting (for an expected neighbour) | making way (standing aside
+        for a stalled neighbour, `update_make_way`) | running | arrived."""
         if not self.enabled:
             return "stopped"
         if self.goal is None:
@@ -269,6 +270,8 @@ class AgentCore:
             return "initializing"
         if self.missing_neighbours() or self.lost_near or self.joining:
             return "waiting"
+        if self.aside is not None:
+            return "making way"
         return "arrived" if self.arrived_at is not None else "running"
 
     def missing_neighbours(self) -> list[int]:

@@ -657,6 +657,7 @@ def test_a_parked_robot_makes_way_for_a_stalled_neighbour_and_returns_after_it_m
     assert core.target == core.aside and core.waypoint == core.aside  # the planner's goal
     st = core.status(10.75, (1.0, 0.0))
     assert st["making_way_for"] == [1] and st["aside"] == list(core.aside) and st["goal"] == [1.0, 0.0]
+    assert st["mode"] == "making way"
     for _ in range(20):
         core.iterate(10.75, (1.0, 0.0))
     core.update_plan()
@@ -672,7 +673,7 @@ def test_a_parked_robot_makes_way_for_a_stalled_neighbour_and_returns_after_it_m
     core.control_step(10.5 + MAKE_WAY_HOLD, (1.0, 0.35))
     assert core.aside is not None
     core.control_step(10.75 + MAKE_WAY_HOLD, (1.0, 0.35))
-    assert core.aside is None and core.target == core.goal
+    assert core.aside is None and core.target == core.goal and core.mode == "arrived"
 
 
 def test_making_way_needs_arrival_room_and_the_option_and_ends_after_make_way_max():

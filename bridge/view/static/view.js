@@ -586,7 +586,7 @@
 
   function modeClass(mode) {
     if (mode === "replay") return "";
-    if (mode === "running" || mode === "arrived") return "ok";
+    if (mode === "running" || mode === "arrived" || mode === "making way") return "ok";
     if (mode === "stopped" || mode === "initializing" || mode === "no goal" || mode === "waiting") return "warn";
     return "bad";
   }
