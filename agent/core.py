@@ -268,11 +268,17 @@ class AgentCore:
             return "no goal"
         if self.plan is None:
             return "initializing"
-        if self.missing_neighbours() or self.lost_near or self.joining:
+        if self.held_back:
             return "waiting"
         if self.aside is not None:
             return "making way"
         return "arrived" if self.arrived_at is not None else "running"
+
+    @property
+    def held_back(self) -> bool:
+        """Made to stand by the neighbours: an expected one never heard, one lost under "absent", or one that
+        still holds this robot where it died while it joins (mode `waiting`)."""
+        return bool(self.missing_neighbours() or self.lost_near or self.joining)
 
     def missing_neighbours(self) -> list[int]:
         """Expected neighbours never heard from (no belief summary and no answer to a clock-sync call: an idle
@@ -381,10 +387,9 @@ class AgentCore:
         summary's mean plan, or its tracked plan when that is newer: a far robot's summaries come every
         `comm.far_period` s, its tracked plan every `comm.plan_period` s), from where that plan began (or, when
         its connection closed before its next message was `HELD_PROMPT` s late, from `HELD_LEAD` s before the
-        close): until
-        `HELD_COAST` s after its connection closed (its agent died somewhere after that plan, and its robot may
-        coast on until its watchdog stops it); or, for a silent robot, to the plan's end (a partitioned robot
-        drives on)."""
+        close): until `HELD_COAST` s after its connection closed (its agent died somewhere after that plan, and its
+        robot may coast on until its watchdog stops it); or, for a silent robot, to the plan's end (a partitioned
+        robot drives on)."""
         m = ln.newest()
         if isinstance(m, sm.BeliefSummary):
             t0, last, at = m.t0, m.t0 + m.horizon * m.dt, m.mean_path_at
@@ -601,7 +606,7 @@ class AgentCore:
         goal = None if self.goal is None else self._row(self._planner_goal(position, now))
         # a robot made to stand (stopped, an expected neighbour missing or lost, one holding it while it joins) is
         # not stalled, and its stay begins when it may drive again
-        standing = not self.enabled or self.missing_neighbours() or self.lost_near or self.joining
+        standing = not self.enabled or self.held_back
         if standing:
             self.stall = StallWatch.of(self.mpc_config)
         stalled = self.stall.update(self._row(position), self._row(self.target), now - self.t0)
@@ -723,7 +728,7 @@ class AgentCore:
         no goal, no plan, no pose, an expected neighbour never heard, joining)."""
         if not self.enabled or self.plan is None or position is None or self.goal is None:
             return None
-        if self.missing_neighbours() or self.lost_near or self.joining:
+        if self.held_back:
             return None
         plan, t0 = self.plan
         v = self.tracker.command(plan, t0, self.mpc_config.dt, now, position, self.target)
