@@ -644,13 +644,14 @@ class AgentCore:
                 d = float(np.hypot(*(p - g)))
                 if d <= MAKE_WAY_RANGE:
                     near.append((d, ln.id, p))
+        ids = sorted(i for _, i, _ in near)
         if near:
             self._stalled_seen = now
         if self.aside is not None:
             if now - self._stalled_seen >= MAKE_WAY_HOLD or now - self._aside_since >= MAKE_WAY_MAX:
                 self.aside, self._make_way_spent = None, bool(near)
             else:
-                self.making_way_for = sorted(i for _, i, _ in near)
+                self.making_way_for = ids
             return
         if not near:
             self._make_way_spent = False
@@ -664,8 +665,7 @@ class AgentCore:
             self.check_goal(*spot)
         except AgentError:
             return  # no room there: stay
-        self.aside, self._aside_since = spot, now
-        self.making_way_for = sorted(i for _, i, _ in near)
+        self.aside, self._aside_since, self.making_way_for = spot, now, ids
 
     def _planner_goal(self, position: Point, now: float) -> Point:
         """The goal the planner is given this step: with `planner.route` and obstacles (the config's or held
