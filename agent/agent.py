@@ -438,7 +438,10 @@ class Agent:
             for ln in self.links:  # a neighbour whose connection closed (its agent died) is known lost at once
                 client = self.clients.get(ln.id)
                 core.set_lost(ln, ln.latest is not None and (client is None or not client.connected), now)
+            blocked = core.goal_blocked_by
             core.control_step(now, self._position())
+            if core.goal_blocked_by != blocked:
+                self._log_blocked(blocked)
             every = self.config.comm.publish == "iteration"
             for i in range(c.iterations):
                 self.iterate(publish=every or i == c.iterations - 1)
@@ -449,6 +452,14 @@ class Agent:
             self._retune()
             if core.arrived_at is not None and not arrived:
                 log.info("arrived at goal")
+
+    def _log_blocked(self, before: list[int]) -> None:
+        now = self.core.goal_blocked_by
+        if now:
+            ids = ", ".join(map(str, now))
+            log.warning("goal blocked: robot(s) %s held as standing may stand on it; staying off it", ids)
+        else:
+            log.info("goal no longer blocked (robot(s) %s)", ", ".join(map(str, before)))
 
     async def _tracker_loop(self) -> None:
         period = 1.0 / self.config.tracker.rate_hz

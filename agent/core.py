@@ -214,6 +214,7 @@ class AgentCore:
         self.stalled = False  # stalled short of the goal this step (`StallWatch`; sent with the summary)
         self.aside: Point | None = None  # where this robot stands aside while it makes way (None: at its goal)
         self.making_way_for: list[int] = []  # the stalled neighbours it makes way for (`update_make_way`)
+        self.goal_blocked_by: list[int] = []  # held robots that may stand on the goal (`_blocking`)
         self._aside_since = self._stalled_seen = -math.inf  # our clock: stepped aside; a stalled neighbour last seen
         self._make_way_spent = False  # gave up making way (`MAKE_WAY_MAX`) while stalled neighbours stay near
         self.has_arrived = False  # arrived at the goal since it was set
@@ -448,9 +449,19 @@ class AgentCore:
         standing = [ln for ln in self.links if self._standing(ln, now)]
         self.held_ids = [ln.id for ln in standing]
         held = self._circles(standing)
+        self.goal_blocked_by = self._blocking(standing)
         if held != self._held:
             self._held = held
             self.planner.set_obstacles(self.obstacles.with_circles(held))
+
+    def _blocking(self, standing: list[Link]) -> list[int]:
+        """The held robots that may stand on the goal: one of the places it may stand (`_held_at`) is nearer the
+        goal than where the obstacle cost begins (touching plus `HELD_CLEARANCE`), so the planner keeps this robot
+        off its goal until that robot is heard again or moved away."""
+        if self.goal is None:
+            return []
+        g, reach = np.asarray(self.goal, dtype=np.float64), 2 * ROBOT_RADIUS + HELD_CLEARANCE
+        return [ln.id for ln in standing if np.hypot(*(np.asarray(self._held_at(ln)) - g).T).min() < reach]
 
     def _predict_window(self, s: sm.BeliefSummary) -> float:
         """s: how old a summary may get and still be extrapolated (3 x max age + its horizon)."""
@@ -492,7 +503,10 @@ class AgentCore:
                     spots = np.asarray(self._held_at(ln))  # H 2
                     d = float(np.sqrt(((spots[:, None] - ours[None]) ** 2).sum(-1).min()))
                 ln.distance = distances[ln.id] = d
-        new = select_neighbourhood(distances, self.near, c.radius, c.hysteresis, c.max_neighbours, c.rank_margin)
+        standing = [ln.id for ln, held in zip(known, holds, strict=True) if held]  # obstacles: no place of the k
+        new = select_neighbourhood(
+            distances, self.near, c.radius, c.hysteresis, c.max_neighbours, c.rank_margin, uncounted=standing
+        )
         joined, left = changes(self.near, new)
         self.near = new
         # under "absent" a robot does not drive on blind next to a silent one: it waits until it is heard again
@@ -759,6 +773,7 @@ class AgentCore:
             "stalled": self.stalled,
             "making_way_for": self.making_way_for,  # stalled neighbours it stands aside for (at `aside`)
             "aside": None if self.aside is None else list(self.aside),
+            "goal_blocked_by": self.goal_blocked_by,  # held robots that may stand on the goal (it stays off it)
             "neighbours": [
                 {
                     "id": ln.id,

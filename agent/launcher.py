@@ -289,6 +289,7 @@ def agent_report(i: int, first: dict[str, Any], last: dict[str, Any], usage: tup
         "clock_offsets_s": {nb["id"]: nb["clock_offset_s"] for nb in nbs},
         "invalid_beliefs": sum(nb["invalid"] for nb in nbs),
         "neighbourhood": last.get("neighbourhood"),
+        "goal_blocked_by": last.get("goal_blocked_by", []),  # at the end: held robots that may stand on its goal
         "links": {nb["id"]: {"joined": nb.get("joined"), "left": nb.get("left"), "near": nb.get("near")} for nb in nbs},
     }
     a, b = first.get("traffic"), last.get("traffic")

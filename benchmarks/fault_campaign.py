@@ -10,13 +10,14 @@ Rows (T in s after the start; robot 1 is the one hit):
 - clock skew: `--clock-skew 1=0.5` (robot 1's clock 0.5 s ahead the whole run);
 - slow client: `--slow-client` (a subscriber that never reads, on every robot).
 
-Per row: runs, robots reached (of those not killed for good), robot-runs with a collision, the smallest centre
-distance, missed control deadlines, the time to rejoin (every other robot has a summary of the restarted or
-partitioned robot from after its restart / the partition's end; from the restarted agent's bridge answering),
-the restarted agent's time from process start to driving (resumed), how many restarted robots then stood
-joining (a neighbour did not plan with them yet) and until when after the restart, with `--watchdog` the time
-from a kill until the killed robot stood (its watchdog zeroed the latched command), and the largest resident
-memory of any agent.
+Per row: runs, robots reached (of those not killed for good; "goal blocked": how many of those that did not reach
+ended with their goal blocked by a held robot, `goal_blocked_by` in the agent's status), robot-runs with a
+collision, the smallest centre distance, missed control deadlines, the time to rejoin (every other robot has a
+summary of the restarted or partitioned robot from after its restart / the partition's end; from the restarted
+agent's bridge answering), the restarted agent's time from process start to driving (resumed), how many restarted
+robots then stood joining (a neighbour did not plan with them yet) and until when after the restart, with
+`--watchdog` the time from a kill until the killed robot stood (its watchdog zeroed the latched command), and the
+largest resident memory of any agent.
 
     PYTHONPATH=. python benchmarks/fault_campaign.py [--seeds 5] [--rows none kill-restart ...]
         [--scenes crossing circle8] [--out fault_campaign_out] [--json FILE] [--reseed N] [--swirl RAD]
@@ -67,10 +68,17 @@ def summarize(results: list[dict]) -> dict:
     stopped = [e["stopped_s"] for e in events if e.get("stopped_s") is not None]
     restarts = [e for e in events if e["fault"] == "kill" and e.get("end") is not None]
     joining = [e["joining_until"] for e in restarts if e.get("joining_until") is not None]
+    # robots short of their goals whose agent ended with the goal blocked by a held robot (`goal_blocked_by`)
+    blocked = sum(
+        not r["reached"] and r.get("expected", True) and bool(a.get("goal_blocked_by"))
+        for res in results
+        for r, a in zip(res["robots"], res["agents"], strict=True)
+    )
     return {
         "runs": len(results),
         "reached": sum(r["reached"] for r in expected),
         "expected": len(expected),
+        "blocked": blocked,
         "collisions": sum(r["collided"] for r in robots),
         "min_separation": min(r["min_separation"] for r in robots),
         "missed": sum(a["missed_deadlines"] or 0 for a in agents),
@@ -97,8 +105,9 @@ def table_line(scene: str, row: str, s: dict) -> str:
         else f"{s['rejoined']}: {f(s['rejoin_s_median'], '.2f')} / {f(s['rejoin_s_max'], '.2f')} s"
     )
     joining = "-" if s["joining"] is None else f"{s['joining']}, until {f(s['joining_until_s_max'], '.1f')}"
+    blocked = f" ({s['blocked']} goal blocked)" if s["blocked"] else ""
     return (
-        f"| {scene} | {row} | {s['runs']} | {s['reached']} / {s['expected']} | {s['collisions']} | "
+        f"| {scene} | {row} | {s['runs']} | {s['reached']} / {s['expected']}{blocked} | {s['collisions']} | "
         f"{s['min_separation']:.2f} m | {s['missed']} of {s['steps']} | {rejoin} | "
         f"{f(s['restart_to_driving_s'], '.1f')} | {joining} | {f(s['stopped_s_max'], '.2f')} | "
         f"{f(s['max_rss_mb'], '.0f')} MB |"

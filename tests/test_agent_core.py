@@ -459,6 +459,40 @@ def test_a_silent_or_lost_neighbour_is_held_as_a_standing_robot():
     assert core.held_obstacles(11.5) == [] and core.select_neighbours(11.5, (0.0, 0.0))[0] == []
 
 
+def test_a_held_robot_takes_no_place_of_the_nearest_k():
+    """With comm.max_neighbours = 1, a dead neighbour (connection closed, held as standing, an obstacle) that is
+    nearer than a living one does not push the living one out of the collision factor."""
+    core = make_core(max_summary_age=1.0, max_neighbours=1)
+    a, b = core.links
+    core.accept(a, summary_msg(1, 10.0, (0.5, 0.0)), 10.0)
+    core.accept(b, summary_msg(2, 10.0, (1.5, 0.0)), 10.0)
+    core.update_neighbourhood(10.1, (0.0, 0.0))
+    assert core.near == {1}  # the nearest one alone
+    a.lost = True
+    core.update_neighbourhood(10.2, (0.0, 0.0))
+    assert core.near == {1, 2}
+    assert [s.robot_id for s in core.select_neighbours(10.2, (0.0, 0.0))[0]] == [2]
+    assert core.held_obstacles(10.2) == [((0.5, 0.0), core.held_radius)]
+
+
+def test_a_goal_that_a_held_robot_may_stand_on_is_reported_blocked():
+    """goal_blocked_by: the held robots that may stand nearer the goal (1, 0) than where their obstacle cost
+    begins (touching, 2 robot radii, plus 0.15 m); cleared when the robot is heard again or the goal moves."""
+    core = make_core(max_summary_age=1.0)
+    a, b = core.links
+    core.accept(a, summary_msg(1, 10.0, (1.3, 0.0)), 10.0)  # 0.30 m from the goal: within 0.355 m
+    core.accept(b, summary_msg(2, 10.0, (1.0, 0.4)), 10.0)  # 0.40 m: outside
+    core.initialize(10.0, (0.0, 0.0))
+    core.control_step(10.2, (0.0, 0.0))
+    assert core.goal_blocked_by == []  # both heard: nobody is held
+    a.lost = b.lost = True
+    core.control_step(10.25, (0.0, 0.0))
+    assert core.goal_blocked_by == [1] and core.status(10.25, (0.0, 0.0))["goal_blocked_by"] == [1]
+    core.set_goal(-1.0, 0.0)
+    core.control_step(10.5, (0.0, 0.0))
+    assert core.goal_blocked_by == []
+
+
 def test_a_just_joined_robots_throttled_summary_is_predicted_not_held():
     """A robot that joins the neighbourhood arrives with a throttled summary (up to comm.far_period old): for
     max_summary_age after joining its plan is extrapolated while the full-rate summaries come, not held."""

@@ -38,6 +38,16 @@ def test_k_nearest_with_hysteresis_on_the_ranking():
     assert select_neighbourhood(d, set(), 3.0, 0.5, max_neighbours=0) == {1, 2, 3, 4}  # 0: no cap
 
 
+def test_standing_robots_take_no_place_of_the_k():
+    d = {1: 1.0, 2: 2.0, 3: 1.8, 4: 0.5}
+    # robot 4 (held as standing: an obstacle to the planner) does not push robot 3 out of the two places
+    assert select_neighbourhood(d, set(), 3.0, 0.5, max_neighbours=2, uncounted={4}) == {1, 3, 4}
+    # it still joins and leaves by the radius with hysteresis
+    assert select_neighbourhood({**d, 4: 3.4}, {4}, 3.0, 0.5, 2, uncounted={4}) == {1, 3, 4}
+    assert select_neighbourhood({**d, 4: 3.6}, {4}, 3.0, 0.5, 2, uncounted={4}) == {1, 3}
+    assert select_neighbourhood({**d, 4: 3.2}, set(), 3.0, 0.5, 2, uncounted={4}) == {1, 3}
+
+
 def test_changes_and_bad_arguments():
     assert changes({1, 2, 3}, {2, 3, 4, 5}) == ([4, 5], [1])
     for args in ((0.0, 0.5, 0), (3.0, -0.1, 0), (3.0, 0.5, -1), (3.0, 0.5, 1, -0.1)):
