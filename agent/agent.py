@@ -42,7 +42,7 @@ import numpy as np
 
 from agent import summary as sm
 from agent.config import AgentConfig
-from agent.core import AgentCore, Link, mpc_config
+from agent.core import GOAL_BLOCK_DISTANCE, AgentCore, Link, mpc_config
 from agent.errors import AgentError
 from agent.metrics import ROBOT_RADIUS
 from agent.route import warm_up as route_warm_up
@@ -457,7 +457,11 @@ class Agent:
         now = self.core.goal_blocked_by
         if now:
             ids = ", ".join(map(str, now))
-            log.warning("goal blocked: robot(s) %s held as standing may stand on it; staying off it", ids)
+            log.warning(
+                "goal may be blocked: robot(s) %s, held as standing, may stand within %.2f m of it",
+                ids,
+                GOAL_BLOCK_DISTANCE,
+            )
         else:
             log.info("goal no longer blocked (robot(s) %s)", ", ".join(map(str, before)))
 

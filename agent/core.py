@@ -70,6 +70,7 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
 
 
 HELD_CLEARANCE = 0.15  # m between a held (standing) robot's body and ours where the obstacle cost begins
+GOAL_BLOCK_DISTANCE = 2 * ROBOT_RADIUS + HELD_CLEARANCE  # m: a held robot this near a goal may block it
 # s a dead agent's robot may drive on after its connection closed: on its latched command until its watchdog
 # stops it (0.4 s in the loopback swarm's --watchdog mode; the watchdog's bound is 0.5 s)
 HELD_COAST = 0.5
@@ -214,7 +215,7 @@ class AgentCore:
         self.stalled = False  # stalled short of the goal this step (`StallWatch`; sent with the summary)
         self.aside: Point | None = None  # where this robot stands aside while it makes way (None: at its goal)
         self.making_way_for: list[int] = []  # the stalled neighbours it makes way for (`update_make_way`)
-        self.goal_blocked_by: list[int] = []  # held robots that may stand on the goal (`_blocking`)
+        self.goal_blocked_by: list[int] = []  # held robots that may block the goal (`_blocking`)
         self._aside_since = self._stalled_seen = -math.inf  # our clock: stepped aside; a stalled neighbour last seen
         self._make_way_spent = False  # gave up making way (`MAKE_WAY_MAX`) while stalled neighbours stay near
         self.has_arrived = False  # arrived at the goal since it was set
@@ -455,12 +456,12 @@ class AgentCore:
             self.planner.set_obstacles(self.obstacles.with_circles(held))
 
     def _blocking(self, standing: list[Link]) -> list[int]:
-        """The held robots that may stand on the goal: one of the places it may stand (`_held_at`) is nearer the
-        goal than where the obstacle cost begins (touching plus `HELD_CLEARANCE`), so the planner keeps this robot
-        off its goal until that robot is heard again or moved away."""
+        """The held robots that may block the goal: one of the places it may stand (`_held_at`) is nearer the goal
+        than where its obstacle cost begins (`GOAL_BLOCK_DISTANCE`: touching plus `HELD_CLEARANCE`), so the cost
+        may keep this robot from reaching its goal until that robot is heard again or moved away."""
         if self.goal is None:
             return []
-        g, reach = np.asarray(self.goal, dtype=np.float64), 2 * ROBOT_RADIUS + HELD_CLEARANCE
+        g, reach = np.asarray(self.goal, dtype=np.float64), GOAL_BLOCK_DISTANCE
         return [ln.id for ln in standing if np.hypot(*(np.asarray(self._held_at(ln)) - g).T).min() < reach]
 
     def _predict_window(self, s: sm.BeliefSummary) -> float:
@@ -773,7 +774,7 @@ class AgentCore:
             "stalled": self.stalled,
             "making_way_for": self.making_way_for,  # stalled neighbours it stands aside for (at `aside`)
             "aside": None if self.aside is None else list(self.aside),
-            "goal_blocked_by": self.goal_blocked_by,  # held robots that may stand on the goal (it stays off it)
+            "goal_blocked_by": self.goal_blocked_by,  # held robots that may block the goal (`_blocking`)
             "neighbours": [
                 {
                     "id": ln.id,
