@@ -83,7 +83,11 @@ def test_state_frame_content_and_particles_in_mm():
     core = _core()
     core.on_pose("r0", {"t": 1.0, "x": 0.5, "y": -0.25, "theta": 1.0}, 1.0)
     core.on_plan("r0", {"positions": np.array([[0.5, -0.25], [0.6, -0.2]], np.float32)}, 1.0)
-    core.on_status("r0", {"mode": "running", "goal": [1, 0], "distance_to_goal": 0.56, "loop": {"steps": 3}}, 1.0)
+    core.on_status(
+        "r0",
+        {"mode": "running", "goal": [1, 0], "distance_to_goal": 0.56, "loop": {"steps": 3}, "goal_blocked_by": [1]},
+        1.0,
+    )
     core.on_belief("r1", {"positions": np.full((3, 4, 2), 0.1234, np.float32)}, 1.0)
     state = core.state_msg(1.5)
     r0, r1 = state["robots"]
@@ -95,6 +99,7 @@ def test_state_frame_content_and_particles_in_mm():
     assert int(parts["mm"][0, 0, 0]) == 123
     status = core.status_msg(1.0)["robots"][0]
     assert status["loop"] == {"steps": 3} and status["connected"] and status["distance_to_goal"] == 0.56
+    assert status["goal_blocked_by"] == [1]  # the card's "to goal" says "blocked by 1"
 
 
 def test_status_history_keeps_the_last_minute():

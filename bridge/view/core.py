@@ -37,7 +37,17 @@ MAX_PARTICLE_STATES = 64  # states per trajectory kept
 # The status fields forwarded to pages (the rest of an agent's status stays on the robot).
 HISTORY_S = 60.0  # the panel's plots: distance to goal and step time over the last minute, from each status
 
-STATUS_KEYS = ("mode", "goal", "distance_to_goal", "initialized", "loop", "neighbours", "stop_reason", "pose_age_s")
+STATUS_KEYS = (
+    "mode",
+    "goal",
+    "distance_to_goal",
+    "initialized",
+    "loop",
+    "neighbours",
+    "stop_reason",
+    "pose_age_s",
+    "goal_blocked_by",
+)
 
 
 class ViewError(ServiceError):

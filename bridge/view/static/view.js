@@ -602,7 +602,8 @@
       const mode = r ? r.mode : "unknown";
       setText(c.mode, mode);
       c.mode.className = "mode pill " + modeClass(mode);
-      setText(c.f.dist, fmt(liveDistance(key), 2, " m"));
+      const blocked = s.goal_blocked_by || [];  // held robots that may stand on its goal
+      setText(c.f.dist, fmt(liveDistance(key), 2, " m") + (blocked.length ? " · blocked by " + blocked.join(", ") : ""));
       const loop = s.loop || {};
       setText(c.f.step, loop.step_ms_median === undefined ? "–"
         : `median ${fmt(loop.step_ms_median, 1)} · p95 ${fmt(loop.step_ms_p95, 1)} ms`);
