@@ -438,10 +438,12 @@ class Agent:
             for ln in self.links:  # a neighbour whose connection closed (its agent died) is known lost at once
                 client = self.clients.get(ln.id)
                 core.set_lost(ln, ln.latest is not None and (client is None or not client.connected), now)
-            blocked = core.goal_blocked_by
+            blocked, aside = core.goal_blocked_by, core.aside
             core.control_step(now, self._position())
             if core.goal_blocked_by != blocked:
                 self._log_blocked(blocked)
+            if core.aside != aside:
+                self._log_aside()
             every = self.config.comm.publish == "iteration"
             for i in range(c.iterations):
                 self.iterate(publish=every or i == c.iterations - 1)
@@ -464,6 +466,14 @@ class Agent:
             )
         else:
             log.info("goal no longer blocked (robot(s) %s)", ", ".join(map(str, before)))
+
+    def _log_aside(self) -> None:
+        core = self.core
+        if core.aside is not None:
+            ids = ", ".join(map(str, core.making_way_for))
+            log.info("making way for stalled robot(s) %s: standing aside at (%.2f, %.2f)", ids, *core.aside)
+        else:
+            log.info("back to the goal after making way")
 
     async def _tracker_loop(self) -> None:
         period = 1.0 / self.config.tracker.rate_hz
