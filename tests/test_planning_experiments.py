@@ -170,6 +170,50 @@ def test_gabp_moves_towards_goal():
     assert not any(r["collided"] for r in s["robots"])
 
 
+LONG = """
+name = "long"
+bounds = [0.0, 14.0, 0.0, 3.0]
+time_limit = 4.0
+[[robots]]
+start = [1.0, 1.5]
+goal = [13.0, 1.5]
+"""
+
+
+def test_gabp_bound_factor_jacobian_matches_finite_differences():
+    """The GaBP bound residuals' Jacobian (speed and control hinges) against central differences, at controls
+    where some bounds are active and some not (away from the kinks)."""
+    import torch
+
+    from experiments.planning.gabp import GaBPController
+
+    scene = parse_scene(TINY)
+    ctl = GaBPController()
+    ctl.reset(scene, np.zeros((2, 4)), np.ones((2, 2)), seed=0)
+    x0 = torch.tensor([[1.0, 1.0, 1.5, 0.5], [5.0, 1.5, -1.9, 0.3]], dtype=torch.float64)
+    mu = 2.5 * torch.randn((2, 2 * ctl.t), generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    h, jac = ctl._bound_jac(mu, x0)
+    assert (h > 0).any() and (h == 0).any()
+    eps = 1e-6
+    fd = torch.zeros_like(jac)
+    for i in range(mu.shape[1]):
+        d = torch.zeros_like(mu)
+        d[:, i] = eps
+        fd[:, :, i] = (ctl._bound_jac(mu + d, x0)[0] - ctl._bound_jac(mu - d, x0)[0]) / (2 * eps)
+    torch.testing.assert_close(jac, fd, atol=1e-6, rtol=1e-5)
+
+
+def test_gabp_keeps_to_the_costs_speed_bound():
+    """A GaBP robot with a goal 12 m away drives at about the cost's soft bound of 2 m/s (a squared-hinge penalty
+    allows a little more), not at the simulator's limit of 3 m/s."""
+    from experiments.planning.gabp import GaBPController
+
+    scene = parse_scene(LONG)
+    rec = simulate(scene, GaBPController(iterations=20), time_limit=4.0)
+    (r,) = run_summary(scene, rec)["robots"]
+    assert 1.8 < r["max_speed"] < 2.2, r["max_speed"]
+
+
 def test_plan_command_end_to_end(tmp_path):
     """`steinswarm plan` on a scene file writes the results JSON schema and the figures."""
     scene = tmp_path / "tiny.toml"

@@ -3,6 +3,8 @@
 Factors have the form E(tau) = 1/2 (h(tau) - b)^T Sigma^-1 (h(tau) - b):
 - the quadratic goal / velocity / control costs with h = [states from the rollout, tau] (linear in tau through
   the dynamics, so exact: a constant information matrix per control step);
+- one bound factor per robot with h = the hinges (|v_k| - max_speed)_+ and (|u_k| - max_control)_+ of the cost's
+  soft speed and control bounds (2T residuals, weight 2 x bound_weight, so that E is the cost's bound term);
 - one obstacle factor per robot with h = the obstacle cost at each time step (T residuals), b = 0;
 - one collision factor per robot pair within the communication radius (5 m) with h = the collision cost
   alpha_k (1 - (d_k / r)^beta)_+ at each time step, b = 0.
@@ -67,6 +69,8 @@ class GaBPController:
         self.w_obs = torch.linspace(*w.obstacle_weight, t, dtype=torch.float64)
         self.alpha = torch.linspace(*w.collision_alpha, t, dtype=torch.float64)
         self.pu1 = m.pu[:, 2:].reshape(2 * t, t, 2)  # 2T T 2: d p_k / d U for k = 1..T
+        self.vu1 = m.vu.reshape(2 * t, -1, 2)  # 2T Tv 2: d v_k / d U
+        self.uu1 = torch.eye(2 * t, dtype=torch.float64).reshape(2 * t, t, 2)  # 2T T 2: d u_k / d U
         self.mean = None
 
     def _rollout(self, u: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
@@ -82,6 +86,21 @@ class GaBPController:
         (g,) = torch.autograd.grad(h.sum(), p)  # R T 2: step k's cost depends on p_k only
         jac = torch.einsum("rkc,ukc->rku", g, self.pu1)  # R T 2T
         return h.detach(), jac
+
+    def _bound_jac(self, mu: torch.Tensor, x0: torch.Tensor):
+        """The bound residuals h (R, 2T): (|v_k| - max_speed)_+ for the T velocities, then (|u_k| - max_control)_+
+        for the T controls, and their Jacobian in the controls (R, 2T, 2T); zero rows where a bound holds."""
+        r, t = mu.shape[0], self.t
+        vel = (x0 @ self.maps.v0 + mu @ self.maps.vu).view(r, -1, 2)  # R Tv 2
+        u = mu.view(r, t, 2)  # R T 2
+        hs, js = [], []
+        for x, lim, dx in ((vel, self.w.max_speed, self.vu1), (u, self.w.max_control, self.uu1)):
+            n = x.norm(dim=-1).clamp_min(1e-12)  # R K
+            over = n > lim
+            hs.append(torch.where(over, n - lim, 0.0))
+            unit = torch.where(over[..., None], x / n[..., None], 0.0)  # R K 2: d|x_k| / d x_k where active
+            js.append(torch.einsum("rkc,ukc->rku", unit, dx))  # R K 2T
+        return torch.cat(hs, -1), torch.cat(js, -2)
 
     def act(self, states: np.ndarray) -> np.ndarray:
         x0 = torch.as_tensor(states, dtype=torch.float64)  # R 4
@@ -110,6 +129,10 @@ class GaBPController:
             s_o = 1.0 / self.sig_o**2
             lam_o = s_o * j_o.transpose(1, 2) @ j_o  # R 2T 2T
             eta_o = s_o * torch.einsum("rku,rk->ru", j_o, torch.einsum("rku,ru->rk", j_o, mu) - h_o)
+            h_b, j_b = self._bound_jac(mu, x0)
+            s_b = 2 * self.w.bound_weight
+            lam_o = lam_o + s_b * j_b.transpose(1, 2) @ j_b
+            eta_o = eta_o + s_b * torch.einsum("rku,rk->ru", j_b, torch.einsum("rku,ru->rk", j_b, mu) - h_b)
             lam_u = self.lam_q + lam_o
             eta_u = eta_q + eta_o
             if npair:
