@@ -24,7 +24,7 @@ def table(runs: list[dict]) -> str:
         ok = sum(rb["reached"] for rb in robots)
         col = sum(rb["collided"] for rb in robots)
         times = [rb["time_to_goal"] for rb in robots if rb["reached"]]
-        t = f"{np.mean(times):.1f}" if times else "-"
+        t = f"{np.mean(times):.2f}" if times else "-"
         ms = np.median([r["step_ms_median"] for r in sel])
         rows.append(
             f"| {scene} | {method} | {len(sel)} | {ok}/{len(robots)} ({100 * ok / len(robots):.0f} %) | {col} | {t} "
