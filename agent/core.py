@@ -371,12 +371,12 @@ class AgentCore:
         share: its measured position then), a row along the stretch where a dead one may stand (`_held_at`), each
         of `held_radius`. A stopped robot does not dodge, so it is avoided as an obstacle rather than shared
         through the collision factor."""
-        return self._circles([ln for ln in self.links if self._standing(ln, now)])
+        return self._circles([self._held_at(ln) for ln in self.links if self._standing(ln, now)])
 
-    def _circles(self, held: list[Link]) -> list[tuple[tuple[float, float], float]]:
-        """The obstacle circles of the held links (`held_obstacles`)."""
+    def _circles(self, spots: list[list[Point]]) -> list[tuple[tuple[float, float], float]]:
+        """The obstacle circles at the places the held links may stand (`_held_at` of each)."""
         r = self.held_radius
-        return [(c, r) for ln in held for c in self._held_at(ln)]
+        return [(c, r) for at in spots for c in at]
 
     @property
     def held_radius(self) -> float:
@@ -449,20 +449,26 @@ class AgentCore:
         """The planner's obstacles: the config's and the held robots' (re-prepared only when they change)."""
         standing = [ln for ln in self.links if self._standing(ln, now)]
         self.held_ids = [ln.id for ln in standing]
-        held = self._circles(standing)
-        self.goal_blocked_by = self._blocking(standing)
+        spots = [self._held_at(ln) for ln in standing]  # once per link: the circles and the goal check share them
+        held = self._circles(spots)
+        self.goal_blocked_by = self._blocking(standing, spots)
         if held != self._held:
             self._held = held
             self.planner.set_obstacles(self.obstacles.with_circles(held))
 
-    def _blocking(self, standing: list[Link]) -> list[int]:
-        """The held robots that may block the goal: one of the places it may stand (`_held_at`) is nearer the goal
-        than where its obstacle cost begins (`GOAL_BLOCK_DISTANCE`: touching plus `HELD_CLEARANCE`), so the cost
-        may keep this robot from reaching its goal until that robot is heard again or moved away."""
+    def _blocking(self, standing: list[Link], spots: list[list[Point]]) -> list[int]:
+        """The held robots that may block the goal: one of the places it may stand (`spots`, its `_held_at`) is
+        nearer the goal than where its obstacle cost begins (`GOAL_BLOCK_DISTANCE`: touching plus
+        `HELD_CLEARANCE`), so the cost may keep this robot from reaching its goal until that robot is heard again
+        or moved away."""
         if self.goal is None:
             return []
-        g, reach = np.asarray(self.goal, dtype=np.float64), GOAL_BLOCK_DISTANCE
-        return [ln.id for ln in standing if np.hypot(*(np.asarray(self._held_at(ln)) - g).T).min() < reach]
+        g = np.asarray(self.goal, dtype=np.float64)
+        return [
+            ln.id
+            for ln, at in zip(standing, spots, strict=True)
+            if np.hypot(*(np.asarray(at) - g).T).min() < GOAL_BLOCK_DISTANCE
+        ]
 
     def _predict_window(self, s: sm.BeliefSummary) -> float:
         """s: how old a summary may get and still be extrapolated (3 x max age + its horizon)."""
