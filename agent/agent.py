@@ -110,7 +110,7 @@ class Agent:
     mode = property(lambda self: self.core.mode)
 
     def _position(self) -> tuple[float, float] | None:
-        pose = self.robot.pose()
+        pose = self.robot.pose_now()
         return None if pose is None else (pose.x, pose.y)
 
     # ------------------------------------------------------------------ bridge API
@@ -480,7 +480,7 @@ class Agent:
         loop = asyncio.get_running_loop()
         next_tick = loop.time()
         while True:
-            pose = self.robot.pose()
+            pose = self.robot.pose_now()
             if pose is not None:
                 self.server.publish("pose", {"t": self.clock(), "x": pose.x, "y": pose.y, "theta": pose.theta})
             v = self.core.command(self.clock(), None if pose is None else (pose.x, pose.y))

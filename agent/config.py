@@ -292,6 +292,10 @@ class TrackerSettings:
     rate_hz: float = field(default=20.0, metadata=checked(_positive(hi=1000.0)))
     gain: float = field(default=2.0, metadata=checked(_nonneg()))  # 1/s, position feedback
     goal_tolerance: float = field(default=0.1, metadata=checked(_positive()))  # m: arrived within this
+    # the guard below the planner (`agent.controller.guard`): never close on another robot faster than
+    # (d - guard_clearance) / guard_tau; guard_clearance 0 turns it off
+    guard_clearance: float = field(default=0.25, metadata=checked(_nonneg()))  # m, centre distance
+    guard_tau: float = field(default=0.5, metadata=checked(_positive()))  # s
 
     def __post_init__(self) -> None:
         _check_fields(self)
@@ -336,6 +340,9 @@ class AgentConfig:
     max_speed: float = field(default=0.5, metadata=checked(_positive(hi=1.5), key="limits.max_speed"))
     kinematics: str = field(default="omni", metadata=checked(_one_of(("omni", "differential")), key="robot.kinematics"))
     pose_source: str = field(default="slam", metadata=checked(_one_of(("slam", "odometry")), key="robot.pose_source"))
+    # s: the pose is carried forward by the measured velocity over the time since it arrived, at most this long
+    # (`hw.robot.MBotInterface.pose_now`); 0: the pose as it came
+    pose_extrapolation: float = field(default=0.3, metadata=checked(_nonneg(hi=1.0), key="robot.pose_extrapolation"))
     planner: PlannerSettings = field(default_factory=PlannerSettings, metadata=checked(_instance(PlannerSettings)))
     comm: CommSettings = field(default_factory=CommSettings, metadata=checked(_instance(CommSettings)))
     tracker: TrackerSettings = field(default_factory=TrackerSettings, metadata=checked(_instance(TrackerSettings)))

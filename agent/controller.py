@@ -60,3 +60,35 @@ class Tracker:
         if speed > self.max_speed:
             v = v * (self.max_speed / speed)
         return v
+
+
+def guard(v: np.ndarray, position: np.ndarray, others: np.ndarray, clearance: float, tau: float) -> np.ndarray:
+    """The velocity `v` `(2,)` with, for each other robot at `others` `(L, 2)`, the part that closes on it faster
+    than `(d - clearance) / tau` removed (d: the centre distance; nothing is removed from a motion away or
+    sideways). Both robots of a pair doing this close the gap at most exponentially, with time constant tau / 2,
+    down to `clearance`: a last line below the planner for a crowd that presses two robots together. The
+    limits are applied nearest first, in two passes (a projection onto one can break another), and what still
+    breaks one is scaled down until none does (standing still breaks none). Returns `v` itself when nothing was
+    removed."""
+    if len(others) == 0:
+        return v
+    gap = np.asarray(others, dtype=np.float64) - np.asarray(position, dtype=np.float64)[None]  # L 2
+    d = np.sqrt((gap**2).sum(-1))  # L
+    near = np.nonzero((d > 1e-9) & (d < clearance + float(np.linalg.norm(v)) * tau))[0]
+    if near.size == 0:
+        return v
+    near = near[np.argsort(d[near])]
+    n, allowed = gap[near] / d[near, None], np.maximum(d[near] - clearance, 0.0) / tau  # K 2, K
+    out = np.array(v, dtype=np.float64)
+    changed = False
+    for _ in range(2):
+        for k in range(len(near)):
+            excess = float(out @ n[k]) - allowed[k]
+            if excess > 0:
+                out -= excess * n[k]
+                changed = True
+    closing = n @ out  # K
+    over = closing > allowed + 1e-12
+    if over.any():  # robots on several sides: slow down until every limit holds (standing still meets them all)
+        out *= float(np.min(allowed[over] / closing[over]))
+    return out if changed else v

@@ -23,7 +23,7 @@ import numpy as np
 
 from agent import summary as sm
 from agent.config import AgentConfig
-from agent.controller import Tracker
+from agent.controller import Tracker, guard
 from agent.errors import AgentError, SummaryError
 from agent.metrics import ROBOT_RADIUS
 from agent.neighbourhood import changes, select_neighbourhood
@@ -184,6 +184,8 @@ class AgentCore:
         self.obstacles = Obstacles.from_specs(config.obstacles)  # the config's (the arena's)
         self.planner = make_planner(self.mpc_config, self.obstacles, config.planner.backend)
         self._held: list[tuple[tuple[float, float], float]] = []  # held robots the planner avoids as obstacles
+        self._others: tuple[float, float, np.ndarray, np.ndarray] | None = None  # see update_neighbourhood
+        self.guarded = 0
         self.rng = np.random.default_rng(config.planner.seed * 1000 + config.robot_id)
         self.tracker = Tracker(
             gain=config.tracker.gain, max_speed=config.max_speed, goal_tolerance=config.tracker.goal_tolerance
@@ -505,11 +507,26 @@ class AgentCore:
             dts = np.array([ln.latest.dt for ln in known])  # L
             theirs = sm.align(paths, t0s, dts, now, mc.dt, mc.horizon + 1)[:, 0]  # L T+1 2
             gap = theirs - ours  # L T+1 2
+            points = []
             for ln, d, held in zip(known, np.sqrt((gap**2).sum(-1).min(-1)).tolist(), holds, strict=True):
                 if held:  # a robot taken to stand still: the nearest of the places it may stand (`_held_at`)
                     spots = np.asarray(self._held_at(ln))  # H 2
                     d = float(np.sqrt(((spots[:, None] - ours[None]) ** 2).sum(-1).min()))
+                    points.append(spots)
                 ln.distance = distances[ln.id] = d
+            moving = np.array([not h for h in holds])
+            # a moving robot also where it was at its last control step (its summary's first state, when that is
+            # at most two steps old): one that stopped short of its plan (its own guard, a crowd ahead) is not
+            # where the plan says
+            points += [
+                ln.latest.mean_path[:1]
+                for ln, h, t0 in zip(known, holds, t0s.tolist(), strict=True)
+                if not h and now - t0 <= 2 * mc.dt
+            ]
+            still = np.concatenate(points) if points else np.zeros((0, 2))
+            self._others = (now, mc.dt, theirs[moving], still)  # where the others will be, for the tracker's guard
+        else:
+            self._others = None
         standing = [ln.id for ln, held in zip(known, holds, strict=True) if held]  # obstacles: no place of the k
         new = select_neighbourhood(
             distances, self.near, c.radius, c.hysteresis, c.max_neighbours, c.rank_margin, uncounted=standing
@@ -744,6 +761,15 @@ class AgentCore:
         elif d > 2 * tol:
             self.arrived_at = None
 
+    def _others_at(self, now: float) -> np.ndarray:
+        """`(L, 2)`: the other robots' places at `now`, from the mean plans of the last neighbourhood update
+        (linear between its grid points, the last held past its end) and the places where held robots stand."""
+        t_first, dt, paths, still = self._others
+        tau = min(max((now - t_first) / dt, 0.0), paths.shape[1] - 1.0)
+        i = min(int(tau), paths.shape[1] - 2)
+        moving = paths[:, i] + (tau - i) * (paths[:, i + 1] - paths[:, i])  # L 2
+        return np.concatenate([moving, still])
+
     def command(self, now: float, position: Point | None) -> np.ndarray | None:
         """The tracker's world-frame velocity `(2,)` at `now`, or None when the robot must stand still (stopped,
         no goal, no plan, no pose, an expected neighbour never heard, joining)."""
@@ -753,6 +779,11 @@ class AgentCore:
             return None
         plan, t0 = self.plan
         v = self.tracker.command(plan, t0, self.mpc_config.dt, now, position, self.target)
+        clearance = self.config.tracker.guard_clearance
+        if clearance > 0 and self._others is not None:
+            safe = guard(v, np.asarray(position[:2]), self._others_at(now), clearance, self.config.tracker.guard_tau)
+            self.guarded += safe is not v
+            v = safe
         self.commands.add(v)
         return v
 
@@ -808,6 +839,7 @@ class AgentCore:
                 "step_ms_p95": float(np.percentile(steps, 95)),
                 "step_ms_max": float(steps.max()),
                 "missed_deadlines": self.missed_deadlines,
+                "guarded": self.guarded,  # tracker ticks whose command the guard changed
                 "dt": self.mpc_config.dt,
                 **self.commands.report(),
             },

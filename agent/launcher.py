@@ -284,6 +284,7 @@ def agent_report(i: int, first: dict[str, Any], last: dict[str, Any], usage: tup
         "step_ms_p95": loop.get("step_ms_p95"),
         "missed_deadlines": loop.get("missed_deadlines"),
         "steps": loop.get("steps"),
+        "guarded": loop.get("guarded"),
         "command_accel_rms": loop.get("command_accel_rms"),
         "command_jerk_rms": loop.get("command_jerk_rms"),
         "clock_offsets_s": {nb["id"]: nb["clock_offset_s"] for nb in nbs},
@@ -479,6 +480,7 @@ async def run_swarm(
         "seed": seed,
         "latency": comm.inject_latency,
         "drop": comm.inject_drop,
+        "started_at": t_start,  # wall-clock time (Unix s) of the goals' start: t = 0 of the tracks and metrics
         "duration": t_end - t_start,
         "all_reached": all(r["reached"] for r in robots if r["expected"]),
         "any_collision": any(r["collided"] for r in robots),
@@ -494,6 +496,8 @@ async def run_swarm(
                     ev["stopped_s"] = stopped_after(tracks[ev["robot"]], t_start + ev["t"], until)
     result["watchdog"] = watchdog
     (run_dir / "metrics.json").write_text(json.dumps(result, indent=2))
+    ids = sorted(pos)  # the true positions on the metrics' 20 Hz grid, for replays and analysis
+    np.savez_compressed(run_dir / "tracks.npz", t=grid, ids=np.array(ids), positions=np.stack([pos[i] for i in ids]))
     if plots:
         from agent.plots import plot_run
 

@@ -53,6 +53,7 @@ async def run_agent(
     robot_cfg = RobotConfig(
         kinematics=config.kinematics,
         pose_source=config.pose_source,
+        pose_extrapolation_s=config.pose_extrapolation,
         max_linear=config.max_speed,
         stale_pose_s=0.5,
         command_timeout_s=0.5,

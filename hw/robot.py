@@ -71,6 +71,7 @@ class RobotConfig:
     heartbeat_channel: str = STEINSWARM_HEARTBEAT
     command_channel: str = MBOT_VEL_CMD
     heading_gain: float = 2.0  # 1/s, differential drive: wz = gain * heading error in drive_world
+    pose_extrapolation_s: float = 0.3  # `pose_now` carries the pose forward at most this long; 0: never
 
     def __post_init__(self) -> None:
         if self.kinematics not in KINEMATICS:
@@ -81,6 +82,8 @@ class RobotConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+        if not (isinstance(self.pose_extrapolation_s, int | float) and 0 <= self.pose_extrapolation_s <= 1):
+            raise ConfigError(f"pose_extrapolation_s must be in [0, 1], got {self.pose_extrapolation_s!r}")
         for name in ("stale_pose_s", "command_timeout_s"):
             value = getattr(self, name)
             if value is not None and not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -182,6 +185,23 @@ class MBotInterface:
     def pose(self) -> PoseSample | None:
         """The latest pose (from SLAM_POSE or MBOT_ODOMETRY per config), or None before the first one."""
         return self._pose
+
+    def pose_now(self) -> PoseSample | None:
+        """The latest pose carried forward to now: by the latest measured velocity (MBOT_VEL, body frame, turned
+        into the world by the pose's heading) over the time since the pose arrived, at most
+        `pose_extrapolation_s`. SLAM_POSE comes at 10 Hz, and a busy process reads it late: the robot is where it
+        drove since, not where it was (in the 32-robot loopback swarm the pose was 0.05 s old at the median and
+        up to 0.3 s). The latest pose as it came without a measured velocity or with extrapolation off."""
+        p, v, limit = self._pose, self._velocity, self.config.pose_extrapolation_s
+        if p is None or v is None or limit <= 0:
+            return p
+        age = min(max(self._clock() - p.received, 0.0), limit)
+        c, s = math.cos(p.theta), math.sin(p.theta)
+        return p._replace(
+            x=p.x + age * (c * v.vx - s * v.vy),
+            y=p.y + age * (s * v.vx + c * v.vy),
+            theta=math.remainder(p.theta + age * v.wz, math.tau),
+        )
 
     @property
     def pose_age(self) -> float:

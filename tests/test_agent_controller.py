@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from agent.controller import Tracker
+from agent.controller import Tracker, guard
 
 
 def _line(v=(0.2, 0.1), steps=10, dt=0.25, start=(0.0, 0.0)):
@@ -54,3 +55,46 @@ def test_closed_loop_converges_to_plan():
         p = p + 0.02 * tr.command(plan, 0.0, 0.25, t, tuple(p))
     ref, _ = tr.reference(plan, 0.0, 0.25, 2.0)
     assert np.linalg.norm(p - ref) < 0.01
+
+
+def test_guard_known_answers():
+    """Another robot 0.35 m ahead (+x), clearance 0.25 m, tau 0.5 s: at most (0.35 - 0.25) / 0.5 = 0.2 m/s towards
+    it; the sideways part stays; motion away or sideways is left alone (the same array back); a robot beyond
+    clearance + |v| tau changes nothing; inside the clearance nothing closes at all."""
+    p, ahead = np.zeros(2), np.array([[0.35, 0.0]])
+    np.testing.assert_allclose(guard(np.array([0.5, 0.3]), p, ahead, 0.25, 0.5), [0.2, 0.3], atol=1e-12)
+    for v in ([-0.5, 0.1], [0.0, 0.5]):
+        v = np.array(v)
+        assert guard(v, p, ahead, 0.25, 0.5) is v
+    v = np.array([0.5, 0.0])
+    assert guard(v, p, np.array([[0.51, 0.0]]), 0.25, 0.5) is v  # 0.51 > 0.25 + 0.5 * 0.5
+    np.testing.assert_allclose(guard(v, p, np.array([[0.2, 0.0]]), 0.25, 0.5), [0.0, 0.0], atol=1e-12)
+    assert guard(v, p, np.zeros((0, 2)), 0.25, 0.5) is v
+
+
+def test_guard_between_two_robots_stands_still_rather_than_closing():
+    """Robots on both sides at 0.26 m (allowed 0.02 m/s towards each) and a command along the line: what is left
+    closes on neither faster than allowed; one at 45 degrees on each side of +x only lets the robot go by them
+    at 0.02 / cos 45 m/s along x."""
+    p = np.zeros(2)
+    both = np.array([[0.26, 0.0], [-0.26, 0.0]])
+    out = guard(np.array([0.5, 0.0]), p, both, 0.25, 0.5)
+    gap = both / 0.26
+    assert (gap @ out <= 0.02 + 1e-12).all()
+    wedge = 0.26 * np.array([[1.0, 1.0], [1.0, -1.0]]) / np.sqrt(2)
+    out = guard(np.array([0.5, 0.0]), p, wedge, 0.25, 0.5)
+    assert (wedge / 0.26) @ out == pytest.approx([0.02, 0.02])
+    np.testing.assert_allclose(out, [0.02 * np.sqrt(2), 0.0], atol=1e-12)
+
+
+def test_two_guarded_robots_driving_at_each_other_stop_at_the_clearance():
+    """Two robots 1 m apart commanded at each other at 0.5 m/s, each guarding against where the other is, in
+    steps of 0.05 s: they stop closing at the clearance (0.25 m) and never come nearer."""
+    a, b = np.array([0.0, 0.0]), np.array([1.0, 0.0])
+    closest = 1.0
+    for _ in range(200):
+        va = guard(np.array([0.5, 0.0]), a, b[None], 0.25, 0.5)
+        vb = guard(np.array([-0.5, 0.0]), b, a[None], 0.25, 0.5)
+        a, b = a + 0.05 * va, b + 0.05 * vb
+        closest = min(closest, float(np.linalg.norm(b - a)))
+    assert 0.25 <= closest < 0.251

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -177,6 +178,26 @@ def test_command_tracks_the_plan_or_stands_still():
     core.stop()
     assert core.command(0.0, (0.0, 0.0)) is None
     assert core.command(0.0, None) is None
+
+
+def test_the_guard_keeps_the_tracker_from_closing_on_a_robot_ahead():
+    """A plan at 0.4 m/s along x and a neighbour standing 0.3 m ahead on it (its fresh summary): the command
+    closes on it at (0.3 - 0.25) / 0.5 = 0.1 m/s instead of 0.44, and the tick is counted; with the neighbour
+    to the side, or with guard_clearance 0, the command is the tracker's."""
+    tracked = [0.4 + 2.0 * 0.02, 0.0]  # at t = 0.05 the reference is 0.02 m ahead: feedback gain 2
+    for clearance, at, expect in (
+        (0.25, (0.3, 0.0), [0.1, 0.0]),
+        (0.25, (0.0, 1.0), tracked),
+        (0.0, (0.3, 0.0), tracked),
+    ):
+        core = make_core(require_neighbours=False)
+        core = AgentCore(replace(core.config, tracker=replace(core.config.tracker, guard_clearance=clearance)))
+        core.initialize(0.0, (0.0, 0.0))
+        core.accept(core.links[0], summary_msg(1, 0.0, at), 0.0)
+        core.update_neighbourhood(0.0, (0.0, 0.0))
+        core.plan = (np.stack([np.linspace(0, 0.5, T + 1), np.zeros(T + 1)], -1), 0.0)
+        np.testing.assert_allclose(core.command(0.05, (0.0, 0.0)), expect, atol=1e-6)  # float32 summary
+        assert core.status(0.05, (0.0, 0.0))["loop"]["guarded"] == (expect == [0.1, 0.0])
 
 
 def test_clock_offset_keeps_the_lowest_rtt_sample():

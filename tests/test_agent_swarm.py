@@ -75,6 +75,11 @@ def test_two_robot_swarm_reaches_goals(tmp_path):
     _check(result, 2)
     assert json.loads((tmp_path / "metrics.json").read_text())["robots"][0]["id"] == 0
     assert all((tmp_path / f"robot{i}.lcmlog").stat().st_size > 1000 for i in range(2))
+    tracks = np.load(tmp_path / "tracks.npz")  # the positions the metrics came from: the last one is at the goal
+    assert list(tracks["ids"]) == [0, 1] and tracks["positions"].shape == (2, len(tracks["t"]), 2)
+    for i, r in enumerate(result["robots"]):
+        goal = np.array(circle_scene(2).goals[i])
+        assert np.linalg.norm(tracks["positions"][i, -1] - goal) == pytest.approx(r["final_distance"])
 
 
 def test_links_appear_when_robots_meet_and_go_when_they_part(tmp_path):

@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from hw.channels import MBOT_VEL_CMD, SLAM_POSE, STEINSWARM_HEARTBEAT
+from hw.channels import MBOT_VEL, MBOT_VEL_CMD, SLAM_POSE, STEINSWARM_HEARTBEAT
 from hw.errors import CommandError, ConfigError, PoseTimeout
 from hw.kinematics import ZERO_TWIST
 from hw.lcm_adapter import LcmAdapter
@@ -334,3 +334,41 @@ async def test_deadman_sleeps_until_a_command_or_pose_could_go_stale() -> None:
         await robot.close()
     finally:
         adapter.close()
+
+
+async def test_pose_now_carries_the_pose_forward_by_the_measured_velocity() -> None:
+    """SLAM_POSE at heading pi/2 and MBOT_VEL (0.4, 0.1, 0.5) in the body frame: 0.1 s after it arrived the robot
+    is 0.1 s x the world velocity (-0.1, 0.4) farther and has turned 0.05 rad; never more than
+    pose_extrapolation_s (0.3 s) ahead; with extrapolation off, the pose as it came (known answers, fake clock)."""
+    now = [50.0]
+    for limit in (0.3, 0.0):
+        adapter = LcmAdapter("memq://")
+        try:
+            robot = await MBotInterface(adapter, RobotConfig(pose_extrapolation_s=limit), clock=lambda: now[0]).start()
+            pose = pose2D_t()
+            pose.utime, pose.x, pose.y, pose.theta = 1, 1.0, 2.0, math.pi / 2
+            adapter.publish(SLAM_POSE, pose)
+            adapter.drain()
+            assert robot.pose_now() == robot.pose()  # no measured velocity yet
+            vel = twist2D_t()
+            vel.vx, vel.vy, vel.wz = 0.4, 0.1, 0.5
+            adapter.publish(MBOT_VEL, vel)
+            adapter.drain()
+            now[0] += 0.1
+            p = robot.pose_now()
+            if limit == 0.0:
+                assert p == robot.pose()
+            else:
+                assert (p.x, p.y, p.theta) == pytest.approx((1.0 - 0.01, 2.0 + 0.04, math.pi / 2 + 0.05))
+                now[0] += 1.0  # 1.1 s old: carried forward 0.3 s at most
+                p = robot.pose_now()
+                assert (p.x, p.y) == pytest.approx((1.0 - 0.03, 2.0 + 0.12))
+            await robot.close()
+        finally:
+            adapter.close()
+
+
+def test_pose_extrapolation_is_checked() -> None:
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ConfigError, match="pose_extrapolation_s"):
+            RobotConfig(pose_extrapolation_s=bad)
