@@ -292,6 +292,8 @@ class TrackerSettings:
     rate_hz: float = field(default=20.0, metadata=checked(_positive(hi=1000.0)))
     gain: float = field(default=2.0, metadata=checked(_nonneg()))  # 1/s, position feedback
     goal_tolerance: float = field(default=0.1, metadata=checked(_positive()))  # m: arrived within this
+    # m/s^2: the command changes at most this fast (a stop and the guard's braking are not limited); 0: off
+    max_accel: float = field(default=1.0, metadata=checked(_nonneg()))
     # the guard below the planner (`agent.controller.guard`): never close on another robot faster than
     # (d - guard_clearance) / guard_tau; guard_clearance 0 turns it off
     guard_clearance: float = field(default=0.25, metadata=checked(_nonneg()))  # m, centre distance

@@ -92,3 +92,15 @@ def guard(v: np.ndarray, position: np.ndarray, others: np.ndarray, clearance: fl
     if over.any():  # robots on several sides: slow down until every limit holds (standing still meets them all)
         out *= float(np.min(allowed[over] / closing[over]))
     return out if changed else v
+
+
+def limit_accel(v: np.ndarray, last: np.ndarray, dt: float, max_accel: float) -> np.ndarray:
+    """`v` `(2,)` moved towards from the last command `last` by at most `max_accel * dt` (m/s): velocity that
+    changes at most at the rate a robot can follow and its neighbours can predict from its plan. A stop (`v` all
+    zero) is not limited: braking is always allowed. Returns `v` itself when it is within the limit."""
+    dv = np.asarray(v, dtype=np.float64) - last
+    norm = float(np.sqrt(dv @ dv))
+    step = max_accel * dt
+    if norm <= step or not np.any(v):
+        return v
+    return last + dv * (step / norm)

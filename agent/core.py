@@ -23,7 +23,7 @@ import numpy as np
 
 from agent import summary as sm
 from agent.config import AgentConfig
-from agent.controller import Tracker, guard
+from agent.controller import Tracker, guard, limit_accel
 from agent.errors import AgentError, SummaryError
 from agent.metrics import ROBOT_RADIUS
 from agent.neighbourhood import changes, select_neighbourhood
@@ -186,6 +186,7 @@ class AgentCore:
         self._held: list[tuple[tuple[float, float], float]] = []  # held robots the planner avoids as obstacles
         self._others: tuple[float, float, np.ndarray, np.ndarray] | None = None  # see update_neighbourhood
         self.guarded = 0
+        self._last_command: tuple[float, np.ndarray] = (-math.inf, np.zeros(2))  # (time, world velocity)
         self.rng = np.random.default_rng(config.planner.seed * 1000 + config.robot_id)
         self.tracker = Tracker(
             gain=config.tracker.gain, max_speed=config.max_speed, goal_tolerance=config.tracker.goal_tolerance
@@ -773,18 +774,22 @@ class AgentCore:
     def command(self, now: float, position: Point | None) -> np.ndarray | None:
         """The tracker's world-frame velocity `(2,)` at `now`, or None when the robot must stand still (stopped,
         no goal, no plan, no pose, an expected neighbour never heard, joining)."""
-        if not self.enabled or self.plan is None or position is None or self.goal is None:
-            return None
-        if self.held_back:
+        if not self.enabled or self.plan is None or position is None or self.goal is None or self.held_back:
+            self._last_command = (now, np.zeros(2))  # the robot is stopped
             return None
         plan, t0 = self.plan
         v = self.tracker.command(plan, t0, self.mpc_config.dt, now, position, self.target)
+        ts = self.config.tracker
+        if ts.max_accel > 0:
+            t_last, last = self._last_command
+            v = limit_accel(v, last, min(max(now - t_last, 0.0), 2.0 / ts.rate_hz), ts.max_accel)
         clearance = self.config.tracker.guard_clearance
         if clearance > 0 and self._others is not None:
             safe = guard(v, np.asarray(position[:2]), self._others_at(now), clearance, self.config.tracker.guard_tau)
             self.guarded += safe is not v
             v = safe
         self.commands.add(v)
+        self._last_command = (now, np.asarray(v, dtype=np.float64))
         return v
 
     # ------------------------------------------------------------------ status

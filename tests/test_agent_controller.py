@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.controller import Tracker, guard
+from agent.controller import Tracker, guard, limit_accel
 
 
 def _line(v=(0.2, 0.1), steps=10, dt=0.25, start=(0.0, 0.0)):
@@ -98,3 +98,14 @@ def test_two_guarded_robots_driving_at_each_other_stop_at_the_clearance():
         a, b = a + 0.05 * va, b + 0.05 * vb
         closest = min(closest, float(np.linalg.norm(b - a)))
     assert 0.25 <= closest < 0.251
+
+
+def test_limit_accel_known_answers():
+    """From (0.3, 0) towards (0, 0.4) at 1 m/s^2 over 0.05 s: 0.05 m/s of the 0.5 m/s change, along it; a change
+    within the limit and a stop come back as they are."""
+    last = np.array([0.3, 0.0])
+    np.testing.assert_allclose(limit_accel(np.array([0.0, 0.4]), last, 0.05, 1.0), [0.27, 0.04], atol=1e-12)
+    near = np.array([0.32, 0.01])
+    assert limit_accel(near, last, 0.05, 1.0) is near
+    stop = np.zeros(2)
+    assert limit_accel(stop, last, 0.05, 1.0) is stop

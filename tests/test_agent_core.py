@@ -24,7 +24,7 @@ def make_core(**comm) -> AgentCore:
         neighbours=(Neighbour(1, "ws://127.0.0.1:1"), Neighbour(2, "ws://127.0.0.1:2")),
         planner=PlannerSettings(particles=N, horizon=T, dt=DT, init_iterations=2, iterations=1),
         comm=CommSettings(**comm),
-        tracker=TrackerSettings(goal_tolerance=0.1),
+        tracker=TrackerSettings(goal_tolerance=0.1, max_accel=0.0),  # the tracker's commands as they are
     )
     return AgentCore(cfg)
 
@@ -198,6 +198,23 @@ def test_the_guard_keeps_the_tracker_from_closing_on_a_robot_ahead():
         core.plan = (np.stack([np.linspace(0, 0.5, T + 1), np.zeros(T + 1)], -1), 0.0)
         np.testing.assert_allclose(core.command(0.05, (0.0, 0.0)), expect, atol=1e-6)  # float32 summary
         assert core.status(0.05, (0.0, 0.0))["loop"]["guarded"] == (expect == [0.1, 0.0])
+
+
+def test_the_command_changes_at_most_at_max_accel_and_stops_at_once():
+    """tracker.max_accel 1 m/s^2, ticks 0.05 s apart: from standing, a plan at 0.4 m/s along x gives 0.05, 0.1,
+    0.15 m/s ... (the tick after a long pause counts as two ticks at most); a stopped robot starts from rest
+    again; a stop is not ramped."""
+    core = make_core(require_neighbours=False)
+    core = AgentCore(replace(core.config, tracker=replace(core.config.tracker, max_accel=1.0, gain=0.0)))
+    core.initialize(0.0, (0.0, 0.0))
+    core.plan = (np.stack([np.linspace(0, 0.5, T + 1), np.zeros(T + 1)], -1), 0.0)
+    speeds = [float(core.command(0.05 * k, (0.02 * k, 0.0))[0]) for k in range(1, 5)]
+    assert speeds == pytest.approx([0.1, 0.15, 0.2, 0.25])  # the first: 2 ticks' worth after "never"
+    assert core.command(0.6, (0.1, 0.0))[0] == pytest.approx(0.35)  # 0.4 s later: two ticks' worth
+    core.enabled = False
+    assert core.command(0.65, (0.1, 0.0)) is None
+    core.enabled = True
+    assert core.command(0.7, (0.1, 0.0))[0] == pytest.approx(0.05)
 
 
 def test_clock_offset_keeps_the_lowest_rtt_sample():
@@ -651,7 +668,7 @@ def test_the_default_obstacle_power_lets_a_robot_reach_a_goal_next_to_a_standing
         assert at == math.inf and closest > 2 * ROBOT_RADIUS, (seed, at, closest)
     for seed in range(4):
         at, closest, _ = _past_a_standing_robot(seed, 0.4)
-        assert at < 13.0 and closest > 2 * ROBOT_RADIUS + 0.1, (seed, at, closest)
+        assert at < 14.0 and closest > 2 * ROBOT_RADIUS + 0.1, (seed, at, closest)
 
 
 def test_a_silent_robot_is_held_along_the_whole_of_its_last_plan():
@@ -718,7 +735,7 @@ def test_a_parked_robot_makes_way_for_a_stalled_neighbour_and_returns_after_it_m
     core.update_plan()
     core.enabled = True
     v = core.command(10.8, (1.0, 0.0))
-    assert v is not None and v[1] > max(0.1, abs(v[0]))  # the tracker drives towards the spot aside
+    assert v is not None and v[1] > max(0.05, abs(v[0]))  # the tracker drives towards the spot aside
     # it moves on (no longer stalled): the robot stays aside for MAKE_WAY_HOLD s after the last step that saw it
     # stalled (10.75)
     core.accept(a, summary_msg(1, 11.0, (1.0, -0.5), seq=4), 11.0)
