@@ -95,9 +95,10 @@ def guard(v: np.ndarray, position: np.ndarray, others: np.ndarray, clearance: fl
 
 
 def limit_accel(v: np.ndarray, last: np.ndarray, dt: float, max_accel: float) -> np.ndarray:
-    """`v` `(2,)` moved towards from the last command `last` by at most `max_accel * dt` (m/s): velocity that
-    changes at most at the rate a robot can follow and its neighbours can predict from its plan. A stop (`v` all
-    zero) is not limited: braking is always allowed. Returns `v` itself when it is within the limit."""
+    """The command `v` `(2,)` when it is within `max_accel * dt` (m/s) of the last command `last`, else the
+    velocity that far from `last` towards `v`: a velocity that changes at most at the rate a robot can follow and
+    its neighbours can predict from its plan. A stop (`v` all zero) is not limited: braking is always allowed.
+    Returns `v` itself when it is not changed."""
     dv = np.asarray(v, dtype=np.float64) - last
     norm = float(np.sqrt(dv @ dv))
     step = max_accel * dt

@@ -783,9 +783,8 @@ class AgentCore:
         if ts.max_accel > 0:
             t_last, last = self._last_command
             v = limit_accel(v, last, min(max(now - t_last, 0.0), 2.0 / ts.rate_hz), ts.max_accel)
-        clearance = self.config.tracker.guard_clearance
-        if clearance > 0 and self._others is not None:
-            safe = guard(v, np.asarray(position[:2]), self._others_at(now), clearance, self.config.tracker.guard_tau)
+        if ts.guard_clearance > 0 and self._others is not None:
+            safe = guard(v, np.asarray(position[:2]), self._others_at(now), ts.guard_clearance, ts.guard_tau)
             self.guarded += safe is not v
             v = safe
         self.commands.add(v)

@@ -191,7 +191,8 @@ class MBotInterface:
         into the world by the pose's heading) over the time since the pose arrived, at most
         `pose_extrapolation_s`. SLAM_POSE comes at 10 Hz, and a busy process reads it late: the robot is where it
         drove since, not where it was (in the 32-robot loopback swarm the pose was 0.05 s old at the median and
-        up to 0.3 s). The latest pose as it came without a measured velocity or with extrapolation off."""
+        up to 0.3 s). The latest pose as it came without a measured velocity or with extrapolation off. The
+        velocity is the latest MBOT_VEL however old (the board sends it with every odometry message, 25 Hz)."""
         p, v, limit = self._pose, self._velocity, self.config.pose_extrapolation_s
         if p is None or v is None or limit <= 0:
             return p
