@@ -18,8 +18,8 @@
     [limits]      max_speed = 0.5                 # m/s, planner bound and tracker clamp
     [planner]     particles = 50, horizon = 10, dt = 0.25, init_iterations = 15, iterations = 3, lr = 0.05, ...
     [comm]        radius = 3.0, max_neighbours = 6, far_period = 2.0, plan_period = 1.0, max_summary_age = 1.0, ...
-    [tracker]     rate_hz = 20.0, gain = 2.0, goal_tolerance = 0.1
-    [robot]       kinematics = "omni", pose_source = "slam"
+    [tracker]     rate_hz = 20.0, gain = 2.0, goal_tolerance = 0.1, max_accel = 1.0, guard_clearance = 0.25, ...
+    [robot]       kinematics = "omni", pose_source = "slam", pose_extrapolation = 0.3
     [[obstacles]] shape = "rectangle", center = [0, 0], size = [0.4, 0.4]   (or shape = "circle", radius = r)
 
 One source: each dataclass field carries its check (`field(metadata=checked(check))`), run by `__post_init__`, so a
