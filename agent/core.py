@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -143,6 +143,15 @@ class Link:
         self.rtt, self.offset = min(self.sync_samples)
 
 
+class Others(NamedTuple):
+    """Where the other robots are, from one neighbourhood update (`AgentCore.update_neighbourhood`), for the
+    tracker's guard: the moving ones' mean plans on our grid `t0 + k dt` and the points where robots stand."""
+
+    t0: float  # our clock: the grid's first time
+    paths: np.ndarray  # L T+1 2: the moving robots' mean plans
+    still: np.ndarray  # S 2: held robots' places, and where moving ones began their last control step
+
+
 class CommandStats:
     """RMS acceleration and jerk of the velocity commands: finite differences of consecutive commands over the
     tracker's period (the motors get one command per tick; the loop's timing jitter is left out), counted while
@@ -184,7 +193,7 @@ class AgentCore:
         self.obstacles = Obstacles.from_specs(config.obstacles)  # the config's (the arena's)
         self.planner = make_planner(self.mpc_config, self.obstacles, config.planner.backend)
         self._held: list[tuple[tuple[float, float], float]] = []  # held robots the planner avoids as obstacles
-        self._others: tuple[float, float, np.ndarray, np.ndarray] | None = None  # see update_neighbourhood
+        self._others: Others | None = None  # where the other robots are, for the tracker's guard
         self.guarded = 0
         self._last_command: tuple[float, np.ndarray] = (-math.inf, np.zeros(2))  # (time, world velocity)
         self.rng = np.random.default_rng(config.planner.seed * 1000 + config.robot_id)
@@ -525,7 +534,7 @@ class AgentCore:
                 if not h and now - t0 <= 2 * mc.dt
             ]
             still = np.concatenate(points) if points else np.zeros((0, 2))
-            self._others = (now, mc.dt, theirs[moving], still)  # where the others will be, for the tracker's guard
+            self._others = Others(now, theirs[moving], still)
         else:
             self._others = None
         standing = [ln.id for ln, held in zip(known, holds, strict=True) if held]  # obstacles: no place of the k
@@ -765,8 +774,8 @@ class AgentCore:
     def _others_at(self, now: float) -> np.ndarray:
         """`(L, 2)`: the other robots' places at `now`, from the mean plans of the last neighbourhood update
         (linear between its grid points, the last held past its end) and the places where held robots stand."""
-        t_first, dt, paths, still = self._others
-        tau = min(max((now - t_first) / dt, 0.0), paths.shape[1] - 1.0)
+        t0, paths, still = self._others
+        tau = min(max((now - t0) / self.mpc_config.dt, 0.0), paths.shape[1] - 1.0)
         i = min(int(tau), paths.shape[1] - 2)
         moving = paths[:, i] + (tau - i) * (paths[:, i + 1] - paths[:, i])  # L 2
         return np.concatenate([moving, still])
