@@ -9,6 +9,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from agent.errors import AgentError
+from sim_hw.truth import truth_samples
 
 if TYPE_CHECKING:
     from agent.launcher import Proc
@@ -57,8 +58,9 @@ class Monitor:
                 await asyncio.sleep(0.2)
 
     def _pose(self, i: int, msg: Any) -> None:
-        if isinstance(msg, dict) and all(isinstance(msg.get(k), float | int) for k in ("t", "x", "y")):
-            self.tracks[i].append((float(msg["t"]), float(msg["x"]), float(msg["y"])))
+        samples = truth_samples(msg)
+        if samples is not None:
+            self.tracks[i].extend(samples)
 
     async def poll(self) -> dict[int, dict]:
         from bridge.protocol import BridgeError

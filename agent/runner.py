@@ -1,8 +1,9 @@
 """Run one agent process: on a robot (LCM to the real MBot), or with its simulated MBot in-process (loopback).
 
 With `sim_start` the process also holds a `SimMBot` in its own `World` on the agent's LCM bus (use a `memq://`
-URL), steps it in real time, and adds a loopback-only topic `true_pose` (the simulator's ground truth, 20 Hz)
-that the swarm monitor watches. `record` writes the process's LCM traffic to an LCM log.
+URL), steps it in real time, and adds a loopback-only topic `true_pose` (the simulator's ground truth at every
+25 Hz tick, five ticks a message: `sim_hw.truth`) that the swarm monitor watches. `record` writes the process's
+LCM traffic to an LCM log.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ import asyncio
 import contextlib
 import logging
 import signal
-import time
 from pathlib import Path
 
 from agent.agent import Agent
@@ -67,16 +67,11 @@ async def run_agent(
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, agent.shutdown)
         if sim is not None:
-            agent.server.add_topic("true_pose", "steinswarm/TruePose", description="simulator ground truth")
+            from sim_hw.truth import TRUTH_TOPIC, TRUTH_TYPE, TruthFeed
+
+            agent.server.add_topic(TRUTH_TOPIC, TRUTH_TYPE, description="simulator ground truth, 5 ticks a message")
+            TruthFeed(world, config.robot_id, lambda msg: agent.server.publish(TRUTH_TOPIC, msg))
             tasks.append(asyncio.create_task(world.run(stop=stop_sim), name="sim-world"))
-
-            async def truth() -> None:
-                while True:
-                    x, y, th = sim.true_pose
-                    agent.server.publish("true_pose", {"t": time.time(), "x": x, "y": y, "theta": th})
-                    await asyncio.sleep(0.05)
-
-            tasks.append(asyncio.create_task(truth(), name="sim-truth"))
         try:
 
             def started(a: Agent) -> None:

@@ -48,8 +48,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--truth-port",
         type=int,
         metavar="PORT",
-        help="also serve the ground truth as a `true_pose` topic (20 Hz) on a bridge at 127.0.0.1:PORT (0: any "
-        "free port), what the loopback swarm's monitor watches; it lives on when the robot's agent dies",
+        help="also serve the ground truth as a `true_pose` topic (every tick, 5 ticks a message) on a bridge at "
+        "127.0.0.1:PORT (0: any free port), what the loopback swarm's monitor watches; it lives on when the robot's "
+        "agent dies",
     )
     p.add_argument(
         "--token",
@@ -143,29 +144,18 @@ def _sim(args: argparse.Namespace) -> int:
 
 
 async def _truth_server(sim, port: int, token: str | None):
-    """Serve `sim`'s true pose at 20 Hz as the `true_pose` topic of a bridge on 127.0.0.1:`port`; returns the
-    coroutine function that stops it."""
-    import asyncio
-    import time
-
+    """Serve `sim`'s true pose at every world tick, five ticks a message (`sim_hw.truth`), as the `true_pose`
+    topic of a bridge on 127.0.0.1:`port`; returns the coroutine function that stops it."""
     from bridge.server import BridgeServer
+    from sim_hw.truth import TRUTH_TOPIC, TRUTH_TYPE, TruthFeed
 
     server = BridgeServer("127.0.0.1", port, token=token, info={"role": "simulated MBot ground truth"})
-    server.add_topic("true_pose", "steinswarm/TruePose", description="simulator ground truth")
+    server.add_topic(TRUTH_TOPIC, TRUTH_TYPE, description="simulator ground truth, 5 ticks a message")
     await server.start()
     print(f"sim: ground truth on {server.url}", flush=True)
-
-    async def publish() -> None:
-        while True:
-            x, y, th = sim.true_pose
-            server.publish("true_pose", {"t": time.time(), "x": x, "y": y, "theta": th})
-            await asyncio.sleep(0.05)
-
-    task = asyncio.create_task(publish())
+    TruthFeed(sim.world, sim.robot_id, lambda msg: server.publish(TRUTH_TOPIC, msg))
 
     async def stop() -> None:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
         await server.stop()
 
     return stop

@@ -16,6 +16,7 @@ from hw.lcm_adapter import LcmAdapter
 from hw.mbot_lcm_msgs import pose2D_t, timestamp_t, twist2D_t
 from sim_hw.errors import SimConfigError
 from sim_hw.mbot import NoiseConfig, SimConfig, SimMBot
+from sim_hw.truth import TruthFeed, truth_samples
 from sim_hw.world import Circle, Rect, World
 from tests.hwtest_util import UNIT
 
@@ -253,6 +254,42 @@ def test_a_world_without_recording_keeps_no_trajectory() -> None:
     bus.adapter.close()
     with pytest.raises(SimConfigError, match="record_every must be an int >= 1 or None"):
         World(record_every=0)
+
+
+def test_truth_feed_sends_every_tick_in_batches() -> None:
+    """`TruthFeed` keeps the true pose of every tick, stamped with the world's utime, and publishes every 5 ticks
+    (a robot at 0.25 m/s: x = 0.25 t); `flush` sends the rest; `truth_samples` reads a batch back and refuses
+    anything else."""
+    world = World(dt=0.04, epoch_utime=1_000_000_000)
+    bus = Bus()
+    SimMBot(bus.adapter, robot_id=3, start=(0.0, 1.0, 0.0), world=world)
+    sent: list[dict] = []
+    feed = TruthFeed(world, 3, sent.append)
+    bus.command(0.25)
+    world.step(12)
+    assert [len(m["t"]) for m in sent] == [5, 5]
+    samples = [s for m in sent for s in truth_samples(m)]
+    t = np.array([s[0] for s in samples]) - 1000.0
+    np.testing.assert_allclose(t, 0.04 * np.arange(1, 11), atol=1e-9)
+    np.testing.assert_allclose([s[1] for s in samples], 0.25 * t, atol=1e-9)
+    assert {s[2] for s in samples} == {1.0}
+    feed.flush()
+    assert len(sent) == 3 and len(sent[2]["t"]) == 2
+    feed.flush()
+    assert len(sent) == 3  # nothing kept: nothing sent
+    for bad in (
+        None,
+        {"t": [1.0], "x": [0.0], "y": [0.0]},
+        {"t": [1.0], "x": [0.0, 1.0], "y": [0.0], "theta": [0]},
+        {"t": [1.0], "x": ["a"], "y": [0.0], "theta": [0.0]},
+        {"t": 1.0, "x": 0.0, "y": 0.0, "theta": 0.0},
+    ):
+        assert truth_samples(bad) is None
+    with pytest.raises(SimConfigError, match="robot 9 is not in the world"):
+        TruthFeed(world, 9, sent.append)
+    with pytest.raises(SimConfigError, match="every must be an int >= 1"):
+        TruthFeed(world, 3, sent.append, every=0)
+    bus.adapter.close()
 
 
 def test_world_obstacle_penetration_depth() -> None:
