@@ -38,8 +38,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
-
 from agent import summary as sm
 from agent.config import AgentConfig
 from agent.core import GOAL_BLOCK_DISTANCE, AgentCore, Link, mpc_config
@@ -183,16 +181,7 @@ class Agent:
         return self._plan_msg()
 
     def _plan_msg(self) -> dict[str, Any]:
-        """The tracked trajectory as sent: `positions` `(T+1, 2)` float32 from `t0` every `dt`, and `held`: the
-        robots this one holds as standing (a restarted one waits until it is not among them: `update_join`)."""
-        plan, t0 = self.core.plan
-        return {
-            "t0": t0,
-            "dt": self.mpc_config.dt,
-            "positions": plan.astype(np.float32),
-            "seq": self.core.seq,
-            "held": self.core.held_ids,
-        }
+        return self.core.plan_message()
 
     def status(self) -> dict[str, Any]:
         """The core's status with the pose, each neighbour's connection and the robot's last command."""

@@ -17,7 +17,7 @@
 
     [limits]      max_speed = 0.5                 # m/s, planner bound and tracker clamp
     [planner]     particles = 50, horizon = 10, dt = 0.25, init_iterations = 15, iterations = 3, lr = 0.05, ...
-    [comm]        radius = 3.0, max_neighbours = 6, far_period = 2.0, plan_period = 1.0, max_summary_age = 1.0, ...
+    [comm]        radius = 3.0, max_neighbours = 6, far_period = 1.0, plan_period = 1.0, max_summary_age = 1.0, ...
     [tracker]     rate_hz = 20.0, gain = 2.0, goal_tolerance = 0.1, max_accel = 1.0, guard_clearance = 0.25, ...
     [robot]       kinematics = "omni", pose_source = "slam", pose_extrapolation = 0.3
     [[obstacles]] shape = "rectangle", center = [0, 0], size = [0.4, 0.4]   (or shape = "circle", radius = r)
@@ -255,8 +255,9 @@ class CommSettings:
     )  # keep the k nearest (0: all within the radius); bounds the work per robot whatever the swarm's size
     rank_margin: float = field(default=0.1, metadata=checked(_nonneg()))  # m: a member ranks this much nearer
     # s between two belief summaries from a robot outside the neighbourhood (its bridge throttles them; enough
-    # to see it come near); 0: every robot's summaries at full rate
-    far_period: float = field(default=2.0, metadata=checked(_nonneg(hi=60.0)))
+    # to see it come near: with 2 s, 32 robots crossing collided in 4 of 12 runs of the ideal swarm, with 1 s in
+    # none, `agent.ideal`); 0: every robot's summaries at full rate
+    far_period: float = field(default=1.0, metadata=checked(_nonneg(hi=60.0)))
     # s between two tracked plans (`plan` topic) from every robot: where a far one is when it dies (a
     # neighbourhood robot's summaries say that every control step); 0: every control step from all
     plan_period: float = field(default=1.0, metadata=checked(_nonneg(hi=60.0)))

@@ -754,6 +754,19 @@ class AgentCore:
         """Track the planner's estimate from now on (`planner.estimate`: the mean of the best mode by default)."""
         self.plan = (self.planner.trajectory(self.state)[0].copy(), self.t0)
 
+    def plan_message(self) -> dict[str, Any]:
+        """The tracked trajectory as sent on the `plan` topic: `positions` `(T+1, 2)` float32 from `t0` every `dt`,
+        and `held`: the robots this one holds as standing (a restarted one waits until it is not among them:
+        `update_join`)."""
+        plan, t0 = self.plan
+        return {
+            "t0": t0,
+            "dt": self.mpc_config.dt,
+            "positions": plan.astype(np.float32),
+            "seq": self.seq,
+            "held": self.held_ids,
+        }
+
     def finish_step(self, ms: float, now: float, position: Point) -> None:
         """After a control step that took `ms`: new plan, timing counts, arrival (within the goal tolerance;
         left again only beyond twice it)."""

@@ -60,6 +60,11 @@ def swarm_fleet(scene: SwarmScene, ports: list[int], starts: list[tuple[float, f
     return Fleet(robots, tuple(scene.bounds))
 
 
+def start_poses(scene: SwarmScene) -> list[tuple[float, float, float]]:
+    """Each robot's start pose: at its start, facing its goal."""
+    return [(s[0], s[1], math.atan2(g[1] - s[1], g[0] - s[0])) for s, g in zip(scene.starts, scene.goals, strict=True)]
+
+
 def robot_bus(i: int, watchdog: bool) -> str:
     """Robot i's LCM bus: in-process `memq://` (its simulated MBot lives in its agent's process), or with the
     watchdog a `udpm://` port of its own, shared by its agent, simulator and watchdog processes (multicast: only
@@ -396,9 +401,7 @@ async def run_swarm(
             replace(c, comm=replace(c.comm, allow_faults=True, inject_clock_offset=faults.skew(c.robot_id)))
             for c in cfgs
         ]
-    starts = []
-    for s, g in zip(scene.starts, scene.goals, strict=True):
-        starts.append((s[0], s[1], math.atan2(g[1] - s[1], g[0] - s[0])))
+    starts = start_poses(scene)
     goals = {i: tuple(scene.goals[i]) for i in range(n)}
     (run_dir / "fleet.toml").write_text(fleet_to_toml(swarm_fleet(scene, ports, starts)))
     warm_kernels(progress)  # once here, so that the agents load the compiled kernels instead of each compiling them

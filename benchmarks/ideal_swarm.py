@@ -1,0 +1,90 @@
+"""The loopback swarm's planning without its runtime, over seeds: `agent.ideal.run_ideal` (every robot's
+`AgentCore` in one process on simulated time, ideal links and CPU, an ideal omni robot).
+
+Where `steinswarm swarm` measures the whole system on this machine, this measures what the planning alone does
+with the same configs; the same seed gives the same run. One line per run, then a summary:
+
+    PYTHONPATH=. python benchmarks/ideal_swarm.py --robots 32 --runs 12 [--far-period 1] [--contacts]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from agent.config import CommSettings, PlannerSettings, TrackerSettings
+from agent.ideal import run_ideal
+from agent.scene import load_swarm_scene
+
+
+def print_contact(t, a, b, cores, pos) -> None:
+    """One contact's onset: whether each robot had the other in its neighbourhood, the age of the summary it
+    planned with, and how many robots were within 0.5 m of each."""
+    la, lb = cores[a].links, cores[b].links
+    sa = next(ln.latest for ln in la if ln.id == b)
+    sb = next(ln.latest for ln in lb if ln.id == a)
+    d = ((pos[:, None] - pos[None]) ** 2).sum(-1) ** 0.5
+    print(
+        f"  contact t={t:.2f} s robots {a}-{b} at {d[a, b]:.3f} m: in each other's neighbourhood "
+        f"{b in cores[a].near}/{a in cores[b].near}, summary age {t - sa.t0:.2f}/{t - sb.t0:.2f} s, "
+        f"robots within 0.5 m {int((d[a] < 0.5).sum()) - 1}/{int((d[b] < 0.5).sum()) - 1}"
+    )
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scene", default="circle", help="swarm scene (default circle)")
+    ap.add_argument("--robots", type=int, default=32, help="robots (default 32)")
+    ap.add_argument("--runs", type=int, default=1, help="runs, seeds S, S+1, ... (default 1)")
+    ap.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    ap.add_argument("--timeout", type=float, default=60.0, help="simulated s per run (default 60)")
+    ap.add_argument("--iterations", type=int, help="SVBP iterations per control step (default: the config's)")
+    ap.add_argument("--max-neighbours", type=int, help="comm.max_neighbours (default: the config's)")
+    ap.add_argument("--far-period", type=float, help="comm.far_period (default: the config's)")
+    ap.add_argument("--guard-clearance", type=float, help="tracker.guard_clearance (default: the config's)")
+    ap.add_argument("--contacts", action="store_true", help="print each contact's onset")
+    ap.add_argument("--json", type=Path, help="write the runs' results here")
+    args = ap.parse_args()
+    planner, comm, tracker = PlannerSettings(), CommSettings(), TrackerSettings()
+    if args.iterations is not None:
+        planner = replace(planner, iterations=args.iterations)
+    if args.max_neighbours is not None:
+        comm = replace(comm, max_neighbours=args.max_neighbours)
+    if args.far_period is not None:
+        comm = replace(comm, far_period=args.far_period)
+    if args.guard_clearance is not None:
+        tracker = replace(tracker, guard_clearance=args.guard_clearance)
+    scene = load_swarm_scene(args.scene, args.robots)
+    results = []
+    for k in range(args.runs):
+        t = time.perf_counter()
+        r = run_ideal(
+            scene, args.seed + k, args.timeout, planner, comm, tracker, print_contact if args.contacts else None
+        )
+        results.append(r)
+        print(
+            f"seed {r['seed']}: {'all reached' if r['all_reached'] else 'NOT all reached'}, "
+            f"{len(r['pairs_in_contact'])} pairs in contact ({len(r['collided'])} robots), "
+            f"closest {r['closest']:.3f} m, last arrival {r['last_arrival']} s, guarded {r['guarded']} ticks, "
+            f"{r['step_ms']:.1f} ms per robot and step ({time.perf_counter() - t:.0f} s)",
+            flush=True,
+        )
+    clean = sum(r["all_reached"] and not r["collided"] for r in results)
+    closest = [r["closest"] for r in results if r["closest"] is not None]
+    print(
+        f"{clean} of {len(results)} runs with every robot at its goal and no contact; robots collided "
+        f"{sum(len(r['collided']) for r in results)}; closest {min(closest, default=float('nan')):.3f} m"
+    )
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,36 @@
+"""The swarm's cores on simulated time (`agent.ideal`): the crossing planned with ideal links, the same run from
+the same seed, and summaries delivered at the rates the bridge would deliver them."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from agent.config import CommSettings
+from agent.ideal import IdealSwarm, run_ideal
+from agent.scene import circle_scene
+
+
+def test_the_crossing_with_ideal_links_reaches_every_goal_apart_and_repeats() -> None:
+    """Three robots crossing the room's centre: all at their goals within 10 s, never closer than 0.4 m (the
+    collision factor keeps them 0.5 m apart); a second run of the same seed is the same run."""
+    scene = circle_scene(3)
+    r = run_ideal(scene, seed=0, timeout=20.0)
+    assert r["all_reached"] and r["pairs_in_contact"] == [] and r["closest"] > 0.4, r
+    assert all(t < 10.0 for t in r["time_to_goal"]), r
+    again = run_ideal(scene, seed=0, timeout=20.0)
+    assert {k: v for k, v in again.items() if k != "step_ms"} == {k: v for k, v in r.items() if k != "step_ms"}
+
+
+def test_summaries_reach_a_far_robot_once_per_far_period() -> None:
+    """With a comm radius no robot is within, every summary is a far one: after the start and five control
+    steps of 0.25 s (t = 0 ... 1.0) each link has received 2 (t = 0 and t = 1.0, far_period 1 s); with the
+    robots in each other's neighbourhoods, one per step besides the start's (6)."""
+    scene = circle_scene(3)
+    for radius, want in ((0.01, 2), (3.0, 6)):
+        swarm = IdealSwarm(scene, comm=replace(CommSettings(), radius=radius, far_period=1.0))
+        swarm.start()
+        for _ in range(5):
+            swarm.step()
+        got = {ln.received for core in swarm.cores for ln in core.links}
+        assert got == {want}, (radius, got)
+        assert swarm.now == 1.25
