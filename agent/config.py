@@ -17,7 +17,7 @@
 
     [limits]      max_speed = 0.5                 # m/s, planner bound and tracker clamp
     [planner]     particles = 50, horizon = 10, dt = 0.25, init_iterations = 15, iterations = 3, lr = 0.05, ...
-    [comm]        radius = 3.0, max_neighbours = 6, far_period = 1.0, plan_period = 1.0, max_summary_age = 1.0, ...
+    [comm]        radius = 3.0, max_neighbours = 6, far_period = 1.0, plan_period = 2.0, max_summary_age = 1.0, ...
     [tracker]     rate_hz = 20.0, gain = 2.0, goal_tolerance = 0.1, max_accel = 1.0, guard_clearance = 0.25, ...
     [robot]       kinematics = "omni", pose_source = "slam", pose_extrapolation = 0.3
     [[obstacles]] shape = "rectangle", center = [0, 0], size = [0.4, 0.4]   (or shape = "circle", radius = r)
@@ -259,8 +259,9 @@ class CommSettings:
     # none, `agent.ideal`); 0: every robot's summaries at full rate
     far_period: float = field(default=1.0, metadata=checked(_nonneg(hi=60.0)))
     # s between two tracked plans (`plan` topic) from every robot: where a far one is when it dies (a
-    # neighbourhood robot's summaries say that every control step); 0: every control step from all
-    plan_period: float = field(default=1.0, metadata=checked(_nonneg(hi=60.0)))
+    # neighbourhood robot's summaries say that every control step, a far one's every far_period, so the plans
+    # come less often: each message costs its two robots a wake-up); 0: every control step from all
+    plan_period: float = field(default=2.0, metadata=checked(_nonneg(hi=60.0)))
     # publish the belief summary once per control step (after its last iteration), or after every SVBP iteration
     # (3x the messages; the neighbours plan on their own clocks, so most intermediate summaries were never used)
     publish: str = field(default="step", metadata=checked(_one_of(PUBLISH_MODES)))

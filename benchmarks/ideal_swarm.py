@@ -48,6 +48,7 @@ def main() -> int:
     ap.add_argument("--max-neighbours", type=int, help="comm.max_neighbours (default: the config's)")
     ap.add_argument("--far-period", type=float, help="comm.far_period (default: the config's)")
     ap.add_argument("--guard-clearance", type=float, help="tracker.guard_clearance (default: the config's)")
+    ap.add_argument("--tracker-rate", type=float, help="tracker.rate_hz (default: the config's)")
     ap.add_argument("--contacts", action="store_true", help="print each contact's onset")
     ap.add_argument("--json", type=Path, help="write the runs' results here")
     args = ap.parse_args()
@@ -60,6 +61,8 @@ def main() -> int:
         comm = replace(comm, far_period=args.far_period)
     if args.guard_clearance is not None:
         tracker = replace(tracker, guard_clearance=args.guard_clearance)
+    if args.tracker_rate is not None:
+        tracker = replace(tracker, rate_hz=args.tracker_rate)
     scene = load_swarm_scene(args.scene, args.robots)
     results = []
     for k in range(args.runs):

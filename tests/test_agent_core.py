@@ -358,8 +358,8 @@ def test_a_restarted_robot_stands_while_a_neighbour_still_holds_it():
     core = make_core(require_neighbours=False)
     core.accept_track(core.links[0], track_msg(10.0, (1.0, 0.5), held=[0]))
     core.links[0].lost = True  # its connection closed: not waited for
-    # 2.5 s old: beyond max_summary_age (1 s) + plan_period (1 s), the most a far robot's plan may be
-    core.accept_track(core.links[1], track_msg(7.5, (3.0, 0.5), held=[0]))
+    # 3.5 s old: beyond max_summary_age (1 s) + plan_period (2 s), the most a far robot's plan may be
+    core.accept_track(core.links[1], track_msg(6.5, (3.0, 0.5), held=[0]))
     core.initialize(10.0, (0.0, 0.0))
     assert core.joining == []
 
