@@ -10,7 +10,7 @@ and the ids of the robots its sender holds as standing (`held`; a restarted robo
 - `align`: resample a neighbour's positions onto the receiver's time grid (linear interpolation, holding the
   first state before t0 and the last state past the horizon, or extrapolating the last segment's velocity).
 - `Track` / `decode_track`: a neighbour's tracked plan, its `plan` topic (`(T+1, 2)` positions from `t0`): small,
-  and subscribed to every `comm.plan_period` (1 s) from every robot, so a robot knows where a far robot is
+  and subscribed to every `comm.plan_period` (2 s) from every robot, so a robot knows where a far robot is
   (whose summaries come every `comm.far_period`, 1 s) when it dies.
 - `neighbour_data`: stack aligned summaries into the planner's `NeighbourData`, picking in each summary the row
   of the message from the receiver (the divide-out that forms the "all but me" product).
