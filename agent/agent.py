@@ -178,9 +178,6 @@ class Agent:
     def _svc_plan(self, args: dict[str, Any]) -> dict[str, Any]:
         if self.core.plan is None:
             raise ServiceError("no plan yet")
-        return self._plan_msg()
-
-    def _plan_msg(self) -> dict[str, Any]:
         return self.core.plan_message()
 
     def status(self) -> dict[str, Any]:
@@ -413,7 +410,7 @@ class Agent:
             if core.state is None:
                 await self._initialize()
                 core.update_plan()
-                self.server.publish("plan", self._plan_msg())
+                self.server.publish("plan", self.core.plan_message())
                 next_tick = loop.time()
             next_tick += c.dt
             delay = next_tick - loop.time()
@@ -439,7 +436,7 @@ class Agent:
                 await asyncio.sleep(0)
             arrived = core.arrived_at is not None
             core.finish_step((time.perf_counter() - start) * 1000, self.clock(), self._position())
-            self.server.publish("plan", self._plan_msg())
+            self.server.publish("plan", self.core.plan_message())
             self._retune()
             if core.arrived_at is not None and not arrived:
                 log.info("arrived at goal")

@@ -34,8 +34,6 @@ from agent.launcher import agent_configs, start_poses, swarm_fleet
 from agent.metrics import GOAL_TOLERANCE, ROBOT_RADIUS
 from agent.scene import SwarmScene
 
-Contact = Callable[[float, int, int, list[AgentCore], np.ndarray], None]
-
 
 class IdealSwarm:
     """The cores of a swarm, their true positions `pos` `(R, 2)` and the simulated time `now`."""
@@ -133,12 +131,12 @@ def run_ideal(
     planner: PlannerSettings | None = None,
     comm: CommSettings | None = None,
     tracker: TrackerSettings | None = None,
-    on_contact: Contact | None = None,
+    on_contact: Callable[[float, int, int, IdealSwarm, np.ndarray], None] | None = None,
 ) -> dict[str, Any]:
     """One run until every robot is within `GOAL_TOLERANCE` of its goal or `timeout` simulated s; the result:
     seed, robots, all_reached, pairs_in_contact [[a, b], ...], collided (robot ids), closest (centre distance,
     m), time_to_goal per robot (None: not reached), last_arrival, step_ms (median CPU per robot and control
-    step), guarded (ticks the guard changed a command, all robots). `on_contact(t, a, b, cores, pos)` is called at
+    step), guarded (ticks the guard changed a command, all robots). `on_contact(t, a, b, swarm, pos)` is called at
     the onset of each contact (a < b)."""
     swarm = IdealSwarm(scene, seed, planner, comm, tracker)
     n = len(swarm.cores)
@@ -156,7 +154,7 @@ def run_ideal(
             min_sep = np.minimum(min_sep, d)
             for a, b in zip(*np.nonzero(np.triu(d < 2 * ROBOT_RADIUS)), strict=True):
                 if (int(a), int(b)) not in contacts and on_contact is not None:
-                    on_contact(t, int(a), int(b), swarm.cores, pos)
+                    on_contact(t, int(a), int(b), swarm, pos)
                 contacts.add((int(a), int(b)))
             for i in np.flatnonzero(np.linalg.norm(pos - swarm.goals, axis=-1) < GOAL_TOLERANCE):
                 if ttg[i] is None:

@@ -23,12 +23,10 @@ from agent.ideal import run_ideal
 from agent.scene import load_swarm_scene
 
 
-def print_contact(t, a, b, cores, pos) -> None:
+def print_contact(t, a, b, swarm, pos) -> None:
     """One contact's onset: whether each robot had the other in its neighbourhood, the age of the summary it
     planned with, and how many robots were within 0.5 m of each."""
-    la, lb = cores[a].links, cores[b].links
-    sa = next(ln.latest for ln in la if ln.id == b)
-    sb = next(ln.latest for ln in lb if ln.id == a)
+    cores, sa, sb = swarm.cores, swarm.links[a][b].latest, swarm.links[b][a].latest
     d = ((pos[:, None] - pos[None]) ** 2).sum(-1) ** 0.5
     print(
         f"  contact t={t:.2f} s robots {a}-{b} at {d[a, b]:.3f} m: in each other's neighbourhood "
