@@ -4,7 +4,8 @@ All protocol policy (auth, subscriptions and their keep-newest queues, throttlin
 in the pure `Session`, one per connection; this module reads frames into it, sends what it hands out and sleeps
 until its next wake-up. Binary frames are msgpack, text frames rosbridge v2 JSON, on the same port. Each
 connection has one reader (this module's handler) and one writer task; only one of them sends at a time (the
-reader sends replies itself when the writer is idle, saving a task wake-up per call). A client that never reads
+reader sends replies itself when the writer is idle, saving a task wake-up per call, and `publish` writes a frame
+that is due straight to an idle connection whose socket keeps up, saving one per frame). A client that never reads
 costs at most its queues plus websockets' bounded write buffer; the reader stops reading it while replies or
 handler calls pile up (`Session.paused`).
 
@@ -31,6 +32,7 @@ from typing import Any
 
 from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
+from websockets.protocol import State
 
 from bridge import protocol as p
 from bridge import services
@@ -160,13 +162,18 @@ class BridgeServer:
             raise p.UsageError(f"unknown topic {topic!r}; add_topic() it first")
         cache: dict[tuple[str, str], bytes | str] = {}  # one encoding per codec and spelling, shared
         count = 0
+        now = -math.inf
         for conn in self._conns.values():
             due = conn.session.offer(topic, msg, cache)
             if due is None:
                 continue
-            if due < conn.wake_at:
-                conn.wake.set()
             count += 1
+            if due >= conn.wake_at:
+                continue  # the writer looks by itself before then
+            if now == -math.inf:
+                now = asyncio.get_running_loop().time()
+            if not (due <= now and self._send_now(conn, now)):
+                conn.wake.set()
         self._published += 1
         return count
 
@@ -327,6 +334,33 @@ class BridgeServer:
             # waking an idle writer after every inline reply cost a task step per service call.
             if conn.writer_parked:
                 conn.wake.set()
+
+    @staticmethod
+    def _send_now(conn: _Connection, now: float) -> bool:
+        """Write what is due straight to the socket from `publish`, as `websockets.broadcast` does, when nothing
+        else is on the wire, no reply waits and the socket's write buffer is empty; False leaves it to the writer.
+
+        It saves the writer task's wake-up and `send`'s coroutine per frame, most of a subscriber's cost to its
+        server. An empty buffer means the client keeps up; one that does not gets its frames from the writer,
+        which waits for the buffer to drain (websockets' backpressure), so its queue keeps only the newest."""
+        ws, session = conn.ws, conn.session
+        if conn.sending or session.control or session.closing or ws.protocol.state is not State.OPEN:
+            return False
+        # (the bridge never sends a fragmented message, so no `send` can be halfway through one here)
+        if ws.transport is None or ws.transport.get_write_buffer_size():
+            return False
+        try:
+            for frame in session.frames_to_send(now):  # subscription frames only: no reply is queued
+                if type(frame) is str:
+                    ws.protocol.send_text(frame.encode())
+                else:
+                    ws.protocol.send_binary(frame)
+            ws.send_data()
+        except Exception as exc:  # the connection is failing: its reader and writer see it and close
+            log.debug("[%s] direct send failed: %s", session.cid, exc)
+            conn.wake.set()
+        conn.space.set()
+        return True
 
     async def _writer(self, conn: _Connection) -> None:
         """Sends what the reader does not: subscription frames, async replies, throttled frames when due."""

@@ -262,7 +262,12 @@ async def test_throttle_rate_and_queue_length_keep_the_newest():
         assert loop.time() - t0 > 3 * UNIT  # and it waited for the throttle window
         with pytest.raises(TimeoutError):
             await recv(ws, timeout=2 * UNIT)
-        await rpc(ws, {"op": "subscribe", "topic": "belief", "queue_length": 3, "id": 2})
+        # A frame that can go out at once is written by publish itself; the queue holds what must wait (a throttle
+        # window here, a client that does not keep up in a swarm), and a full one drops the oldest.
+        sub = {"op": "subscribe", "topic": "belief", "queue_length": 3, "throttle_rate": 1000 * 2 * UNIT, "id": 2}
+        await rpc(ws, sub)
+        server.publish("belief", 100)
+        assert (await recv(ws))["msg"] == 100
         for i in range(10):
             server.publish("belief", i)
         assert [(await recv(ws))["msg"] for _ in range(3)] == [7, 8, 9]
