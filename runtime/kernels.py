@@ -35,8 +35,9 @@ def pairwise_sq_dists(x: torch.Tensor) -> torch.Tensor:
     return sq_dists(x, x)
 
 
-def median_bandwidth(sq: torch.Tensor, floor: float = 1e-6) -> torch.Tensor:
-    """The standard median heuristic h = median(d^2) / log N, one per set: `(..., N, N) -> (..., 1, 1)`.
+def median_bandwidth(sq: torch.Tensor, floor: float = 1e-6, scale: float = 1.0) -> torch.Tensor:
+    """The standard median heuristic h = median(d^2) / log N (times `scale`), one per set:
+    `(..., N, N) -> (..., 1, 1)`.
 
     This is the bandwidth of k(x, y) = exp(-||x - y||^2 / h) (Liu & Wang 2016), not the
     gamma = 1 / sqrt(0.5 median d^2) of the authors' public code (docs/design.md). `floor` keeps h positive when
@@ -47,18 +48,20 @@ def median_bandwidth(sq: torch.Tensor, floor: float = 1e-6) -> torch.Tensor:
     # numpy's partition finds the median several times faster than torch.median on CPU; the little arithmetic
     # left is done in numpy too (each torch op costs more than these tiny arrays).
     k = flat.shape[-1] // 2
-    h = np.maximum(np.partition(flat, k, axis=-1)[..., k] / math.log(max(n, 2)), floor)  # ...
+    h = np.maximum(scale * np.partition(flat, k, axis=-1)[..., k] / math.log(max(n, 2)), floor)  # ...
     return torch.from_numpy(np.ascontiguousarray(h[..., None, None])).to(device=sq.device, dtype=sq.dtype)
 
 
-def rbf_kernel(x: torch.Tensor, h: torch.Tensor | float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def rbf_kernel(
+    x: torch.Tensor, h: torch.Tensor | float | None = None, scale: float = 1.0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """k(x_j, x_i) = exp(-||x_j - x_i||^2 / h) for every pair of each set.
 
-    Returns `(K, h)` with K `(..., N, N)` and h `(..., 1, 1)`; `h=None` uses the median heuristic.
+    Returns `(K, h)` with K `(..., N, N)` and h `(..., 1, 1)`; `h=None` uses the median heuristic (times `scale`).
     """
     sq = pairwise_sq_dists(x)  # ... N N
     if h is None:
-        h_t = median_bandwidth(sq)
+        h_t = median_bandwidth(sq, scale=scale)
     else:
         h_t = torch.as_tensor(h, dtype=x.dtype, device=x.device)
         while h_t.dim() < sq.dim():
@@ -67,17 +70,17 @@ def rbf_kernel(x: torch.Tensor, h: torch.Tensor | float | None = None) -> tuple[
 
 
 def svgd_direction(
-    x: torch.Tensor, score: torch.Tensor, h: torch.Tensor | float | None = None
+    x: torch.Tensor, score: torch.Tensor, h: torch.Tensor | float | None = None, scale: float = 1.0
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The Stein variational direction gamma(x_i) of every particle (paper Eq. 6).
 
     gamma(x_i) = 1/N sum_j [ k(x_j, x_i) score(x_j) + grad_{x_j} k(x_j, x_i) ]
     with score = grad log p, and for the RBF kernel grad_{x_j} k(x_j, x_i) = 2/h (x_i - x_j) k(x_j, x_i).
 
-    x, score: `(..., N, D)`. Returns `(gamma (..., N, D), h (..., 1, 1))`.
+    x, score: `(..., N, D)`; h None: the median heuristic times `scale`. Returns `(gamma (..., N, D), h (..., 1, 1))`.
     """
     n = x.shape[-2]
-    k, h_t = rbf_kernel(x, h)  # ... N N (symmetric)
+    k, h_t = rbf_kernel(x, h, scale)  # ... N N (symmetric)
     two_over_h = 2.0 / h_t  # ... 1 1
     # drive + repulse = K score + 2/h (x sum_j k - K x), with one matrix product
     out = k @ (score - two_over_h * x) + (two_over_h * x) * k.sum(-1, keepdim=True)  # ... N D

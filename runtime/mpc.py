@@ -242,7 +242,9 @@ class Planner:
         )
         self._coll_args = as_args(self._coll)
         h = -1.0 if self.bandwidth is None else self.bandwidth  # <= 0: the kernels' median heuristic
-        self._stein_args = as_args(SteinStep(h, float(config.step_size), *config.betas, float(config.eps)))
+        self._stein_args = as_args(
+            SteinStep(h, float(config.bandwidth_scale), float(config.step_size), *config.betas, float(config.eps))
+        )
 
     # ------------------------------------------------------------------ state handling
 

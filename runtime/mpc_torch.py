@@ -142,7 +142,7 @@ class TorchPlanner(Planner):
         c = self.config
         x = self._t(state.controls)
         score = self._t(state.score_phi) + msg_grad
-        direction, _ = svgd_direction(x, score, c.fixed_bandwidth)
+        direction, _ = svgd_direction(x, score, c.fixed_bandwidth, c.bandwidth_scale)
         opt = None if state.opt is None else AdamState([self._t(state.opt.m)], [self._t(state.opt.v)], state.opt.t)
         (new,), opt = ascent_step([x], [direction], opt, "adam", c.step_size, c.betas, c.eps)
         pos, vel, log_phi, score_phi = self._evaluate(new, self._t(state.start), self._t(state.goal))

@@ -30,6 +30,9 @@ class SteinOptions:
     betas: tuple[float, float] = (0.9, 0.999)  # Adam's moment decays
     eps: float = 1e-8  # Adam's denominator floor
     bandwidth: str | float = "median"  # RBF kernel h: "median" (median(d^2) / log N) or a fixed number > 0
+    # the median heuristic's h times this (< 1: a narrower kernel, each particle driven more by its own score and
+    # less repelled by the others; the planning experiments' 0.7 from docs/planning.md); ignored for a fixed h
+    bandwidth_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.weighting not in self.WEIGHTINGS:
@@ -47,6 +50,8 @@ class SteinOptions:
         # the fused kernels read a bandwidth <= 0 as "median": a numeric 0 must not silently become the heuristic
         if (isinstance(bw, str) and bw != "median") or (not isinstance(bw, str) and not (_finite(bw) and bw > 0)):
             raise GraphError(f"bandwidth must be 'median' or a number > 0 (finite), got {bw!r}")
+        if not (_finite(self.bandwidth_scale) and self.bandwidth_scale > 0):
+            raise GraphError(f"bandwidth_scale must be a finite number > 0, got {self.bandwidth_scale!r}")
         object.__setattr__(self, "betas", (float(b[0]), float(b[1])))
 
     @property

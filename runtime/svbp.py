@@ -147,7 +147,7 @@ class SVBP:
         drive = min(1.0, (state.iteration + 1) / o.anneal) if o.anneal else 1.0
         directions, bandwidths = [], []
         for x, gr in zip(state.xs, grads, strict=True):
-            d, hb = svgd_direction(x, gr * drive, h)  # G N D (x 1.0 once annealed: exact)
+            d, hb = svgd_direction(x, gr * drive, h, o.bandwidth_scale)  # G N D (x 1.0 once annealed: exact)
             directions.append(d)
             bandwidths.append(hb.reshape(-1))
         new_xs, opt_state = ascent_step(state.xs, directions, state.opt, o.optimizer, o.step_size, o.betas, o.eps)

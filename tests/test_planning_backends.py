@@ -18,10 +18,17 @@ from runtime.problem import CostWeights, Obstacles
 FIELDS = ("controls", "pos", "vel", "log_phi", "score_phi", "log_in")
 
 
-def _pair(dynamics: str, weighting: str, bandwidth="median"):
+def _pair(dynamics: str, weighting: str, bandwidth="median", bandwidth_scale=1.0):
     costs = CostWeights(control_rate=0.7)  # every cost term on
     cfg = MPCConfig(
-        particles=12, horizon=6, dynamics=dynamics, dt=0.2, weighting=weighting, bandwidth=bandwidth, costs=costs
+        particles=12,
+        horizon=6,
+        dynamics=dynamics,
+        dt=0.2,
+        weighting=weighting,
+        bandwidth=bandwidth,
+        bandwidth_scale=bandwidth_scale,
+        costs=costs,
     )
     obs = Obstacles.make([((1.0, 0.5), (0.4, 0.4))], [((0.3, 1.0), 0.3)], np.float64)
     return make_planner(cfg, obs, "numba", np.float64), make_planner(cfg, obs, "torch", np.float64)
@@ -80,6 +87,20 @@ def test_backends_agree_without_neighbours_and_with_a_fixed_bandwidth():
     (ra, ia), (rb, ib) = fast.robot_step(one, nb), readable.robot_step(one, nb)
     assert ia == ib == {"slabs": 0, "near": 0}
     assert_states_close(ra, rb)
+
+
+def test_backends_agree_with_a_scaled_median_bandwidth():
+    """`bandwidth_scale` multiplies the median heuristic's h in both backends (and changes the move: a narrower
+    kernel repels less and shares less of the others' scores)."""
+    fast, readable = _pair("double", "uniform", bandwidth_scale=0.7)
+    start, goal = _start(fast)
+    state = fast.init(start, goal, np.random.default_rng(2))
+    a, b = fast.swarm_steps(state, 2)[0], readable.swarm_steps(state, 2)[0]
+    assert_states_close(a, b)
+    plain = _pair("double", "uniform")[0].swarm_steps(state, 2)[0]
+    assert np.abs(plain.controls - a.controls).max() > 1e-4
+    with pytest.raises(GraphError, match="bandwidth_scale"):
+        MPCConfig(bandwidth_scale=0.0)
 
 
 def test_both_backends_check_their_input():

@@ -127,6 +127,9 @@ def test_median_bandwidth_is_standard_heuristic():
     h = median_bandwidth(sq)
     expected = float(torch.quantile(sq.flatten(), 0.5, interpolation="higher")) / math.log(4)
     assert float(h) == pytest.approx(expected)
+    assert float(median_bandwidth(sq, scale=0.7)) == pytest.approx(0.7 * expected)  # `bandwidth_scale`
+    _, h_scaled = svgd_direction(x, torch.zeros_like(x), None, 0.7)
+    assert float(h_scaled) == pytest.approx(0.7 * expected)
     assert sq_dists(x, x).shape == (4, 4)
     big = torch.randn(5, 12, dtype=D64)  # the |a|^2 + |b|^2 - 2ab path
     torch.testing.assert_close(pairwise_sq_dists(big), ((big[:, None] - big[None]) ** 2).sum(-1))

@@ -83,6 +83,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="particles of a stalled robot re-drawn per step (default 3; 0 = the paper's planner)",
     )
     p.add_argument("--step-size", type=float, default=None, help="SVBP's Adam step (default 0.05)")
+    p.add_argument(
+        "--bandwidth-scale",
+        type=float,
+        default=None,
+        help="SVBP's kernel bandwidth as a multiple of the median heuristic (default 1; < 1 a narrower kernel)",
+    )
     p.add_argument("--time-limit", type=float, default=None, help="simulated seconds per run (default: scene's, 60)")
     p.add_argument(
         "--sim-limits",
@@ -131,6 +137,9 @@ def run(args: argparse.Namespace) -> int:
         raise CommandLineError(f"--obstacle-power must be in [1, 6], got {power}")
     if args.step_size is not None and not (math.isfinite(args.step_size) and args.step_size > 0):
         raise CommandLineError(f"--step-size must be a finite number > 0, got {args.step_size}")
+    scale = args.bandwidth_scale
+    if scale is not None and not (math.isfinite(scale) and scale > 0):
+        raise CommandLineError(f"--bandwidth-scale must be a finite number > 0, got {scale}")
     try:
         limits = tuple(float(v) for v in args.sim_limits.split(","))
     except ValueError:
@@ -176,6 +185,8 @@ def run(args: argparse.Namespace) -> int:
                         options["reseed"] = args.reseed
                     if args.step_size is not None:
                         options["step_size"] = args.step_size
+                    if scale is not None:
+                        options["bandwidth_scale"] = scale
                 ctrl = make_controller(method, args.particles, args.iterations, **options)
                 t0 = time.time()
 
