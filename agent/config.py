@@ -217,7 +217,7 @@ class PlannerSettings:
     # the last (the paper's planning scenes: 15000 -> 12500 with p = 1.3)
     obstacle_weight: float = field(default=100000.0, metadata=checked(_positive()))
     # p: 4 is gentle where the cost begins and steep near contact, so a goal just outside the cost stays
-    # reachable (the paper's 1.3 pushes the whole particle cloud off it; docs/design.md, "Standing robots")
+    # reachable (the paper's 1.3 pushes the whole particle cloud off it; docs/architecture.md, "Standing robots")
     obstacle_power: float = field(default=4.0, metadata=checked(_float_in(1.0, 6.0)))
     # rad: the robot-robot repulsion turned counter-clockwise, so that robots meeting head-on both veer to their
     # right instead of dodging the same way on each other's step-old plans (`CostWeights.collision_swirl`)
@@ -232,7 +232,7 @@ class PlannerSettings:
     reseed: int = field(default=3, metadata=checked(_int_in(0, 10_000)))
     # plan towards a waypoint on a grid route round the obstacles (the config's and standing robots) while the
     # goal lies behind one, instead of straight at the goal (`agent.route`; not in the paper). Off by default: in
-    # the measured scenes it helped nowhere and slowed the crossing round the box (docs/design.md)
+    # the measured scenes it helped nowhere and slowed the crossing round the box (docs/architecture.md)
     route: bool = field(default=False, metadata=checked(_bool))
     # a robot at its goal steps `MAKE_WAY_STEP` aside, away from a neighbour that says it is stalled near it, and
     # returns when that one has not been stalled for a while (`AgentCore.update_make_way`; not in the paper): a

@@ -1,4 +1,4 @@
-"""Belief summaries: what robots exchange (docs/design.md, "What robots exchange"), as pure functions.
+"""Belief summaries: what robots exchange (docs/architecture.md, "What robots exchange"), as pure functions.
 
 A summary is robot t's belief after one SVBP iteration: its particle trajectory positions `(M, T+1, 2)`, log phi_t
 at each particle `(M,)`, log m_{u->t} at each particle for each of its neighbours u `(K, M)` with their ids `(K,)`,

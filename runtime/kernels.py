@@ -40,7 +40,7 @@ def median_bandwidth(sq: torch.Tensor, floor: float = 1e-6, scale: float = 1.0) 
     `(..., N, N) -> (..., 1, 1)`.
 
     This is the bandwidth of k(x, y) = exp(-||x - y||^2 / h) (Liu & Wang 2016), not the
-    gamma = 1 / sqrt(0.5 median d^2) of the authors' public code (docs/design.md). `floor` keeps h positive when
+    gamma = 1 / sqrt(0.5 median d^2) of the authors' public code (docs/architecture.md). `floor` keeps h positive when
     all particles of a set coincide.
     """
     n = sq.shape[-1]

@@ -5,10 +5,10 @@ Every iteration, for each robot s with particles U_s `(N, T, 2)` (controls, flat
 2. messages from each neighbour t through the collision factor, at s's particles (paper Eq. 4, log space):
    log m_{t->s}(x_s^i) = logsumexp_j [c_t^j + log psi(x_t^j, x_s^i)] with, at t's particles,
    - "uniform" (the paper): c_t^j = log_softmax_j(log phi_t + sum_{u != s} log m_{u->t}) (normalized),
-   - "belief" (importance-corrected, docs/design.md): c_t^j = log_softmax_j(-log m_{s->t}(x_t^j));
+   - "belief" (importance-corrected, docs/architecture.md): c_t^j = log_softmax_j(-log m_{s->t}(x_t^j));
 3. score = grad_U [log phi_s + sum_t log m_{t->s}] (analytic, through the transposed dynamics map);
 4. Stein direction (paper Eq. 6) with an RBF kernel on the control sequences, i.e. on what is optimized (a kernel
-   on positions that are recomputed from the controls would never repel the controls; docs/design.md), and an
+   on positions that are recomputed from the controls would never repel the controls; docs/architecture.md), and an
    Adam step;
 5. roll out the moved particles and evaluate log phi and its gradient there, for the next iteration.
 
@@ -186,7 +186,7 @@ class NeighbourData(NamedTuple):
 
 
 class Summary(NamedTuple):
-    """One robot's belief summary (docs/design.md, "What robots exchange"), without the time stamp and ids."""
+    """One robot's belief summary (docs/architecture.md, "What robots exchange"), without the time stamp and ids."""
 
     positions: np.ndarray  # N T+1 2
     log_unary: np.ndarray  # N

@@ -25,7 +25,7 @@ from runtime.errors import GraphError
 
 @dataclass(frozen=True)
 class CostWeights:
-    """The paper's planning cost settings (section VI, as its experiments ran them; docs/design.md)."""
+    """The paper's planning cost settings (section VI, as its experiments ran them; docs/architecture.md)."""
 
     goal_running: float = 0.1  # ||p_k - goal||^2, k = 1..T-1
     goal_terminal: float = 6.0  # ||p_T - goal||^2

@@ -31,7 +31,7 @@ def coefficients(log_total: torch.Tensor, log_from_receiver: torch.Tensor, weigh
 
     `log_total` = log phi_t + sum_u log m_{u->t} and `log_from_receiver` = log m_{s->t}, both at t's particles;
     "uniform" (the paper) divides the receiver's own message out of t's belief, "belief" keeps only the importance
-    correction 1 / m_{s->t} (docs/design.md). Normalized over the sender's particles: a message is defined up to
+    correction 1 / m_{s->t} (docs/architecture.md). Normalized over the sender's particles: a message is defined up to
     a constant, and without this the constants of a loopy, fully connected graph grow without bound (log m would
     overflow in ~50 iterations). Normalized, log m is a log-average of psi in [-sum_k alpha_k, 0], and 0 (to
     rounding) where no pair is near.

@@ -660,7 +660,7 @@ def test_the_default_obstacle_power_lets_a_robot_reach_a_goal_next_to_a_standing
     """A goal 0.4 m beyond a standing robot, on the line to it. With the paper's obstacle cost (power 1.3, weight
     15000) SVGD's kernel spreads the obstacle's huge score over the whole particle cloud, which stays beyond the
     goal: it never arrives. With the default power 4 (weight 100000), gentle where the cost begins, the robot goes
-    round and arrives in all 4 seeds, never touching it (docs/design.md, "Standing robots and the obstacle
+    round and arrives in all 4 seeds, never touching it (docs/architecture.md, "Standing robots and the obstacle
     cost")."""
     assert (PlannerSettings().obstacle_power, PlannerSettings().obstacle_weight) == (4.0, 100000.0)
     for seed in range(2):
