@@ -220,7 +220,9 @@ class AgentCore:
         self.iterations = 0
         self.arrived_at: float | None = None
         self._router: Router | None = None
-        self._aligned: tuple | None = None  # the last `neighbour_data`: (t0, summaries, offsets, predict, data)
+        # the last `neighbour_data`: its key (t0, the summaries' identities, offsets, predict), the summaries (held,
+        # so that no identity is reused while cached) and the aligned data
+        self._aligned: tuple | None = None
         self.waypoint: Point | None = None  # the planner's goal this step (`Router.waypoint`; None: no goal)
         self.join_until: float | None = None  # our clock: the end of the join (`update_join`; None: not started)
         self.joining: list[int] = []  # neighbours that still hold this robot as standing (`update_join`): stand
@@ -581,19 +583,12 @@ class AgentCore:
         """The selected neighbours' summaries time-aligned onto this robot's grid, with the divide-out. The
         iterations of one control step mostly plan with the same summaries: then the last alignment serves."""
         sums, offsets, predict = self.select_neighbours(now, position)
-        last = self._aligned
-        if (
-            last is None
-            or last[0] != self.t0
-            or len(last[1]) != len(sums)
-            or any(a is not b for a, b in zip(last[1], sums, strict=True))
-            or last[2] != offsets
-            or last[3] != predict
-        ):
+        key = (self.t0, tuple(map(id, sums)), tuple(offsets), tuple(predict))
+        if self._aligned is None or self._aligned[0] != key:
             c = self.mpc_config
             nd = sm.neighbour_data(self.config.robot_id, sums, self.t0, c.dt, c.horizon, offsets, predict)
-            last = self._aligned = (self.t0, sums, offsets, predict, nd)
-        return last[4], [s.robot_id for s in sums]
+            self._aligned = (key, sums, nd)
+        return self._aligned[2], [s.robot_id for s in sums]
 
     def add_link(self, robot_id: int, url: str) -> Link:
         """A new neighbour (a discovered robot); outside the neighbourhood until the next update."""
