@@ -230,6 +230,11 @@ class PlannerSettings:
     # `runtime.mpc.Planner.seed_controls`): ways out of a local minimum, e.g. behind a stopped robot, once a robot
     # beside it has made way (`make_way`); 0: never (the paper's planner)
     reseed: int = field(default=3, metadata=checked(_int_in(0, 10_000)))
+    # the Stein kernel's width: the median heuristic's bandwidth times bandwidth_scale, times
+    # stall_bandwidth_scale while the robot is stalled (`runtime.mpc.MPCConfig`; the planning scenes' defaults
+    # are 0.7 and 2, docs/planning.md; the swarm's 1 and 1 are what its measurements ran with)
+    bandwidth_scale: float = field(default=1.0, metadata=checked(_positive()))
+    stall_bandwidth_scale: float = field(default=1.0, metadata=checked(_positive()))
     # plan towards a waypoint on a grid route round the obstacles (the config's and standing robots) while the
     # goal lies behind one, instead of straight at the goal (`agent.route`; not in the paper). Off by default: in
     # the measured scenes it helped nowhere and slowed the crossing round the box (docs/architecture.md)

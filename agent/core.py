@@ -65,6 +65,8 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
         estimate_bandwidth=p.estimate_bandwidth,
         init_std=p.init_std,
         reseed=p.reseed,
+        bandwidth_scale=p.bandwidth_scale,
+        stall_bandwidth_scale=p.stall_bandwidth_scale,
         costs=costs,
     )
 
@@ -666,7 +668,8 @@ class AgentCore:
             self.stall = StallWatch.of(self.mpc_config)
         stalled = self.stall.update(self._row(position), self._row(self.target), now - self.t0)
         self.stalled = bool(stalled[0]) and not standing
-        self.state = self.planner.shift(self.state, self._row(position), goal, steps, self.rng, [self.stalled])
+        wide = self.stall.recent & (not standing)
+        self.state = self.planner.shift(self.state, self._row(position), goal, steps, self.rng, [self.stalled], wide)
         self.t0 = now
         return steps
 

@@ -98,7 +98,7 @@ class SteinStep(NamedTuple):
     size and constants."""
 
     bandwidth: float
-    bandwidth_scale: float
+    bandwidth_scale: np.ndarray  # (R,) float64: the median heuristic's factor per particle set, or (1,) for all
     lr: float
     beta1: float
     beta2: float
@@ -795,8 +795,8 @@ def stein_move(particles, pos_grad, A, B, stein):
     particles: `Particles` (controls x, score_phi, m, v `(R, N, D)`, D = 2T; `step`: the Adam step count after
     this step, >= 1); pos_grad `(R, N, T, 2)`: the gradient of the incoming log messages in the positions
     k = 1..T, taken to the controls by the reverse pass through x' = A x + B u; stein: `SteinStep` (bandwidth
-    <= 0: median heuristic h = bandwidth_scale x median(d^2) / log N, floor 1e-6, as
-    `runtime.kernels.median_bandwidth`).
+    <= 0: median heuristic h = bandwidth_scale[r] x median(d^2) / log N for set r, floor 1e-6, as
+    `runtime.kernels.median_bandwidth`; one scale of shape (1,) serves every set).
 
     gamma_i = 1/N sum_j [k(x_j, x_i) score_j + 2/h (x_i - x_j) k(x_j, x_i)] = 1/N [K (score - 2/h x) + 2/h x K1]_i.
     Returns new x, m, v (fresh arrays: the caller's state is not modified).
@@ -843,7 +843,7 @@ def stein_move(particles, pos_grad, A, B, stein):
                     q += 1
             k_med = (n_particles * n_particles) // 2
             med = 0.0 if k_med < n_particles else _select(upper, (k_med - n_particles) // 2)
-            h = max(h_scale * med / log_n, 1e-6)
+            h = max(h_scale[r if h_scale.shape[0] > 1 else 0] * med / log_n, 1e-6)
         nih[0] = -1.0 / h
         neg_inv_h = nih[0]  # in the input dtype: exp runs in single precision for float32
         two_h = 2.0 / h

@@ -35,9 +35,9 @@ def pairwise_sq_dists(x: torch.Tensor) -> torch.Tensor:
     return sq_dists(x, x)
 
 
-def median_bandwidth(sq: torch.Tensor, floor: float = 1e-6, scale: float = 1.0) -> torch.Tensor:
-    """The standard median heuristic h = median(d^2) / log N (times `scale`), one per set:
-    `(..., N, N) -> (..., 1, 1)`.
+def median_bandwidth(sq: torch.Tensor, floor: float = 1e-6, scale: float | np.ndarray = 1.0) -> torch.Tensor:
+    """The standard median heuristic h = median(d^2) / log N (times `scale`: one number, or one per set of shape
+    `...`), one per set: `(..., N, N) -> (..., 1, 1)`.
 
     This is the bandwidth of k(x, y) = exp(-||x - y||^2 / h) (Liu & Wang 2016), not the
     gamma = 1 / sqrt(0.5 median d^2) of the authors' public code (docs/architecture.md). `floor` keeps h positive when
@@ -53,7 +53,7 @@ def median_bandwidth(sq: torch.Tensor, floor: float = 1e-6, scale: float = 1.0) 
 
 
 def rbf_kernel(
-    x: torch.Tensor, h: torch.Tensor | float | None = None, scale: float = 1.0
+    x: torch.Tensor, h: torch.Tensor | float | None = None, scale: float | np.ndarray = 1.0
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """k(x_j, x_i) = exp(-||x_j - x_i||^2 / h) for every pair of each set.
 
@@ -70,7 +70,7 @@ def rbf_kernel(
 
 
 def svgd_direction(
-    x: torch.Tensor, score: torch.Tensor, h: torch.Tensor | float | None = None, scale: float = 1.0
+    x: torch.Tensor, score: torch.Tensor, h: torch.Tensor | float | None = None, scale: float | np.ndarray = 1.0
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The Stein variational direction gamma(x_i) of every particle (paper Eq. 6).
 

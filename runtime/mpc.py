@@ -94,6 +94,14 @@ class MPCConfig(SteinOptions):
     stall_distance: float = 0.5  # m
     stall_radius: float = 0.3  # m
     stall_time: float = 1.0  # s
+    # the Stein kernel's width per robot (not in the paper): the median heuristic's bandwidth times
+    # `bandwidth_scale` (SteinOptions) for a robot on its way, times `stall_bandwidth_scale` for one that is
+    # stalled (or was within the last `stall_hold` s). The narrow kernel lets each particle follow its own score
+    # and keeps a robot's particle cloud, and the room its neighbours leave it, tight; the wide one spreads a
+    # stalled robot's particles round the obstacle in its way (docs/planning.md, "The kernel's width per robot")
+    bandwidth_scale: float = 0.7
+    stall_bandwidth_scale: float = 2.0
+    stall_hold: float = 0.0  # s (3 s left robots of end_of_lessons short: widened next to a parked one)
     # what is executed: "best" (the highest-weight particle, the paper) or "mode_mean" (the weighted mean of the
     # particles near it, kernel exp(-d^2 / (estimate_bandwidth * median d^2)) on the trajectories: the mean of the
     # best mode, without the sampling wiggle of a single particle and without averaging across modes)
@@ -114,10 +122,14 @@ class MPCConfig(SteinOptions):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise GraphError(f"{name} must be an integer >= 0, got {v!r}")
-        for name in ("dt", "init_std", "comm_radius", "stall_distance", "stall_radius", "stall_time"):
+        names = ("dt", "init_std", "comm_radius", "stall_distance", "stall_radius", "stall_time")
+        for name in (*names, "stall_bandwidth_scale"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise GraphError(f"{name} must be a finite number > 0, got {v!r}")
+        v = self.stall_hold
+        if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            raise GraphError(f"stall_hold must be a finite number >= 0, got {v!r}")
         if self.shift_fill not in ("zero", "last"):
             raise GraphError(f"shift_fill must be 'zero' or 'last', got {self.shift_fill!r}")
         if self.estimate not in ESTIMATES:
@@ -146,6 +158,9 @@ class PlanState(NamedTuple):
     score_phi: np.ndarray  # B N 2T: grad_U log phi
     log_in: np.ndarray  # B K N: log m_{t->s} at s's particles, from the last iteration
     opt: Adam | None
+    # B: each robot's factor on the median heuristic's bandwidth, set by `Planner.shift` from a `StallWatch`'s
+    # `recent` mask; None: `config.bandwidth_scale` for all
+    scale: np.ndarray | None = None
 
 
 @dataclass
@@ -153,28 +168,38 @@ class StallWatch:
     """Which robots are stalled (for `Planner.shift`'s re-seeding): farther than `distance` m from their goals and
     within `radius` m of where they stood for `time` s. A robot that slides along a wall, round to a gap, is on
     its way even while its distance to the goal does not shrink; one pressed against a wall, or standing in a
-    crowd, is not. Update once per control step with the robots' positions and the seconds since the last."""
+    crowd, is not. Update once per control step with the robots' positions and the seconds since the last.
+    `recent`: the robots stalled now or within the last `hold` s (those that plan with the wide kernel)."""
 
     radius: float = 0.3
     time: float = 1.0
     distance: float = 0.5
+    hold: float = 3.0
     anchor: np.ndarray | None = None  # B 2: where each robot stood when its stay began
     stay: np.ndarray | None = None  # B: s since then
+    since: np.ndarray | None = None  # B: s since the robot last counted as stalled (inf: never)
 
     @classmethod
     def of(cls, config: MPCConfig) -> StallWatch:
-        return cls(config.stall_radius, config.stall_time, config.stall_distance)
+        return cls(config.stall_radius, config.stall_time, config.stall_distance, config.stall_hold)
 
     def update(self, positions: np.ndarray, goals: np.ndarray, elapsed: float) -> np.ndarray:
         """positions, goals `(B, 2)`; returns the stalled mask `(B,)`."""
         p = np.asarray(positions, np.float64)[:, :2]
         if self.anchor is None or self.anchor.shape != p.shape:
-            self.anchor, self.stay = p.copy(), np.zeros(len(p))
+            self.anchor, self.stay, self.since = p.copy(), np.zeros(len(p)), np.full(len(p), np.inf)
         left = np.linalg.norm(p - self.anchor, axis=-1) > self.radius
         self.anchor[left] = p[left]
         self.stay = np.where(left, 0.0, self.stay + elapsed)
         far = np.linalg.norm(p - np.asarray(goals, np.float64), axis=-1) > self.distance
-        return far & (self.stay >= self.time - 1e-9)  # (a sum of steps: 10 x 0.1 < 1.0)
+        stalled = far & (self.stay >= self.time - 1e-9)  # (a sum of steps: 10 x 0.1 < 1.0)
+        self.since = np.where(stalled, 0.0, self.since + elapsed)
+        return stalled
+
+    @property
+    def recent(self) -> np.ndarray:
+        """`(B,)`: stalled at the last update or within `hold` s before it (all False before the first update)."""
+        return np.zeros(0, bool) if self.since is None else self.since <= self.hold + 1e-9
 
 
 class NeighbourData(NamedTuple):
@@ -243,7 +268,7 @@ class Planner:
         self._coll_args = as_args(self._coll)
         h = -1.0 if self.bandwidth is None else self.bandwidth  # <= 0: the kernels' median heuristic
         self._stein_args = as_args(
-            SteinStep(h, float(config.bandwidth_scale), float(config.step_size), *config.betas, float(config.eps))
+            SteinStep(h, np.full(1, config.bandwidth_scale), float(config.step_size), *config.betas, float(config.eps))
         )
 
     # ------------------------------------------------------------------ state handling
@@ -330,11 +355,14 @@ class Planner:
         steps: int = 1,
         rng: np.random.Generator | None = None,
         reseed: np.ndarray | None = None,
+        wide: np.ndarray | None = None,
     ) -> PlanState:
         """Warm start: drop the executed control(s), append `steps` fill controls, re-roll from the new start
         states (`steps=0` only re-rolls, e.g. for a new goal). With `rng`, `config.reseed` > 0 and steps > 0, the
         `config.reseed` lowest-weight particles of each robot of the mask `reseed` `(B,)` (a `StallWatch`'s) are
-        replaced by `seed_controls`, their Adam moments zeroed."""
+        replaced by `seed_controls`, their Adam moments zeroed. `wide` `(B,)` (a `StallWatch`'s `recent`): the
+        robots that plan with `config.stall_bandwidth_scale` from now on, the others with
+        `config.bandwidth_scale`; None keeps the state's scales."""
         goal = state.goal if goal is None else goal
         start, goal = self._check_states(start, goal)
         if not (isinstance(steps, int) and 0 <= steps <= self.config.horizon):
@@ -361,8 +389,15 @@ class Planner:
                 if opt is not None:
                     opt.m[rows, worst] = 0.0  # (sh made new arrays)
                     opt.v[rows, worst] = 0.0
+        scale = state.scale
+        if wide is not None:
+            wide = np.asarray(wide, bool)
+            if wide.shape != (start.shape[0],):
+                raise GraphError(f"wide must be a mask of shape ({start.shape[0]},), got {wide.shape}")
+            c = self.config
+            scale = np.where(wide, float(c.stall_bandwidth_scale), float(c.bandwidth_scale))
         pos, vel, log_phi, score = self.evaluate(u, start, goal)
-        return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt)
+        return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt, scale)
 
     def _moving(self, state: PlanState) -> tuple:
         """What the fused Stein move changes: controls, score, Adam moments and the Adam step count of this move."""
@@ -371,6 +406,18 @@ class Planner:
         m, v, t = (np.zeros_like(x), np.zeros_like(x), 0) if opt is None else (opt.m, opt.v, opt.t)
         score = _array(state.score_phi, self.dtype)
         return tuple(Particles(x, score, _array(m, self.dtype), _array(v, self.dtype), t + 1))
+
+    def scales(self, state: PlanState) -> np.ndarray:
+        """`(B,)` float64: each robot's factor on the median heuristic's bandwidth (`PlanState.scale`)."""
+        if state.scale is None:
+            return np.full(state.controls.shape[0], float(self.config.bandwidth_scale))
+        return np.asarray(state.scale, np.float64)
+
+    def _stein(self, state: PlanState) -> tuple:
+        """The Stein move's constants for this state (a `SteinStep` as a plain tuple): its per-robot scales."""
+        if state.scale is None:
+            return self._stein_args
+        return (self._stein_args[0], _array(state.scale, np.float64), *self._stein_args[2:])
 
     def _ev(self, start: np.ndarray, goal: np.ndarray) -> tuple:
         """The evaluation constants of the fused kernels for these start states and goals (an `Evaluation`, as the
@@ -384,7 +431,16 @@ class Planner:
         """A new PlanState from the kernels' moved particles and evaluation (after `steps` Adam steps)."""
         opt = Adam(moved.m, moved.v, (0 if state.opt is None else state.opt.t) + steps)
         return PlanState(
-            moved.controls, state.start, state.goal, moved.pos, moved.vel, moved.log_phi, moved.score_phi, log_in, opt
+            moved.controls,
+            state.start,
+            state.goal,
+            moved.pos,
+            moved.vel,
+            moved.log_phi,
+            moved.score_phi,
+            log_in,
+            opt,
+            state.scale,
         )
 
     def _iterated(self, state: PlanState, out: Iterated, steps: int = 1) -> tuple[PlanState, dict]:
@@ -397,7 +453,7 @@ class Planner:
         is grad_U [log phi + sum_t log m_{t->s}] (the message part through the dynamics map); the Stein direction
         (paper Eq. 6) uses an RBF kernel on the control sequences, i.e. on what is optimized."""
         grad = _array(pos_grad, self.dtype)
-        moved = move_evaluate(grad, self._moving(state), self._stein_args, self._ev(state.start, state.goal))
+        moved = move_evaluate(grad, self._moving(state), self._stein(state), self._ev(state.start, state.goal))
         return self._state(state, moved, log_in)
 
     @staticmethod
@@ -450,7 +506,7 @@ class Planner:
             ib,
             self._coll_args,
             self._moving(state),
-            self._stein_args,
+            self._stein(state),
             self._ev(state.start, state.goal),
         )
         return self._iterated(state, out, steps=iterations)
@@ -489,7 +545,7 @@ class Planner:
             a(neighbours.log_from_receiver),
             self._coll_args,
             self._moving(state),
-            self._stein_args,
+            self._stein(state),
             self._ev(state.start, state.goal),
         )
         return self._iterated(state, out)
@@ -625,7 +681,7 @@ class SVBPMPC:
         states = np.asarray(states)
         steps = 0 if self._first else 1
         stalled = self.stall.update(states[:, :2], self.state.goal, steps * self.config.dt)
-        state = p.shift(self.state, states, steps=steps, rng=self.rng, reseed=stalled)
+        state = p.shift(self.state, states, steps=steps, rng=self.rng, reseed=stalled, wide=self.stall.recent)
         iters = self.config.iterations + (self.config.init_iterations if self._first else 0)
         self._first = False
         if iters:

@@ -142,12 +142,14 @@ class TorchPlanner(Planner):
         c = self.config
         x = self._t(state.controls)
         score = self._t(state.score_phi) + msg_grad
-        direction, _ = svgd_direction(x, score, c.fixed_bandwidth, c.bandwidth_scale)
+        direction, _ = svgd_direction(x, score, c.fixed_bandwidth, self.scales(state))
         opt = None if state.opt is None else AdamState([self._t(state.opt.m)], [self._t(state.opt.v)], state.opt.t)
         (new,), opt = ascent_step([x], [direction], opt, "adam", c.step_size, c.betas, c.eps)
         pos, vel, log_phi, score_phi = self._evaluate(new, self._t(state.start), self._t(state.goal))
         adam = Adam(self._np(opt.m[0]), self._np(opt.v[0]), opt.t)
-        return PlanState(self._np(new), state.start, state.goal, pos, vel, log_phi, score_phi, log_in, adam)
+        return PlanState(
+            self._np(new), state.start, state.goal, pos, vel, log_phi, score_phi, log_in, adam, state.scale
+        )
 
     def _move(self, state: PlanState, pos_grad, log_in) -> PlanState:
         """A move without messages (`pos_grad` is zero here: the no-neighbour case)."""

@@ -809,3 +809,26 @@ def test_a_robot_says_it_is_stalled_in_its_summary():
     core.stop()  # told to stand: not stalled
     core.control_step(t + 8 * DT, (0.4, 0.0))
     assert not core.stalled and not core.make_summary().stalled
+
+
+def test_a_stalled_robot_plans_with_its_wider_kernel_until_the_hold_ends():
+    """`planner.bandwidth_scale` / `stall_bandwidth_scale` reach the planner; the stalled robot's warm start gives
+    its plan the wider kernel (`PlanState.scale`) until it moves on (`MPCConfig.stall_hold` 0), and a robot made
+    to stand is not widened."""
+    from dataclasses import replace
+
+    core = make_core(require_neighbours=False)
+    cfg = core.config
+    core = AgentCore(replace(cfg, planner=replace(cfg.planner, bandwidth_scale=0.8, stall_bandwidth_scale=3.0)))
+    assert (core.mpc_config.bandwidth_scale, core.mpc_config.stall_bandwidth_scale) == (0.8, 3.0)
+    core.initialize(10.0, (0.0, 0.0))
+    t = 10.0
+    scales = []
+    for k in range(10):  # 1.5 s standing 1 m from the goal, then moving 0.4 m per step
+        t += DT
+        core.control_step(t, (0.0, 0.0) if k < 6 else (0.4 * (k - 5), 0.0))
+        scales.append(float(core.state.scale[0]))
+    assert scales == [0.8] * 3 + [3.0] * 3 + [0.8] * 4  # stalled from 1 s of standing until it moved
+    core.stop()
+    core.control_step(t + DT, (9.0, 0.0))
+    assert float(core.state.scale[0]) == 0.8

@@ -103,6 +103,41 @@ def test_backends_agree_with_a_scaled_median_bandwidth():
         MPCConfig(bandwidth_scale=0.0)
 
 
+def test_backends_agree_with_a_kernel_width_per_robot():
+    """`Planner.shift(..., wide=mask)` gives the masked robots `stall_bandwidth_scale` and the others
+    `bandwidth_scale` (`PlanState.scale`), both backends use them (float64, to 1e-9), and a robot's first move
+    depends on its own width only: the narrow robot moves as in the all-narrow state, the wide ones do not."""
+    cfg = replace(_pair("double", "uniform")[0].config, bandwidth_scale=0.7, stall_bandwidth_scale=2.0)
+    obs = Obstacles.make([((1.0, 0.5), (0.4, 0.4))], [((0.3, 1.0), 0.3)], np.float64)
+    fast, readable = make_planner(cfg, obs, "numba", np.float64), make_planner(cfg, obs, "torch", np.float64)
+    start, goal = _start(fast)
+    state = fast.init(start, goal, np.random.default_rng(4))
+    assert state.scale is None
+    np.testing.assert_array_equal(fast.scales(state), [0.7, 0.7, 0.7])
+    mixed = fast.shift(state, start, steps=0, wide=np.array([True, False, True]))
+    np.testing.assert_array_equal(mixed.scale, [2.0, 0.7, 2.0])
+    a, b = fast.swarm_steps(mixed, 2)[0], readable.swarm_steps(mixed, 2)[0]
+    assert_states_close(a, b)
+    np.testing.assert_array_equal(a.scale, mixed.scale)  # carried through the steps
+    narrow = fast.swarm_steps(state, 1)[0].controls
+    once = fast.swarm_steps(mixed, 1)[0].controls
+    np.testing.assert_allclose(once[1], narrow[1], rtol=1e-12, atol=1e-12)
+    assert np.abs(once[[0, 2]] - narrow[[0, 2]]).max() > 1e-4
+    one = PlanState(*(x[:1] for x in a[:7]), a.log_in[:1, 1:], None, a.scale[:1])
+    nb = fast.neighbour_data(a, 0, [1, 2])
+    assert_states_close(fast.robot_step(one, nb)[0], readable.robot_step(one, nb)[0])
+    assert (
+        np.abs(fast.robot_step(one, nb)[0].controls - fast.robot_step(one._replace(scale=None), nb)[0].controls).max()
+        > 1e-4
+    )
+    assert fast.shift(mixed, start, steps=0).scale is mixed.scale  # no mask: the state's widths stay
+    with pytest.raises(GraphError, match=r"wide must be a mask of shape \(3,\)"):
+        fast.shift(state, start, wide=np.array([True, False]))
+    for bad in ({"stall_bandwidth_scale": 0.0}, {"stall_hold": -1.0}, {"stall_hold": math.inf}):
+        with pytest.raises(GraphError, match=next(iter(bad))):
+            MPCConfig(**bad)
+
+
 def test_both_backends_check_their_input():
     """Bad neighbour shapes, NaN positions and an unknown backend are refused with the expected shape named."""
     fast, readable = _pair("single", "uniform")
@@ -155,12 +190,14 @@ def test_closed_loop_runs_agree_between_backends():
     x0 = np.concatenate([starts, np.zeros_like(starts)], 1)
     runs = []
     for backend in ("numba", "torch"):
-        # Adam step 0.02, not the default 0.05: float32 rounding differences between the backends grow with the
-        # step over a closed loop (at 0.05 some controls differ by more than 1e-3 after 8 steps)
+        # Adam step 0.02, not the default 0.05, and 6 control steps: float32 rounding differences between the
+        # backends grow over a closed loop, with the step and with a narrower kernel (at 0.05 some controls differ
+        # by more than 1e-3 after 8 steps; at 0.02 with the default kernel 0.7 by 4e-7 at the first step, 3e-4 at
+        # the sixth and 5e-3 at the eighth)
         ctrl = make_controller("svbp", particles=16, iterations=5, backend=backend, step_size=0.02)
         ctrl.reset(scene, x0, goals, seed=3)
         x, applied = x0.copy(), []
-        for _ in range(8):
+        for _ in range(6):
             u = ctrl.act(x)
             applied.append(u)
             x = step_double_integrator(x, u, scene.dt)

@@ -324,7 +324,9 @@ def test_fused_stein_move_matches_reference_svgd_and_adam(bandwidth):
     new = planner._move(state, pos_grad.numpy(), state.log_in)
     m = make_dynamics(cfg.dynamics, cfg.dt).maps(5, F64)
     score = T(state.score_phi) + pos_grad.reshape(2, 9, 10) @ m.pu[:, 2:].T
-    direction, _ = svgd_direction(T(state.controls), score, None if bandwidth == "median" else bandwidth)
+    direction, _ = svgd_direction(
+        T(state.controls), score, None if bandwidth == "median" else bandwidth, cfg.bandwidth_scale
+    )
     (u,), opt = ascent_step([T(state.controls)], [direction], _adam(state.opt), "adam", cfg.step_size)
     torch.testing.assert_close(T(new.controls), u, rtol=1e-9, atol=1e-10)
     torch.testing.assert_close(T(new.opt.v), opt.v[0], rtol=1e-9, atol=1e-12)
@@ -483,7 +485,7 @@ def test_shared_stein_options_checked_once_and_used_by_the_kernels():
         T(state.score_phi) + pos_grad.reshape(1, 7, 8) @ make_dynamics(cfg.dynamics, cfg.dt).maps(4, F64).pu[:, 2:].T
     )
     x = T(state.controls)
-    direction, _ = svgd_direction(x, score, None)
+    direction, _ = svgd_direction(x, score, None, cfg.bandwidth_scale)
     (u,), opt = ascent_step([x], [direction], _adam(state.opt), "adam", 0.03, (0.5, 0.9), 1e-3)
     torch.testing.assert_close(T(new.controls), u, rtol=1e-9, atol=1e-10)
     torch.testing.assert_close(T(new.opt.v), opt.v[0], rtol=1e-9, atol=1e-12)
@@ -566,6 +568,25 @@ def test_stall_watch_flags_robots_that_stay_put_far_from_their_goals():
     np.testing.assert_array_equal(flags[:, 0], np.arange(25) >= 10)
     assert not flags[:, 2].any()
     assert not flags[:15, 1].any() and flags[24, 1]  # stalled 1 s after it stopped
+
+
+def test_stall_watch_remembers_a_stall_for_its_hold_time():
+    """`StallWatch.recent` (hold 0.3 s), 0.1 s steps: a robot standing far from its goal is stalled at steps
+    10-14; it drives off at step 15 and counts as recently stalled until 0.3 s later (steps 15-17), then not;
+    one that never stalled never is. Before the first update the mask is empty."""
+    watch = StallWatch(radius=0.3, time=1.0, distance=0.5, hold=0.3)
+    assert watch.recent.shape == (0,)
+    goals = np.array([[9.0, 0.0], [9.0, 0.0]])
+    stalled, recent = [], []
+    for k in range(22):
+        x = 0.0 if k < 15 else 0.5 * (k - 14)  # robot 0 stands, then drives 0.5 m per step
+        stalled.append(watch.update(np.array([[x, 0.0], [0.5 * k, 1.0]]), goals, 0.1 if k else 0.0))
+        recent.append(watch.recent)
+    stalled, recent = np.array(stalled), np.array(recent)  # K B
+    np.testing.assert_array_equal(stalled[:, 0], (np.arange(22) >= 10) & (np.arange(22) < 15))
+    np.testing.assert_array_equal(recent[:, 0], (np.arange(22) >= 10) & (np.arange(22) < 18))
+    assert not recent[:, 1].any()
+    assert StallWatch.of(MPCConfig(stall_hold=1.5)).hold == 1.5
 
 
 def test_reseed_replaces_only_the_lowest_weight_particles_of_stalled_robots():

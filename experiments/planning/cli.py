@@ -87,7 +87,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--bandwidth-scale",
         type=float,
         default=None,
-        help="SVBP's kernel bandwidth as a multiple of the median heuristic (default 1; < 1 a narrower kernel)",
+        help="SVBP's kernel bandwidth as a multiple of the median heuristic, for a robot on its way (default "
+        "0.7; 1 = the paper's median heuristic, < 1 a narrower kernel)",
+    )
+    p.add_argument(
+        "--stall-bandwidth-scale",
+        type=float,
+        default=None,
+        help="the same for a stalled robot (default 2; a wider kernel spreads its particles round what blocks it)",
     )
     p.add_argument("--time-limit", type=float, default=None, help="simulated seconds per run (default: scene's, 60)")
     p.add_argument(
@@ -137,9 +144,10 @@ def run(args: argparse.Namespace) -> int:
         raise CommandLineError(f"--obstacle-power must be in [1, 6], got {power}")
     if args.step_size is not None and not (math.isfinite(args.step_size) and args.step_size > 0):
         raise CommandLineError(f"--step-size must be a finite number > 0, got {args.step_size}")
-    scale = args.bandwidth_scale
-    if scale is not None and not (math.isfinite(scale) and scale > 0):
-        raise CommandLineError(f"--bandwidth-scale must be a finite number > 0, got {scale}")
+    for flag in ("bandwidth_scale", "stall_bandwidth_scale"):
+        v = getattr(args, flag)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise CommandLineError(f"--{flag.replace('_', '-')} must be a finite number > 0, got {v}")
     try:
         limits = tuple(float(v) for v in args.sim_limits.split(","))
     except ValueError:
@@ -185,8 +193,9 @@ def run(args: argparse.Namespace) -> int:
                         options["reseed"] = args.reseed
                     if args.step_size is not None:
                         options["step_size"] = args.step_size
-                    if scale is not None:
-                        options["bandwidth_scale"] = scale
+                    for flag in ("bandwidth_scale", "stall_bandwidth_scale"):
+                        if getattr(args, flag) is not None:
+                            options[flag] = getattr(args, flag)
                 ctrl = make_controller(method, args.particles, args.iterations, **options)
                 t0 = time.time()
 
