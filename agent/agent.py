@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import math
 import random
@@ -494,6 +495,11 @@ class Agent:
         # before any deadline: compiles on the first run, then loads the cache
         took = warm_up(self.planner.dtype) if self.planner.backend == "numba" else 0.0
         route_warm_up()  # the route's kernel (every backend)
+        # What is imported and compiled by now lives as long as the process: take it out of the cyclic collector's
+        # view, so that a full collection later walks only what the run allocates (one over the ~120,000 objects
+        # of a started agent took 40 ms on this machine and 0.23 s under a swarm's load: a late control step).
+        gc.collect()
+        gc.freeze()
         if took > 0.0:  # first agent in this process: say whether numba compiled or loaded, and where its cache is
             report = cache_report()
             (log.info if report.compiled == 0 else log.warning)("%s", report.describe(took))

@@ -4,6 +4,7 @@ token on commanding services, status and belief services, bad beliefs from a nei
 from __future__ import annotations
 
 import asyncio
+import gc
 import itertools
 
 import numpy as np
@@ -48,6 +49,8 @@ async def test_commands_need_the_token():
     """goal/stop/resume without the token are refused; with it they work; status and belief stay readable."""
     cfg = AgentConfig(robot_id=0, bridge_port=0, token="s3cret", goal=None, lcm_url="memq://x")
     agent, sim, close = await _run_agent(cfg)
+    # started: what lives as long as the agent is out of the cyclic collector's view (`gc.freeze`)
+    assert gc.get_freeze_count() > 0 and not any(o is agent.core for o in gc.get_objects())
     try:
         async with BridgeClient(agent.server.url) as anon:
             with pytest.raises(RequestRefused, match="not authenticated"):
