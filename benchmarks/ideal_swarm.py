@@ -5,6 +5,7 @@ Where `steinswarm swarm` measures the whole system on this machine, this measure
 with the same configs; the same seed gives the same run. One line per run, then a summary:
 
     PYTHONPATH=. python benchmarks/ideal_swarm.py --robots 32 --runs 12 [--far-period 1] [--contacts]
+        [--bandwidth-scale 0.7 --stall-bandwidth-scale 2]
 """
 
 from __future__ import annotations
@@ -44,6 +45,8 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=60.0, help="simulated s per run (default 60)")
     ap.add_argument("--iterations", type=int, help="SVBP iterations per control step (default: the config's)")
     ap.add_argument("--max-neighbours", type=int, help="comm.max_neighbours (default: the config's)")
+    ap.add_argument("--bandwidth-scale", type=float, help="planner.bandwidth_scale (default: the config's)")
+    ap.add_argument("--stall-bandwidth-scale", type=float, help="planner.stall_bandwidth_scale (default: the config's)")
     ap.add_argument("--far-period", type=float, help="comm.far_period (default: the config's)")
     ap.add_argument("--guard-clearance", type=float, help="tracker.guard_clearance (default: the config's)")
     ap.add_argument("--tracker-rate", type=float, help="tracker.rate_hz (default: the config's)")
@@ -53,6 +56,9 @@ def main() -> int:
     planner, comm, tracker = PlannerSettings(), CommSettings(), TrackerSettings()
     if args.iterations is not None:
         planner = replace(planner, iterations=args.iterations)
+    for name in ("bandwidth_scale", "stall_bandwidth_scale"):
+        if getattr(args, name) is not None:
+            planner = replace(planner, **{name: getattr(args, name)})
     if args.max_neighbours is not None:
         comm = replace(comm, max_neighbours=args.max_neighbours)
     if args.far_period is not None:
