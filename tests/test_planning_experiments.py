@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from experiments.errors import ExperimentError
 from experiments.planning.controllers import ORCAController
 from experiments.planning.scenes import PAPER_SCENES, SceneError, load_scene, parse_scene
 from experiments.planning.sim import pass_rate, run_summary, simulate, step_double_integrator
@@ -249,3 +250,15 @@ def test_plan_command_end_to_end(tmp_path):
     ]:
         bad = subprocess.run([*cmd, *flags], env=env, capture_output=True, text=True, timeout=60, check=False)
         assert bad.returncode == 2 and message in bad.stderr, bad.stderr
+
+
+def test_gabp_takes_the_shared_obstacle_cost():
+    """`make_controller("gabp", costs=...)` (what `steinswarm plan --obstacle-power/--obstacle-weight` passes to SVBP
+    and GaBP alike) sets GaBP's cost; an option only SVBP has is refused, naming it."""
+    from experiments.planning.controllers import make_controller
+
+    ctrl = make_controller("gabp", costs={"obstacle_power": 4.0, "obstacle_weight": (1e5, 1e5 * 5 / 6)})
+    assert ctrl.w.obstacle_power == 4.0 and ctrl.w.obstacle_weight == (1e5, 1e5 * 5 / 6)
+    assert make_controller("gabp").w.obstacle_power == 1.3  # the paper's by default
+    with pytest.raises(ExperimentError, match=r"gabp takes only costs, got \['step_size'\]"):
+        make_controller("gabp", step_size=0.1)

@@ -55,7 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=float,
         default=None,
         help="the obstacle cost's weight at the first plan step, falling to 5/6 of it at the last (default "
-        "15000, the paper's)",
+        "15000, the paper's; SVBP and GaBP)",
     )
     p.add_argument(
         "--obstacle-power",
@@ -174,6 +174,13 @@ def run(args: argparse.Namespace) -> int:
             for r in range(args.runs):
                 seed = args.seed + r
                 options = {}
+                obstacle_cost = {}  # shared by the planners that take the cost (SVBP, its Stein-only variant, GaBP)
+                if w is not None:
+                    obstacle_cost["obstacle_weight"] = (w, w * 5 / 6)
+                if power is not None:
+                    obstacle_cost["obstacle_power"] = power
+                if method == "gabp" and obstacle_cost:
+                    options = {"costs": obstacle_cost}
                 if method in ("svbp", "stein"):
                     options = {
                         "weighting": args.weighting,
@@ -183,10 +190,7 @@ def run(args: argparse.Namespace) -> int:
                             "obstacle_swirl": args.obstacle_swirl,
                         },
                     }
-                    if w is not None:
-                        options["costs"]["obstacle_weight"] = (w, w * 5 / 6)
-                    if power is not None:
-                        options["costs"]["obstacle_power"] = power
+                    options["costs"].update(obstacle_cost)
                     options["backend"] = args.backend
                     options["estimate"] = args.estimate
                     if args.reseed is not None:

@@ -121,6 +121,10 @@ def make_controller(method: str, particles: int = 50, iterations: int = 30, **op
         return ORCAController(0.4)
     if method == "gabp":
         from experiments.planning.gabp import GaBPController
+        from runtime.problem import CostWeights
 
-        return GaBPController()
+        unknown = set(options) - {"costs"}
+        if unknown:
+            raise ExperimentError(f"gabp takes only costs, got {sorted(unknown)}")
+        return GaBPController(costs=CostWeights(**options["costs"]) if "costs" in options else None)
     raise ExperimentError(f"unknown method {method!r} (expected one of {', '.join(METHODS)})")
