@@ -174,7 +174,7 @@ class StallWatch:
     radius: float = 0.3
     time: float = 1.0
     distance: float = 0.5
-    hold: float = 3.0
+    hold: float = 0.0
     anchor: np.ndarray | None = None  # B 2: where each robot stood when its stay began
     stay: np.ndarray | None = None  # B: s since then
     since: np.ndarray | None = None  # B: s since the robot last counted as stalled (inf: never)
@@ -417,7 +417,10 @@ class Planner:
         """The Stein move's constants for this state (a `SteinStep` as a plain tuple): its per-robot scales."""
         if state.scale is None:
             return self._stein_args
-        return (self._stein_args[0], _array(state.scale, np.float64), *self._stein_args[2:])
+        scale = _array(state.scale, np.float64)
+        if scale.shape != (state.controls.shape[0],) or not (np.isfinite(scale) & (scale > 0)).all():
+            raise GraphError(f"state.scale must be {state.controls.shape[0]} finite numbers > 0, got {scale!r}")
+        return (self._stein_args[0], scale, *self._stein_args[2:])
 
     def _ev(self, start: np.ndarray, goal: np.ndarray) -> tuple:
         """The evaluation constants of the fused kernels for these start states and goals (an `Evaluation`, as the

@@ -131,6 +131,8 @@ def test_backends_agree_with_a_kernel_width_per_robot():
         > 1e-4
     )
     assert fast.shift(mixed, start, steps=0).scale is mixed.scale  # no mask: the state's widths stay
+    with pytest.raises(GraphError, match=r"state\.scale must be 3 finite numbers > 0"):
+        fast.swarm_steps(mixed._replace(scale=np.array([0.7, 2.0])), 1)  # the kernels would read past it
     with pytest.raises(GraphError, match=r"wide must be a mask of shape \(3,\)"):
         fast.shift(state, start, wide=np.array([True, False]))
     for bad in ({"stall_bandwidth_scale": 0.0}, {"stall_hold": -1.0}, {"stall_hold": math.inf}):
