@@ -408,19 +408,21 @@ class Planner:
         return tuple(Particles(x, score, _array(m, self.dtype), _array(v, self.dtype), t + 1))
 
     def scales(self, state: PlanState) -> np.ndarray:
-        """`(B,)` float64: each robot's factor on the median heuristic's bandwidth (`PlanState.scale`)."""
+        """`(B,)` float64: each robot's factor on the median heuristic's bandwidth (`PlanState.scale`), checked
+        before the kernels read it (they do not check bounds)."""
+        b = state.controls.shape[0]
         if state.scale is None:
-            return np.full(state.controls.shape[0], float(self.config.bandwidth_scale))
-        return np.asarray(state.scale, np.float64)
+            return np.full(b, float(self.config.bandwidth_scale))
+        scale = _array(state.scale, np.float64)
+        if scale.shape != (b,) or not (np.isfinite(scale) & (scale > 0)).all():
+            raise GraphError(f"state.scale must be {b} finite numbers > 0, got {scale!r}")
+        return scale
 
     def _stein(self, state: PlanState) -> tuple:
         """The Stein move's constants for this state (a `SteinStep` as a plain tuple): its per-robot scales."""
         if state.scale is None:
             return self._stein_args
-        scale = _array(state.scale, np.float64)
-        if scale.shape != (state.controls.shape[0],) or not (np.isfinite(scale) & (scale > 0)).all():
-            raise GraphError(f"state.scale must be {state.controls.shape[0]} finite numbers > 0, got {scale!r}")
-        return (self._stein_args[0], scale, *self._stein_args[2:])
+        return (self._stein_args[0], self.scales(state), *self._stein_args[2:])
 
     def _ev(self, start: np.ndarray, goal: np.ndarray) -> tuple:
         """The evaluation constants of the fused kernels for these start states and goals (an `Evaluation`, as the

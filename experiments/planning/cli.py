@@ -167,6 +167,11 @@ def run(args: argparse.Namespace) -> int:
             Path(args.json).write_text(text)
         summary_figures(results["runs"], out)
 
+    obstacle_cost = {}  # shared by the planners that take the cost (SVBP, its Stein-only variant, GaBP)
+    if w is not None:
+        obstacle_cost["obstacle_weight"] = (w, w * 5 / 6)
+    if power is not None:
+        obstacle_cost["obstacle_power"] = power
     total = len(scenes) * len(methods) * args.runs
     done = 0
     for scene in scenes:
@@ -174,11 +179,6 @@ def run(args: argparse.Namespace) -> int:
             for r in range(args.runs):
                 seed = args.seed + r
                 options = {}
-                obstacle_cost = {}  # shared by the planners that take the cost (SVBP, its Stein-only variant, GaBP)
-                if w is not None:
-                    obstacle_cost["obstacle_weight"] = (w, w * 5 / 6)
-                if power is not None:
-                    obstacle_cost["obstacle_power"] = power
                 if method == "gabp" and obstacle_cost:
                     options = {"costs": obstacle_cost}
                 if method in ("svbp", "stein"):
