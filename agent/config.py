@@ -235,6 +235,11 @@ class PlannerSettings:
     # are 0.7 and 2, docs/planning.md; the swarm's 1 and 1 are what its measurements ran with)
     bandwidth_scale: float = field(default=1.0, metadata=checked(_positive()))
     stall_bandwidth_scale: float = field(default=1.0, metadata=checked(_positive()))
+    # a cap on the norm of each particle's unary score while the robot has not stalled for score_clip_hold s
+    # (`runtime.mpc.MPCConfig`; the planning scenes' default is 200, docs/planning.md; 0: none, what the swarm's
+    # measurements ran with)
+    score_clip: float = field(default=0.0, metadata=checked(_nonneg()))
+    score_clip_hold: float = field(default=3.0, metadata=checked(_nonneg()))
     # plan towards a waypoint on a grid route round the obstacles (the config's and standing robots) while the
     # goal lies behind one, instead of straight at the goal (`agent.route`; not in the paper). Off by default: in
     # the measured scenes it helped nowhere and slowed the crossing round the box (docs/architecture.md)

@@ -67,6 +67,8 @@ def mpc_config(cfg: AgentConfig) -> MPCConfig:
         reseed=p.reseed,
         bandwidth_scale=p.bandwidth_scale,
         stall_bandwidth_scale=p.stall_bandwidth_scale,
+        score_clip=p.score_clip,
+        score_clip_hold=p.score_clip_hold,
         costs=costs,
     )
 
@@ -669,7 +671,10 @@ class AgentCore:
         stalled = self.stall.update(self._row(position), self._row(self.target), now - self.t0)
         self.stalled = bool(stalled[0]) and not standing
         wide = self.stall.recent & (not standing)
-        self.state = self.planner.shift(self.state, self._row(position), goal, steps, self.rng, [self.stalled], wide)
+        clipped = self.stall.quiet(c.score_clip_hold) | standing
+        self.state = self.planner.shift(
+            self.state, self._row(position), goal, steps, self.rng, [self.stalled], wide, clipped
+        )
         self.t0 = now
         return steps
 

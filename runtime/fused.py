@@ -94,11 +94,12 @@ class Evaluation(NamedTuple):
 
 
 class SteinStep(NamedTuple):
-    """The Stein move's constants: RBF bandwidth (<= 0: median heuristic, times bandwidth_scale) and Adam's step
-    size and constants."""
+    """The Stein move's constants: RBF bandwidth (<= 0: median heuristic, times bandwidth_scale), the cap on the
+    unary score (`runtime.mpc.MPCConfig.score_clip`) and Adam's step size and constants."""
 
     bandwidth: float
     bandwidth_scale: np.ndarray  # (R,) float64: the median heuristic's factor per particle set, or (1,) for all
+    score_clip: np.ndarray  # (R,) or (1,) float64: the cap on each particle's unary score norm per set; <= 0: none
     lr: float
     beta1: float
     beta2: float
@@ -796,7 +797,9 @@ def stein_move(particles, pos_grad, A, B, stein):
     this step, >= 1); pos_grad `(R, N, T, 2)`: the gradient of the incoming log messages in the positions
     k = 1..T, taken to the controls by the reverse pass through x' = A x + B u; stein: `SteinStep` (bandwidth
     <= 0: median heuristic h = bandwidth_scale[r] x median(d^2) / log N for set r, floor 1e-6, as
-    `runtime.kernels.median_bandwidth`; one scale of shape (1,) serves every set).
+    `runtime.kernels.median_bandwidth`; one scale of shape (1,) serves every set; score_clip[r] > 0: each
+    particle's score of the unary, grad_U log phi, is scaled down to that norm where it is longer, before the
+    messages' part is added).
 
     gamma_i = 1/N sum_j [k(x_j, x_i) score_j + 2/h (x_i - x_j) k(x_j, x_i)] = 1/N [K (score - 2/h x) + 2/h x K1]_i.
     Returns new x, m, v (fresh arrays: the caller's state is not modified).
@@ -805,6 +808,7 @@ def stein_move(particles, pos_grad, A, B, stein):
     x, score_phi, m, v, step = particles.controls, particles.score_phi, particles.m, particles.v, particles.step
     h_fixed, lr, beta1, beta2, eps = stein.bandwidth, stein.lr, stein.beta1, stein.beta2, stein.eps
     h_scale = stein.bandwidth_scale
+    clip = stein.score_clip
     n_sets, n_particles, d_n = x.shape
     x_new = np.empty_like(x)
     m_new = np.empty_like(m)
@@ -825,10 +829,18 @@ def stein_move(particles, pos_grad, A, B, stein):
     g_full = np.zeros(d_n + 2, np.float64)  # positions k = 0..T (k = 0 is fixed)
     no_vel = np.zeros(0, np.float64)
     for r in range(n_sets):
-        # score = grad log phi + (grad of the messages in the positions) through the dynamics
+        # score = grad log phi (capped at the set's clip) + (grad of the messages in the positions) through the dynamics
+        cap = clip[r if clip.shape[0] > 1 else 0]
         for i in range(n_particles):
+            s2 = 0.0
             for d in range(d_n):
                 score[i, d] = score_phi[r, i, d]
+                s2 += score[i, d] * score[i, d]
+            if cap > 0.0 and s2 > cap * cap:
+                f = cap / math.sqrt(s2)
+                for d in range(d_n):
+                    score[i, d] *= f
+            for d in range(d_n):
                 g_full[d + 2] = flat_g[r, i, d]
             _adjoint(A, B, False, g_full, no_vel, score[i])
         _sq_dists(x[r], sq)

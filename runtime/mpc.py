@@ -102,6 +102,15 @@ class MPCConfig(SteinOptions):
     bandwidth_scale: float = 0.7
     stall_bandwidth_scale: float = 2.0
     stall_hold: float = 0.0  # s (3 s left robots of end_of_lessons short: widened next to a parked one)
+    # a cap on the norm of each particle's unary score grad_U log phi (over its 2T controls; not in the paper), for
+    # the robots on their way: those not stalled within the last `score_clip_hold` s (`Planner.shift`'s `clipped`;
+    # 0: no cap). The obstacle cost's steep margin (power 1.3 at weight 15000) gives a particle that touches it a
+    # score of 10^3-10^4 against the goal terms' 10-100: in Adam's second moments that spike shrinks the particle's
+    # steps for hundreds of iterations, and in the Stein sum it drives the particles near it. Capped, particles
+    # slide along a wall instead of sticking at it. A stalled robot keeps the full push, which helps it round the
+    # obstacle in its way (docs/planning.md, "A cap on the unary score")
+    score_clip: float = 200.0
+    score_clip_hold: float = 3.0  # s
     # what is executed: "best" (the highest-weight particle, the paper) or "mode_mean" (the weighted mean of the
     # particles near it, kernel exp(-d^2 / (estimate_bandwidth * median d^2)) on the trajectories: the mean of the
     # best mode, without the sampling wiggle of a single particle and without averaging across modes)
@@ -123,6 +132,10 @@ class MPCConfig(SteinOptions):
             if not (isinstance(v, int) and v >= 0):
                 raise GraphError(f"{name} must be an integer >= 0, got {v!r}")
         names = ("dt", "init_std", "comm_radius", "stall_distance", "stall_radius", "stall_time")
+        for name in ("score_clip", "score_clip_hold"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise GraphError(f"{name} must be a finite number >= 0, got {v!r}")
         for name in (*names, "stall_bandwidth_scale"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
@@ -161,6 +174,9 @@ class PlanState(NamedTuple):
     # B: each robot's factor on the median heuristic's bandwidth, set by `Planner.shift` from a `StallWatch`'s
     # `recent` mask; None: `config.bandwidth_scale` for all
     scale: np.ndarray | None = None
+    # B: each robot's cap on its unary score norm (0: none), set by `Planner.shift` from its `clipped` mask;
+    # None: `config.score_clip` for all
+    clip: np.ndarray | None = None
 
 
 @dataclass
@@ -200,6 +216,10 @@ class StallWatch:
     def recent(self) -> np.ndarray:
         """`(B,)`: stalled at the last update or within `hold` s before it (all False before the first update)."""
         return np.zeros(0, bool) if self.since is None else self.since <= self.hold + 1e-9
+
+    def quiet(self, seconds: float) -> np.ndarray:
+        """`(B,)`: not stalled at the last update nor within `seconds` s before it (all True before the first)."""
+        return np.ones(0, bool) if self.since is None else self.since > seconds + 1e-9
 
 
 class NeighbourData(NamedTuple):
@@ -268,7 +288,14 @@ class Planner:
         self._coll_args = as_args(self._coll)
         h = -1.0 if self.bandwidth is None else self.bandwidth  # <= 0: the kernels' median heuristic
         self._stein_args = as_args(
-            SteinStep(h, np.full(1, config.bandwidth_scale), float(config.step_size), *config.betas, float(config.eps))
+            SteinStep(
+                h,
+                np.full(1, config.bandwidth_scale),
+                np.full(1, float(config.score_clip)),
+                float(config.step_size),
+                *config.betas,
+                float(config.eps),
+            )
         )
 
     # ------------------------------------------------------------------ state handling
@@ -356,13 +383,16 @@ class Planner:
         rng: np.random.Generator | None = None,
         reseed: np.ndarray | None = None,
         wide: np.ndarray | None = None,
+        clipped: np.ndarray | None = None,
     ) -> PlanState:
         """Warm start: drop the executed control(s), append `steps` fill controls, re-roll from the new start
         states (`steps=0` only re-rolls, e.g. for a new goal). With `rng`, `config.reseed` > 0 and steps > 0, the
         `config.reseed` lowest-weight particles of each robot of the mask `reseed` `(B,)` (a `StallWatch`'s) are
         replaced by `seed_controls`, their Adam moments zeroed. `wide` `(B,)` (a `StallWatch`'s `recent`): the
         robots that plan with `config.stall_bandwidth_scale` from now on, the others with
-        `config.bandwidth_scale`; None keeps the state's scales."""
+        `config.bandwidth_scale`; None keeps the state's scales. `clipped` `(B,)` (not stalled within
+        `config.score_clip_hold` s: `StallWatch.quiet`): the robots whose unary score is capped at
+        `config.score_clip` from now on, the others uncapped; None keeps the state's caps."""
         goal = state.goal if goal is None else goal
         start, goal = self._check_states(start, goal)
         if not (isinstance(steps, int) and 0 <= steps <= self.config.horizon):
@@ -389,15 +419,22 @@ class Planner:
                 if opt is not None:
                     opt.m[rows, worst] = 0.0  # (sh made new arrays)
                     opt.v[rows, worst] = 0.0
-        scale = state.scale
-        if wide is not None:
-            wide = np.asarray(wide, bool)
-            if wide.shape != (start.shape[0],):
-                raise GraphError(f"wide must be a mask of shape ({start.shape[0]},), got {wide.shape}")
-            c = self.config
-            scale = np.where(wide, float(c.stall_bandwidth_scale), float(c.bandwidth_scale))
+        c = self.config
+        scale = (
+            state.scale
+            if wide is None
+            else np.where(self._mask(wide, "wide", start), c.stall_bandwidth_scale, c.bandwidth_scale)
+        )
+        clip = state.clip if clipped is None else np.where(self._mask(clipped, "clipped", start), c.score_clip, 0.0)
         pos, vel, log_phi, score = self.evaluate(u, start, goal)
-        return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt, scale)
+        return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt, scale, clip)
+
+    @staticmethod
+    def _mask(mask, name: str, start: np.ndarray) -> np.ndarray:
+        mask = np.asarray(mask, bool)
+        if mask.shape != (start.shape[0],):
+            raise GraphError(f"{name} must be a mask of shape ({start.shape[0]},), got {mask.shape}")
+        return mask
 
     def _moving(self, state: PlanState) -> tuple:
         """What the fused Stein move changes: controls, score, Adam moments and the Adam step count of this move."""
@@ -410,19 +447,29 @@ class Planner:
     def scales(self, state: PlanState) -> np.ndarray:
         """`(B,)` float64: each robot's factor on the median heuristic's bandwidth (`PlanState.scale`), checked
         before the kernels read it (they do not check bounds)."""
+        return self._per_robot(state, "scale", self.config.bandwidth_scale, positive=True)
+
+    def clips(self, state: PlanState) -> np.ndarray:
+        """`(B,)` float64: each robot's cap on its unary score norm, 0 for none (`PlanState.clip`), checked."""
+        return self._per_robot(state, "clip", self.config.score_clip, positive=False)
+
+    @staticmethod
+    def _per_robot(state: PlanState, name: str, default: float, positive: bool) -> np.ndarray:
         b = state.controls.shape[0]
-        if state.scale is None:
-            return np.full(b, float(self.config.bandwidth_scale))
-        scale = _array(state.scale, np.float64)
-        if scale.shape != (b,) or not (np.isfinite(scale) & (scale > 0)).all():
-            raise GraphError(f"state.scale must be {b} finite numbers > 0, got {scale!r}")
-        return scale
+        value = getattr(state, name)
+        if value is None:
+            return np.full(b, float(default))
+        value = _array(value, np.float64)
+        if value.shape != (b,) or not (np.isfinite(value) & ((value > 0) if positive else (value >= 0))).all():
+            raise GraphError(f"state.{name} must be {b} finite numbers {'>' if positive else '>='} 0, got {value!r}")
+        return value
 
     def _stein(self, state: PlanState) -> tuple:
-        """The Stein move's constants for this state (a `SteinStep` as a plain tuple): its per-robot scales."""
-        if state.scale is None:
+        """The Stein move's constants for this state (a `SteinStep` as a plain tuple): its per-robot scales and
+        caps."""
+        if state.scale is None and state.clip is None:
             return self._stein_args
-        return (self._stein_args[0], self.scales(state), *self._stein_args[2:])
+        return (self._stein_args[0], self.scales(state), self.clips(state), *self._stein_args[3:])
 
     def _ev(self, start: np.ndarray, goal: np.ndarray) -> tuple:
         """The evaluation constants of the fused kernels for these start states and goals (an `Evaluation`, as the
@@ -446,6 +493,7 @@ class Planner:
             log_in,
             opt,
             state.scale,
+            state.clip,
         )
 
     def _iterated(self, state: PlanState, out: Iterated, steps: int = 1) -> tuple[PlanState, dict]:
@@ -686,7 +734,10 @@ class SVBPMPC:
         states = np.asarray(states)
         steps = 0 if self._first else 1
         stalled = self.stall.update(states[:, :2], self.state.goal, steps * self.config.dt)
-        state = p.shift(self.state, states, steps=steps, rng=self.rng, reseed=stalled, wide=self.stall.recent)
+        clipped = self.stall.quiet(self.config.score_clip_hold)
+        state = p.shift(
+            self.state, states, steps=steps, rng=self.rng, reseed=stalled, wide=self.stall.recent, clipped=clipped
+        )
         iters = self.config.iterations + (self.config.init_iterations if self._first else 0)
         self._first = False
         if iters:

@@ -9,8 +9,9 @@ same `PlanState`), and computes every step with the differentiable torch forms o
    Eq. 12): log m_{t->s}(x_s^i) = logsumexp_j [c_t^j + log psi(x_t^j, x_s^i)], with the coefficients
    `reference.coefficients`, evaluated for all particle pairs at once `(K, M, N)` (no culling), and their gradient
    in s's controls by autograd through the rollout (t's particles are constants to s);
-4. the Stein direction `svgd_direction` (paper Eq. 6, RBF kernel on the control sequences, median heuristic) and
-   an Adam step `ascent_step`.
+4. the unary score capped per particle (`clip_norm`, `MPCConfig.score_clip`), the Stein direction
+   `svgd_direction` (paper Eq. 6, RBF kernel on the control sequences, median heuristic) and an Adam step
+   `ascent_step`.
 
 Because the state is the same, one state can be stepped by either backend: the tests step the same state with
 both and compare (to float rounding: the fused kernels floor distances at 1e-6 r and sum in another order).
@@ -31,6 +32,15 @@ from runtime.mpc import Adam, MPCConfig, NeighbourData, Planner, PlanState
 from runtime.optim import AdamState, ascent_step
 from runtime.problem import Obstacles
 from runtime.reference import coefficients, svgd_direction
+
+
+def clip_norm(score: torch.Tensor, cap: torch.Tensor) -> torch.Tensor:
+    """Each particle's score `(B, N, D)` scaled down to norm `cap[b]` `(B,)` where it is longer (cap 0: as it is):
+    `MPCConfig.score_clip`."""
+    norm = score.norm(dim=-1, keepdim=True)  # B N 1
+    cap = cap[:, None, None]
+    factor = torch.where((cap > 0) & (norm > cap), cap / norm.clamp_min(torch.finfo(score.dtype).tiny), 1.0)
+    return score * factor
 
 
 class TorchPlanner(Planner):
@@ -141,14 +151,14 @@ class TorchPlanner(Planner):
         evaluation at the moved particles."""
         c = self.config
         x = self._t(state.controls)
-        score = self._t(state.score_phi) + msg_grad
+        score = clip_norm(self._t(state.score_phi), self._t(self.clips(state))) + msg_grad
         direction, _ = svgd_direction(x, score, c.fixed_bandwidth, self.scales(state))
         opt = None if state.opt is None else AdamState([self._t(state.opt.m)], [self._t(state.opt.v)], state.opt.t)
         (new,), opt = ascent_step([x], [direction], opt, "adam", c.step_size, c.betas, c.eps)
         pos, vel, log_phi, score_phi = self._evaluate(new, self._t(state.start), self._t(state.goal))
         adam = Adam(self._np(opt.m[0]), self._np(opt.v[0]), opt.t)
         return PlanState(
-            self._np(new), state.start, state.goal, pos, vel, log_phi, score_phi, log_in, adam, state.scale
+            self._np(new), state.start, state.goal, pos, vel, log_phi, score_phi, log_in, adam, state.scale, state.clip
         )
 
     def _move(self, state: PlanState, pos_grad, log_in) -> PlanState:

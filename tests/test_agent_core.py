@@ -811,6 +811,29 @@ def test_a_robot_says_it_is_stalled_in_its_summary():
     assert not core.stalled and not core.make_summary().stalled
 
 
+def test_the_score_cap_lifts_while_a_robot_is_stalled_and_for_its_hold_after():
+    """`planner.score_clip` / `score_clip_hold` reach the planner; a robot's unary score is capped
+    (`PlanState.clip`) while it is on its way, not from its stall on until `score_clip_hold` s after it moved
+    off, and a robot made to stand keeps the cap."""
+    from dataclasses import replace
+
+    core = make_core(require_neighbours=False)
+    cfg = core.config
+    core = AgentCore(replace(cfg, planner=replace(cfg.planner, score_clip=50.0, score_clip_hold=2 * DT)))
+    assert (core.mpc_config.score_clip, core.mpc_config.score_clip_hold) == (50.0, 2 * DT)
+    core.initialize(10.0, (0.0, 0.0))
+    t = 10.0
+    clips = []
+    for k in range(10):  # 1.5 s standing 1 m from the goal, then moving 0.4 m per step
+        t += DT
+        core.control_step(t, (0.0, 0.0) if k < 6 else (0.4 * (k - 5), 0.0))
+        clips.append(float(core.state.clip[0]))
+    assert clips == [50.0] * 3 + [0.0] * 5 + [50.0] * 2  # stalled at 1 s, capped again 2 steps after it moved
+    core.stop()
+    core.control_step(t + DT, (9.0, 0.0))
+    assert float(core.state.clip[0]) == 50.0
+
+
 def test_a_stalled_robot_plans_with_its_wider_kernel_until_the_hold_ends():
     """`planner.bandwidth_scale` / `stall_bandwidth_scale` reach the planner; the stalled robot's warm start gives
     its plan the wider kernel (`PlanState.scale`) until it moves on (`MPCConfig.stall_hold` 0), and a robot made

@@ -140,6 +140,47 @@ def test_backends_agree_with_a_kernel_width_per_robot():
             MPCConfig(**bad)
 
 
+def test_backends_agree_with_a_score_cap_per_robot():
+    """`Planner.shift(..., clipped=mask)` caps the unary score of the masked robots at `score_clip`
+    (`PlanState.clip`; 0 for the others), both backends agree (float64, to 1e-9), and the capped move is the
+    uncapped move on the capped score: each particle's grad_U log phi scaled down to the cap's norm."""
+    base = _pair("double", "uniform")[0].config
+    obs = Obstacles.make([((1.0, 0.5), (0.4, 0.4))], [((0.3, 1.0), 0.3)], np.float64)
+    fast = make_planner(replace(base, score_clip=0.0), obs, "numba", np.float64)
+    start, goal = _start(fast)
+    state = fast.init(start, goal, np.random.default_rng(5))
+    norms = np.linalg.norm(state.score_phi, axis=-1)  # B N
+    cap = float(np.median(norms))  # half the particles are capped
+    cfg = replace(base, score_clip=cap)
+    fast, readable = make_planner(cfg, obs, "numba", np.float64), make_planner(cfg, obs, "torch", np.float64)
+    assert state.clip is None
+    np.testing.assert_array_equal(fast.clips(state), [cap] * 3)
+    mixed = fast.shift(state, start, steps=0, clipped=np.array([True, False, True]))
+    np.testing.assert_array_equal(mixed.clip, [cap, 0.0, cap])
+    a, b = fast.swarm_steps(mixed, 2)[0], readable.swarm_steps(mixed, 2)[0]
+    assert_states_close(a, b)
+    np.testing.assert_array_equal(a.clip, mixed.clip)  # carried through the steps
+    capped = state.score_phi * np.minimum(1.0, cap / norms)[..., None]
+    capped[1] = state.score_phi[1]
+    by_hand = mixed._replace(score_phi=capped, clip=np.zeros(3))
+    np.testing.assert_allclose(
+        fast.swarm_steps(mixed, 1)[0].controls, fast.swarm_steps(by_hand, 1)[0].controls, rtol=1e-12, atol=1e-12
+    )
+    uncapped = fast.swarm_steps(mixed._replace(clip=np.zeros(3)), 1)[0].controls
+    assert np.abs(fast.swarm_steps(mixed, 1)[0].controls[[0, 2]] - uncapped[[0, 2]]).max() > 1e-4
+    one = PlanState(*(x[:1] for x in a[:7]), a.log_in[:1, 1:], None, None, a.clip[:1])
+    nb = fast.neighbour_data(a, 0, [1, 2])
+    assert_states_close(fast.robot_step(one, nb)[0], readable.robot_step(one, nb)[0])
+    assert fast.shift(mixed, start, steps=0).clip is mixed.clip  # no mask: the state's caps stay
+    with pytest.raises(GraphError, match=r"state\.clip must be 3 finite numbers >= 0"):
+        fast.swarm_steps(mixed._replace(clip=np.array([cap, -1.0, cap])), 1)
+    with pytest.raises(GraphError, match=r"clipped must be a mask of shape \(3,\)"):
+        fast.shift(state, start, clipped=np.array([True]))
+    for bad in ({"score_clip": -1.0}, {"score_clip": math.nan}, {"score_clip_hold": math.inf}):
+        with pytest.raises(GraphError, match=next(iter(bad))):
+            MPCConfig(**bad)
+
+
 def test_both_backends_check_their_input():
     """Bad neighbour shapes, NaN positions and an unknown backend are refused with the expected shape named."""
     fast, readable = _pair("single", "uniform")

@@ -589,6 +589,23 @@ def test_stall_watch_remembers_a_stall_for_its_hold_time():
     assert StallWatch.of(MPCConfig(stall_hold=1.5)).hold == 1.5
 
 
+def test_stall_watch_says_which_robots_have_not_stalled_for_a_while():
+    """`StallWatch.quiet(0.5)`, 0.1 s steps: a robot stalled at steps 10-14 that drives off at step 15 is quiet
+    again from step 20 on (more than 0.5 s after its last stall); one that never stalled always is, and before
+    the first update the mask is empty."""
+    watch = StallWatch(radius=0.3, time=1.0, distance=0.5)
+    assert watch.quiet(0.5).shape == (0,)
+    goals = np.array([[9.0, 0.0], [9.0, 0.0]])
+    quiet = []
+    for k in range(25):
+        x = 0.0 if k < 15 else 0.5 * (k - 14)
+        watch.update(np.array([[x, 0.0], [0.5 * k, 1.0]]), goals, 0.1 if k else 0.0)
+        quiet.append(watch.quiet(0.5))
+    quiet = np.array(quiet)
+    np.testing.assert_array_equal(quiet[:, 0], (np.arange(25) < 10) | (np.arange(25) >= 20))
+    assert quiet[:, 1].all()
+
+
 def test_reseed_replaces_only_the_lowest_weight_particles_of_stalled_robots():
     cfg = MPCConfig(particles=10, horizon=6, reseed=3)
     p = Planner(cfg, None, NF64)

@@ -246,6 +246,9 @@ def test_plan_command_end_to_end(tmp_path):
         (["--obstacle-swirl", "-1.6"], "--obstacle-swirl must be in (-pi/2, pi/2) rad"),
         (["--obstacle-weight", "nan"], "--obstacle-weight must be a finite number > 0"),
         (["--obstacle-power", "0.5"], "--obstacle-power must be in [1, 6]"),
+        (["--score-clip", "-1"], "--score-clip must be a finite number >= 0"),
+        (["--init-iterations", "-1"], "--init-iterations must be in [0, 10000]"),
+        (["--score-clip-hold", "inf"], "--score-clip-hold must be a finite number >= 0"),
         (["--sim-limits", "3"], "--sim-limits must be ACCEL,SPEED"),
     ]:
         bad = subprocess.run([*cmd, *flags], env=env, capture_output=True, text=True, timeout=60, check=False)

@@ -35,6 +35,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     p.add_argument("--particles", type=int, default=50, help="SVBP particles per robot (default 50)")
     p.add_argument("--iterations", type=int, default=30, help="SVBP iterations per control step (default 30)")
+    p.add_argument(
+        "--init-iterations",
+        type=int,
+        default=None,
+        help="extra SVBP iterations before the first control step (default 0)",
+    )
     p.add_argument("--weighting", choices=("uniform", "belief"), default="uniform", help="SVBP message weights")
     p.add_argument("--radius", type=float, default=0.7, help="collision factor radius r in m (default 0.7)")
     p.add_argument(
@@ -96,6 +102,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="the same for a stalled robot (default 2; a wider kernel spreads its particles round what blocks it)",
     )
+    p.add_argument(
+        "--score-clip",
+        type=float,
+        default=None,
+        help="cap on the norm of each SVBP particle's unary score for a robot on its way (default 200; 0 = none, "
+        "the paper's planner)",
+    )
+    p.add_argument(
+        "--score-clip-hold",
+        type=float,
+        default=None,
+        help="seconds after a robot's last stall before its score is capped again (default 3)",
+    )
     p.add_argument("--time-limit", type=float, default=None, help="simulated seconds per run (default: scene's, 60)")
     p.add_argument(
         "--sim-limits",
@@ -131,6 +150,8 @@ def run(args: argparse.Namespace) -> int:
             f"--runs and --iterations must be >= 1, --particles >= 2, --radius > 0, got --runs {args.runs}, "
             f"--iterations {args.iterations}, --particles {args.particles}, --radius {args.radius}"
         )
+    if args.init_iterations is not None and not 0 <= args.init_iterations <= 10_000:
+        raise CommandLineError(f"--init-iterations must be in [0, 10000], got {args.init_iterations}")
     if args.reseed is not None and not 0 <= args.reseed < args.particles:
         raise CommandLineError(f"--reseed must be in [0, --particles), got {args.reseed}")
     for flag, angle in (("--swirl", args.swirl), ("--obstacle-swirl", args.obstacle_swirl)):
@@ -148,6 +169,10 @@ def run(args: argparse.Namespace) -> int:
         v = getattr(args, flag)
         if v is not None and not (math.isfinite(v) and v > 0):
             raise CommandLineError(f"--{flag.replace('_', '-')} must be a finite number > 0, got {v}")
+    for flag in ("score_clip", "score_clip_hold"):
+        v = getattr(args, flag)
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            raise CommandLineError(f"--{flag.replace('_', '-')} must be a finite number >= 0, got {v}")
     try:
         limits = tuple(float(v) for v in args.sim_limits.split(","))
     except ValueError:
@@ -195,9 +220,11 @@ def run(args: argparse.Namespace) -> int:
                     options["estimate"] = args.estimate
                     if args.reseed is not None:
                         options["reseed"] = args.reseed
+                    if args.init_iterations is not None:
+                        options["init_iterations"] = args.init_iterations
                     if args.step_size is not None:
                         options["step_size"] = args.step_size
-                    for flag in ("bandwidth_scale", "stall_bandwidth_scale"):
+                    for flag in ("bandwidth_scale", "stall_bandwidth_scale", "score_clip", "score_clip_hold"):
                         if getattr(args, flag) is not None:
                             options[flag] = getattr(args, flag)
                 ctrl = make_controller(method, args.particles, args.iterations, **options)
