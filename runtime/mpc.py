@@ -105,10 +105,10 @@ class MPCConfig(SteinOptions):
     # a cap on the norm of each particle's unary score grad_U log phi (over its 2T controls; not in the paper), for
     # the robots on their way: those not stalled within the last `score_clip_hold` s (`Planner.shift`'s `clipped`;
     # 0: no cap). The obstacle cost's steep margin (power 1.3 at weight 15000) gives a particle that touches it a
-    # score of 10^3-10^4 against the goal terms' 10-100: in Adam's second moments that spike shrinks the particle's
-    # steps for hundreds of iterations, and in the Stein sum it drives the particles near it. Capped, particles
-    # slide along a wall instead of sticking at it. A stalled robot keeps the full push, which helps it round the
-    # obstacle in its way (docs/planning.md, "A cap on the unary score")
+    # score of 10^3-10^4 against the goal terms' 10-100: it bounces at the margin instead of sliding along it, and
+    # in the Stein sum it drives the particles near it. Capped, the particles of a lone robot among obstacles get
+    # near the best plan in a few hundred iterations instead of never. A stalled robot keeps the full push, which
+    # helps it round the obstacle in its way (docs/planning.md, "A cap on the unary score")
     score_clip: float = 200.0
     score_clip_hold: float = 3.0  # s
     # what is executed: "best" (the highest-weight particle, the paper) or "mode_mean" (the weighted mean of the
