@@ -232,7 +232,7 @@ class PlannerSettings:
     reseed: int = field(default=3, metadata=checked(_int_in(0, 10_000)))
     # the Stein kernel's width: the median heuristic's bandwidth times bandwidth_scale, times
     # stall_bandwidth_scale while the robot is stalled (`runtime.mpc.MPCConfig`; the planning scenes' defaults
-    # are 0.7 and 2, docs/planning.md; the swarm's 1 and 1 are what its measurements ran with)
+    # are 0.7 and 2.5, docs/planning.md; the swarm's 1 and 1 are what its measurements ran with)
     bandwidth_scale: float = field(default=1.0, metadata=checked(_positive()))
     stall_bandwidth_scale: float = field(default=1.0, metadata=checked(_positive()))
     # a cap on the norm of each particle's unary score while the robot has not stalled for score_clip_hold s

@@ -100,7 +100,7 @@ class MPCConfig(SteinOptions):
     # and keeps a robot's particle cloud, and the room its neighbours leave it, tight; the wide one spreads a
     # stalled robot's particles round the obstacle in its way (docs/planning.md, "The kernel's width per robot")
     bandwidth_scale: float = 0.7
-    stall_bandwidth_scale: float = 2.0
+    stall_bandwidth_scale: float = 2.5  # (2 left 4 of 480 robots short on seeds 10-19, docs/planning.md)
     stall_hold: float = 0.0  # s (3 s left robots of end_of_lessons short: widened next to a parked one)
     # a cap on the norm of each particle's unary score grad_U log phi (over its 2T controls; not in the paper), for
     # the robots on their way: those not stalled within the last `score_clip_hold` s (`Planner.shift`'s `clipped`;

@@ -100,7 +100,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--stall-bandwidth-scale",
         type=float,
         default=None,
-        help="the same for a stalled robot (default 2; a wider kernel spreads its particles round what blocks it)",
+        help="the same for a stalled robot (default 2.5; a wider kernel spreads its particles round what blocks it)",
     )
     p.add_argument(
         "--score-clip",
