@@ -131,18 +131,16 @@ class MPCConfig(SteinOptions):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise GraphError(f"{name} must be an integer >= 0, got {v!r}")
-        names = ("dt", "init_std", "comm_radius", "stall_distance", "stall_radius", "stall_time")
-        for name in ("score_clip", "score_clip_hold"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-                raise GraphError(f"{name} must be a finite number >= 0, got {v!r}")
-        for name in (*names, "stall_bandwidth_scale"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise GraphError(f"{name} must be a finite number > 0, got {v!r}")
-        v = self.stall_hold
-        if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-            raise GraphError(f"stall_hold must be a finite number >= 0, got {v!r}")
+        positive = ("dt", "init_std", "comm_radius", "stall_distance", "stall_radius", "stall_time")
+        nonneg = ("stall_hold", "score_clip", "score_clip_hold")
+        for names, bound, ok in (
+            ((*positive, "stall_bandwidth_scale"), "> 0", (0.0).__lt__),
+            (nonneg, ">= 0", (0.0).__le__),
+        ):
+            for name in names:
+                v = getattr(self, name)
+                if not (isinstance(v, int | float) and math.isfinite(v) and ok(v)):
+                    raise GraphError(f"{name} must be a finite number {bound}, got {v!r}")
         if self.shift_fill not in ("zero", "last"):
             raise GraphError(f"shift_fill must be 'zero' or 'last', got {self.shift_fill!r}")
         if self.estimate not in ESTIMATES:
@@ -420,12 +418,11 @@ class Planner:
                     opt.m[rows, worst] = 0.0  # (sh made new arrays)
                     opt.v[rows, worst] = 0.0
         c = self.config
-        scale = (
-            state.scale
-            if wide is None
-            else np.where(self._mask(wide, "wide", start), c.stall_bandwidth_scale, c.bandwidth_scale)
-        )
-        clip = state.clip if clipped is None else np.where(self._mask(clipped, "clipped", start), c.score_clip, 0.0)
+        scale, clip = state.scale, state.clip
+        if wide is not None:
+            scale = np.where(self._mask(wide, "wide", start), c.stall_bandwidth_scale, c.bandwidth_scale)
+        if clipped is not None:
+            clip = np.where(self._mask(clipped, "clipped", start), c.score_clip, 0.0)
         pos, vel, log_phi, score = self.evaluate(u, start, goal)
         return PlanState(u, start, goal, pos, vel, log_phi, score, state.log_in, opt, scale, clip)
 

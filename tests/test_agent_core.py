@@ -811,6 +811,21 @@ def test_a_robot_says_it_is_stalled_in_its_summary():
     assert not core.stalled and not core.make_summary().stalled
 
 
+def _while_stalling(core: AgentCore, read) -> list[float]:
+    """`read(core.state)` after each of 10 control steps: 1.5 s standing 1 m from the goal, then moving 0.4 m per
+    step (stalled from 1 s of standing until it moved)."""
+    core.initialize(10.0, (0.0, 0.0))
+    t = 10.0
+    values = []
+    for k in range(10):
+        t += DT
+        core.control_step(t, (0.0, 0.0) if k < 6 else (0.4 * (k - 5), 0.0))
+        values.append(float(read(core.state)))
+    core.stop()
+    core.control_step(t + DT, (9.0, 0.0))
+    return values
+
+
 def test_the_score_cap_lifts_while_a_robot_is_stalled_and_for_its_hold_after():
     """`planner.score_clip` / `score_clip_hold` reach the planner; a robot's unary score is capped
     (`PlanState.clip`) while it is on its way, not from its stall on until `score_clip_hold` s after it moved
@@ -821,17 +836,9 @@ def test_the_score_cap_lifts_while_a_robot_is_stalled_and_for_its_hold_after():
     cfg = core.config
     core = AgentCore(replace(cfg, planner=replace(cfg.planner, score_clip=50.0, score_clip_hold=2 * DT)))
     assert (core.mpc_config.score_clip, core.mpc_config.score_clip_hold) == (50.0, 2 * DT)
-    core.initialize(10.0, (0.0, 0.0))
-    t = 10.0
-    clips = []
-    for k in range(10):  # 1.5 s standing 1 m from the goal, then moving 0.4 m per step
-        t += DT
-        core.control_step(t, (0.0, 0.0) if k < 6 else (0.4 * (k - 5), 0.0))
-        clips.append(float(core.state.clip[0]))
+    clips = _while_stalling(core, lambda state: state.clip[0])
     assert clips == [50.0] * 3 + [0.0] * 5 + [50.0] * 2  # stalled at 1 s, capped again 2 steps after it moved
-    core.stop()
-    core.control_step(t + DT, (9.0, 0.0))
-    assert float(core.state.clip[0]) == 50.0
+    assert float(core.state.clip[0]) == 50.0  # stopped
 
 
 def test_a_stalled_robot_plans_with_its_wider_kernel_until_the_hold_ends():
@@ -844,14 +851,6 @@ def test_a_stalled_robot_plans_with_its_wider_kernel_until_the_hold_ends():
     cfg = core.config
     core = AgentCore(replace(cfg, planner=replace(cfg.planner, bandwidth_scale=0.8, stall_bandwidth_scale=3.0)))
     assert (core.mpc_config.bandwidth_scale, core.mpc_config.stall_bandwidth_scale) == (0.8, 3.0)
-    core.initialize(10.0, (0.0, 0.0))
-    t = 10.0
-    scales = []
-    for k in range(10):  # 1.5 s standing 1 m from the goal, then moving 0.4 m per step
-        t += DT
-        core.control_step(t, (0.0, 0.0) if k < 6 else (0.4 * (k - 5), 0.0))
-        scales.append(float(core.state.scale[0]))
+    scales = _while_stalling(core, lambda state: state.scale[0])
     assert scales == [0.8] * 3 + [3.0] * 3 + [0.8] * 4  # stalled from 1 s of standing until it moved
-    core.stop()
-    core.control_step(t + DT, (9.0, 0.0))
     assert float(core.state.scale[0]) == 0.8
