@@ -91,6 +91,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "or predict (its last plan extrapolated)",
     )
     sw.add_argument(
+        "--batch-reads",
+        type=on_off,
+        default=None,
+        metavar="on|off",
+        help="each agent wakes for its timers only and reads what arrived then, a tracker period late at most "
+        "(default on; off: woken by every message)",
+    )
+    sw.add_argument(
         "--backend",
         choices=("numba", "torch"),
         default=None,
@@ -155,9 +163,19 @@ def _agent(args: argparse.Namespace) -> int:
         if config.robot_id not in fleet.by_id():
             logging.getLogger("agent").warning("robot %d is not in %s", config.robot_id, args.fleet)
         config = apply_fleet(config, fleet)
-    return asyncio.run(
-        run_agent(config, sim_start=args.sim, record=args.record, ready_file=args.ready_file, sim_seed=args.sim_seed)
-    )
+    from functools import partial
+
+    factory = None
+    if config.comm.batch_reads:  # woken by its timers only; a message waits at most one tracker period
+        from agent.eventloop import new_event_loop
+
+        factory = partial(new_event_loop, max_wait=1.0 / config.tracker.rate_hz)
+    with asyncio.Runner(loop_factory=factory) as runner:
+        return runner.run(
+            run_agent(
+                config, sim_start=args.sim, record=args.record, ready_file=args.ready_file, sim_seed=args.sim_seed
+            )
+        )
 
 
 def _swarm(args: argparse.Namespace) -> int:
@@ -238,6 +256,7 @@ SWARM_FLAGS = {
     "--route": ("planner", "route"),
     "--reseed": ("planner", "reseed"),
     "--make-way": ("planner", "make_way"),
+    "--batch-reads": ("comm", "batch_reads"),
 }
 
 

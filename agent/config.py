@@ -284,6 +284,10 @@ class CommSettings:
     # discovered robot is not expected); one lost later follows stale_policy
     require_neighbours: bool = field(default=True, metadata=checked(_bool))
     clock_sync_period: float = field(default=5.0, metadata=checked(_positive()))  # s between `time` calls
+    # the process wakes for its timers only (tracker, control step, simulator) and reads every socket and LCM
+    # message that arrived then, a tick later at most (`agent.eventloop`): a wake-up costs more CPU than most
+    # messages do; false: woken by every arrival (asyncio's own loop)
+    batch_reads: bool = field(default=True, metadata=checked(_bool))
     # announce this robot over mDNS (_steinswarm._tcp) and take every robot found so as a neighbour
     discover: bool = field(default=False, metadata=checked(_bool))
     # Fault injection on received beliefs (loopback experiments only): extra delay (s) and drop probability.
