@@ -72,7 +72,7 @@ def test_without_timers_data_is_read_within_max_wait():
 
 def test_the_wakeups_are_the_timers():
     """A 20 Hz timer and a flood of arrivals in between: the loop sleeps about 20 times a second, not per
-    message (the default loop would wake ~200 times here)."""
+    message (asyncio's own loop would wake about 100 times here)."""
     selector = TickSelector(max_wait=0.05)
     a, b = socket.socketpair()
     got = bytearray()
