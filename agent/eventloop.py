@@ -3,9 +3,10 @@
 An agent's work runs on timers: the tracker (20 Hz), the control step (4 Hz), the simulated MBot's world
 (25 Hz), the motor deadman. Its input arrives in between: the neighbours' belief summaries and plans, the LCM
 pose and velocity messages. With asyncio's own selector each arrival wakes the process on its own, and a
-wake-up costs far more than the few us of Python it starts: a bare asyncio loop woken 50 times a second takes
-7-8 ms of CPU a second on this machine, 140-160 us a wake-up (cold caches after the sleep, the loop's own
-step). An agent in the 16-robot circle slept and woke 80 times a second, 29 of them for a socket (strace).
+wake-up costs more than the few us of Python it starts (the sleep and the switch back, cold caches, the loop's
+own step). An agent in the 16-robot circle slept and woke 80 times a second, 29 of them for a socket (strace).
+`benchmarks/bench_wakeups.py` (timers at 20 and 25 Hz, 65 messages a second over 31 connections): 15.6 ms of CPU
+a second and 106 sleeps on asyncio's loop, 13.2 ms and 40 sleeps on this one.
 
 `TickSelector` is a selector whose `select(timeout)` sleeps for the whole `timeout` (the time to the loop's next
 timer, at most `max_wait`) and then polls without waiting, so every socket that became readable meanwhile is
