@@ -422,9 +422,11 @@ class Agent:
                 next_tick = loop.time()
             start = time.perf_counter()
             now = self.clock()
-            for ln in self.links:  # a neighbour whose connection closed (its agent died) is known lost at once
-                client = self.clients.get(ln.id)
-                core.set_lost(ln, ln.latest is not None and (client is None or not client.connected), now)
+            for ln in self.links:  # a neighbour whose connection closed (its agent died) is known lost at once,
+                client = self.clients.get(ln.id)  # from when its client found it closed, not from this step
+                lost = ln.latest is not None and (client is None or not client.connected)
+                dropped = None if client is None else client.dropped_at
+                core.set_lost(ln, lost, now if dropped is None else now - max(0.0, loop.time() - dropped))
             blocked, aside = core.goal_blocked_by, core.aside
             core.control_step(now, self._position())
             if core.goal_blocked_by != blocked:

@@ -177,6 +177,7 @@ class BridgeClient:
         self.reconnects = 0  # successful reconnects
         self.attempts = 0  # reconnect attempts, successful or not
         self.close_code: int | None = None
+        self.dropped_at: float | None = None  # loop time the last connection was found closed (None while up)
 
     # -- lifecycle ---------------------------------------------------------------------------------
 
@@ -304,6 +305,7 @@ class BridgeClient:
                 await self._request(frame, ready=False)
             except RequestRefused as exc:
                 log.warning("re-subscribing to %r failed: %s", sub.topic, exc)
+        self.dropped_at = None
         self._connected.set()
 
     async def _run(self, ws: ClientConnection) -> None:
@@ -346,6 +348,7 @@ class BridgeClient:
 
     def _dropped(self, ws: ClientConnection) -> None:
         """Bookkeeping after a connection closed: nothing may keep waiting on it."""
+        self.dropped_at = asyncio.get_running_loop().time()
         self._connected.clear()
         self._ws = None
         self.close_code = ws.close_code

@@ -143,10 +143,13 @@ async def test_reconnect_after_server_restart_resubscribes():
         sub = await client.subscribe("belief", queue_length=3)
         pending = asyncio.create_task(client.call("sleepy", {"s": 100 * UNIT}, timeout=200 * UNIT))
         await asyncio.sleep(UNIT)
+        assert client.dropped_at is None
+        stopped = asyncio.get_running_loop().time()
         await server.stop()
         with pytest.raises(ConnectionLost):
             await pending  # in-flight requests fail at once, they do not wait for their timeout
         assert not client.connected
+        assert stopped <= client.dropped_at <= asyncio.get_running_loop().time()  # when it found the drop
         with pytest.raises(ConnectionLost, match="not connected"):
             await client.call("time")
         await asyncio.sleep(10 * UNIT)  # down for a while: the client must back off, not spin
@@ -154,7 +157,7 @@ async def test_reconnect_after_server_restart_resubscribes():
         await server2.start()
         try:
             await asyncio.wait_for(reconnected.wait(), 60 * UNIT)
-            assert client.connected and client.reconnects == 1
+            assert client.connected and client.reconnects == 1 and client.dropped_at is None
             # Four 10-unit windows need at most a handful of attempts with doubling backoff from 2 units.
             assert client.attempts <= 6, client.attempts
             assert server2.publish("belief", {"after": "restart"}) == 1  # re-subscribed
