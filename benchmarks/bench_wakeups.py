@@ -94,10 +94,13 @@ def measure(mode: str, args: argparse.Namespace) -> dict[str, float]:
         target=run_sender, args=(ports.get(timeout=10), args.connections, args.rate, args.seconds, args.seed, ready)
     )
     sender.start()
-    result = out.get(timeout=args.seconds + 30)
-    receiver.join()
-    sender.join()
-    return result
+    try:
+        return out.get(timeout=args.seconds + 30)
+    finally:  # also when the receiver failed: no process is left behind
+        for proc in (receiver, sender):
+            proc.join(timeout=args.seconds + 5)
+            if proc.is_alive():
+                proc.kill()
 
 
 def main() -> None:
