@@ -12,6 +12,16 @@ neighbours). Per control step of `dt` of simulated time:
 3. the tracker runs its `tracker.rate_hz` ticks: each core's command (acceleration limit and guard included)
    moves its robot exactly (an ideal omni robot), and every tick is checked for contact.
 
+With `phases`, each robot instead takes its control steps at its own phase, a whole number of tracker ticks
+into the step (drawn from the seed), as the agents of a loopback swarm do (each starts its loop when its process
+is up): a summary is then delivered at the end of the tick its sender stepped in, or `latency` ticks later, and
+the robots stepping later in the same `dt` plan with it. With `resubscribe`, a change of a robot's neighbourhood
+reaches the senders that many ticks later (a re-subscription's trip to their bridges): until then they deliver
+at the old rate. With `stall = (p, n)`, each robot's process stalls at each tick with probability p for n ticks,
+as an agent's does on a CPU its swarm overloads: its tracker does not run, its robot drives on the latched
+command for the first `COAST_TICKS` (the in-process world's catch-up) and then stands (the world drops the
+ticks it could not run), and a control step due meanwhile is taken when it wakes.
+
 No sockets, no event loop, no missed deadlines; the same seed gives the same run. The comm settings' fault
 injection (latency, drops, clock offsets) does not apply here. `benchmarks/ideal_swarm.py` runs it over seeds.
 """
@@ -20,6 +30,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
@@ -34,6 +45,8 @@ from agent.launcher import agent_configs, start_poses, swarm_fleet
 from agent.metrics import GOAL_TOLERANCE, ROBOT_RADIUS
 from agent.scene import SwarmScene
 
+COAST_TICKS = 4  # tracker ticks a stalled robot drives on: `World.run`'s catch-up (5 world ticks of 40 ms)
+
 
 class IdealSwarm:
     """The cores of a swarm, their true positions `pos` `(R, 2)` and the simulated time `now`."""
@@ -45,7 +58,17 @@ class IdealSwarm:
         planner: PlannerSettings | None = None,
         comm: CommSettings | None = None,
         tracker: TrackerSettings | None = None,
+        phases: bool = False,
+        latency: int = 0,
+        resubscribe: int = 0,
+        stall: tuple[float, int] = (0.0, 0),
     ) -> None:
+        if not (0 <= stall[0] <= 1 and stall[1] >= 0):
+            raise ValueError(f"stall must be (probability per tick in [0, 1], ticks >= 0), got {stall}")
+        if latency < 0 or resubscribe < 0:
+            raise ValueError(
+                f"latency and resubscribe must be whole numbers of ticks >= 0, got {latency}, {resubscribe}"
+            )
         n = len(scene.starts)
         ports = list(range(20000, 20000 + n))  # never opened: the fleet needs URLs
         fleet = swarm_fleet(scene, ports, start_poses(scene))
@@ -63,17 +86,35 @@ class IdealSwarm:
         self._last_far = np.full((n, n), -math.inf)  # receiver, sender: the last throttled summary
         self._last_plan = -math.inf
         self.step_ms: list[float] = []  # CPU per robot and control step
+        c0 = self.cores[0]
+        self.rate = c0.config.tracker.rate_hz
+        self.ticks = max(1, round(c0.mpc_config.dt * self.rate))  # tracker ticks per control step
+        rng = np.random.default_rng([seed, 1])
+        self.phase = rng.integers(0, self.ticks, n) if phases else np.zeros(n, dtype=np.int64)  # R: tick of step
+        self.latency, self.resubscribe = latency, resubscribe
+        self._tick = 0
+        self._queue: list[tuple[int, list[int]]] = []  # (tick due, senders) of summaries on their way
+        # each core's neighbourhood as its senders know it: `resubscribe` ticks after it changed
+        self._near_log: deque[list[frozenset[int]]] = deque(maxlen=resubscribe + 1)
+        self.stall = stall
+        self._stall_rng = np.random.default_rng([seed, 2])
+        self._stalled = np.full((n, 2), -1, dtype=np.int64)  # R: (first tick, end tick) of the last stall
+        self._pending = np.zeros(n, dtype=bool)  # a control step came due while stalled
+        self._latched = np.zeros((n, 2))  # R 2: the last command each robot's board got
+        self.stalls = 0
 
-    def deliver(self) -> None:
-        """Every core's newest summary to the others (full rate to a neighbourhood, throttled otherwise), and the
-        tracked plans when a `plan_period` has passed."""
+    def deliver(self, senders: list[int] | None = None) -> None:
+        """The newest summary of each of `senders` (default: every core) to the others (full rate to a
+        neighbourhood, throttled otherwise), and the tracked plans when a `plan_period` has passed."""
         n, now, c = len(self.cores), self.now, self.comm
-        msgs = [sm.encode(core.summary) for core in self.cores]
+        senders = list(range(n)) if senders is None else senders
+        msgs = {i: sm.encode(self.cores[i].summary) for i in senders}
+        nears = self._near_log[0] if self.resubscribe and self._near_log else [core.near for core in self.cores]
         for j, core in enumerate(self.cores):
-            for i in range(n):
+            for i in senders:
                 if i == j:
                     continue
-                if i not in core.near:
+                if i not in nears[j]:
                     if now - self._last_far[j, i] < c.far_period - 1e-9:
                         continue
                     self._last_far[j, i] = now
@@ -96,32 +137,61 @@ class IdealSwarm:
         self.deliver()
 
     def step(self) -> np.ndarray:
-        """One control step of every robot, the delivery, then the tracker ticks up to the next step; returns the
-        positions at the ticks `(ticks, R, 2)`."""
-        cores, now = self.cores, self.now
-        t = time.perf_counter()
-        for i, core in enumerate(cores):
-            core.control_step(now, tuple(self.pos[i]))
-        for _ in range(cores[0].mpc_config.iterations):
-            for i, core in enumerate(cores):
-                core.iterate(now, tuple(self.pos[i]))
-        for i, core in enumerate(cores):
-            core.finish_step(0.0, now, tuple(self.pos[i]))
-        self.step_ms.append((time.perf_counter() - t) * 1000 / len(cores))
-        self.deliver()
-        rate = cores[0].config.tracker.rate_hz
-        dt = cores[0].mpc_config.dt
-        out = []
-        for k in range(round(dt * rate)):
+        """One control step's worth of tracker ticks (`dt`): at each tick the robots whose phase it is take their
+        control step and SVBP iterations, their summaries go out (now, or `latency` ticks later), and every robot
+        moves by its tracker's command. Returns the positions at the ticks `(ticks, R, 2)`."""
+        cores, rate, out = self.cores, self.rate, []
+        for _ in range(self.ticks):
+            k, self.now = self._tick % self.ticks, self._tick / rate
+            due = [d for d in self._queue if d[0] <= self._tick]
+            self._queue = [d for d in self._queue if d[0] > self._tick]
+            self._near_log.append([core.near for core in cores])
+            for _, senders in due:
+                self.deliver(senders)
+            p, length = self.stall
+            if p > 0 and length > 0:
+                start = (self._stalled[:, 1] <= self._tick) & (self._stall_rng.random(len(cores)) < p)
+                self._stalled[start] = (self._tick, self._tick + length)
+                self.stalls += int(start.sum())
+            stalled = self._stalled[:, 1] > self._tick  # R
+            self._pending |= stalled & (self.phase == k)
+            stepping = [i for i in range(len(cores)) if not stalled[i] and (self.phase[i] == k or self._pending[i])]
+            self._pending[stepping] = False
+            if stepping:
+                self._control_step(stepping)
+                if self.latency:
+                    self._queue.append((self._tick + self.latency, stepping))
+                else:
+                    self.deliver(stepping)
             v = np.zeros_like(self.pos)
             for i, core in enumerate(cores):
-                cmd = core.command(now + k / rate, tuple(self.pos[i]))
+                if stalled[i]:  # its board drives on the latched command while the world catches up
+                    if self._tick - self._stalled[i, 0] < COAST_TICKS:
+                        v[i] = self._latched[i]
+                    continue
+                cmd = core.command(self.now, tuple(self.pos[i]))
                 if cmd is not None:
                     v[i] = cmd
+            self._latched = np.where(stalled[:, None], self._latched, v)
             self.pos = self.pos + v / rate
             out.append(self.pos)
-        self.now = now + dt
+            self._tick += 1
+        self.now = self._tick / rate
         return np.stack(out)
+
+    def _control_step(self, robots: list[int]) -> None:
+        """The control step of `robots` at `now`: each shifts, iterates `planner.iterations` times with the
+        summaries delivered so far, and takes its new plan."""
+        cores, now = self.cores, self.now
+        t = time.perf_counter()
+        for i in robots:
+            cores[i].control_step(now, tuple(self.pos[i]))
+        for _ in range(cores[0].mpc_config.iterations):
+            for i in robots:
+                cores[i].iterate(now, tuple(self.pos[i]))
+        for i in robots:
+            cores[i].finish_step(0.0, now, tuple(self.pos[i]))
+        self.step_ms.append((time.perf_counter() - t) * 1000 / len(robots))
 
 
 def run_ideal(
@@ -132,13 +202,17 @@ def run_ideal(
     comm: CommSettings | None = None,
     tracker: TrackerSettings | None = None,
     on_contact: Callable[[float, int, int, IdealSwarm, np.ndarray], None] | None = None,
+    phases: bool = False,
+    latency: int = 0,
+    resubscribe: int = 0,
+    stall: tuple[float, int] = (0.0, 0),
 ) -> dict[str, Any]:
     """One run until every robot is within `GOAL_TOLERANCE` of its goal or `timeout` simulated s; the result:
     seed, robots, all_reached, pairs_in_contact [[a, b], ...], collided (robot ids), closest (centre distance,
     m), time_to_goal per robot (None: not reached), last_arrival, step_ms (median CPU per robot and control
     step), guarded (ticks the guard changed a command, all robots). `on_contact(t, a, b, swarm, pos)` is called at
     the onset of each contact (a < b)."""
-    swarm = IdealSwarm(scene, seed, planner, comm, tracker)
+    swarm = IdealSwarm(scene, seed, planner, comm, tracker, phases, latency, resubscribe, stall)
     n = len(swarm.cores)
     rate = swarm.cores[0].config.tracker.rate_hz
     swarm.start()
@@ -173,4 +247,5 @@ def run_ideal(
         "last_arrival": max(reached, default=None),
         "step_ms": float(np.median(swarm.step_ms)) if swarm.step_ms else None,
         "guarded": sum(core.guarded for core in swarm.cores),
+        "stalls": swarm.stalls,
     }

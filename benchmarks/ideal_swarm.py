@@ -1,11 +1,12 @@
 """The loopback swarm's planning without its runtime, over seeds: `agent.ideal.run_ideal` (every robot's
-`AgentCore` in one process on simulated time, ideal links and CPU, an ideal omni robot).
+`AgentCore` in one process on simulated time, ideal links and CPU, an ideal omni robot; `--phases`, `--latency`
+and `--resubscribe` add the agents' own control phases and the bridge's delays).
 
 Where `steinswarm swarm` measures the whole system on this machine, this measures what the planning alone does
 with the same configs; the same seed gives the same run. One line per run, then a summary:
 
     PYTHONPATH=. python benchmarks/ideal_swarm.py --robots 32 --runs 12 [--far-period 1] [--contacts]
-        [--bandwidth-scale 0.7 --stall-bandwidth-scale 2]
+        [--bandwidth-scale 0.7 --stall-bandwidth-scale 2] [--phases --latency 1 --resubscribe 2]
 """
 
 from __future__ import annotations
@@ -50,6 +51,19 @@ def main() -> int:
     ap.add_argument("--far-period", type=float, help="comm.far_period (default: the config's)")
     ap.add_argument("--guard-clearance", type=float, help="tracker.guard_clearance (default: the config's)")
     ap.add_argument("--tracker-rate", type=float, help="tracker.rate_hz (default: the config's)")
+    ap.add_argument("--phases", action="store_true", help="each robot steps at its own phase (as agents do)")
+    ap.add_argument("--latency", type=int, default=0, help="tracker ticks a summary takes to arrive (default 0)")
+    ap.add_argument(
+        "--resubscribe", type=int, default=0, help="tracker ticks before a neighbourhood change reaches the senders"
+    )
+    ap.add_argument(
+        "--stall",
+        type=float,
+        nargs=2,
+        metavar=("P", "TICKS"),
+        default=(0.0, 0),
+        help="each robot's process stalls with probability P per tick for TICKS ticks (default: never)",
+    )
     ap.add_argument("--contacts", action="store_true", help="print each contact's onset")
     ap.add_argument("--json", type=Path, help="write the runs' results here")
     args = ap.parse_args()
@@ -72,13 +86,24 @@ def main() -> int:
     for k in range(args.runs):
         t = time.perf_counter()
         r = run_ideal(
-            scene, args.seed + k, args.timeout, planner, comm, tracker, print_contact if args.contacts else None
+            scene,
+            args.seed + k,
+            args.timeout,
+            planner,
+            comm,
+            tracker,
+            print_contact if args.contacts else None,
+            args.phases,
+            args.latency,
+            args.resubscribe,
+            (args.stall[0], int(args.stall[1])),
         )
         results.append(r)
         print(
             f"seed {r['seed']}: {'all reached' if r['all_reached'] else 'NOT all reached'}, "
             f"{len(r['pairs_in_contact'])} pairs in contact ({len(r['collided'])} robots), "
             f"closest {r['closest']:.3f} m, last arrival {r['last_arrival']} s, guarded {r['guarded']} ticks, "
+            f"{r['stalls']} stalls, "
             f"{r['step_ms']:.1f} ms per robot and step ({time.perf_counter() - t:.0f} s)",
             flush=True,
         )

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import pytest
+
 from agent.config import CommSettings
 from agent.ideal import IdealSwarm, run_ideal
 from agent.scene import circle_scene
@@ -34,3 +36,34 @@ def test_summaries_reach_a_far_robot_once_per_far_period() -> None:
         got = {ln.received for core in swarm.cores for ln in core.links}
         assert got == {want}, (radius, got)
         assert swarm.now == 1.25
+
+
+def test_with_phases_each_robot_steps_at_its_own_tick_and_delivery_waits_for_latency() -> None:
+    """`phases`: robot i takes its control steps at the ticks k with k = phase[i] (mod ticks per step), so its
+    plan's t0 is such a tick's time, and the phases drawn for 8 robots differ. `latency`: a summary reaches
+    the others that many ticks after it was made: one whole step (5 ticks) of latency holds each step's summaries
+    back to the next step, against none."""
+    scene = circle_scene(8)
+    swarm = IdealSwarm(scene, seed=3, phases=True)
+    swarm.start()
+    swarm.step()
+    swarm.step()
+    assert len(set(swarm.phase.tolist())) > 1, swarm.phase
+    for core, phase in zip(swarm.cores, swarm.phase.tolist(), strict=True):
+        assert round(core.t0 * swarm.rate) == swarm.ticks + phase, (core.t0, phase)
+    for latency, want in ((0, 2), (5, 1)):
+        swarm = IdealSwarm(circle_scene(3), latency=latency)
+        swarm.start()
+        swarm.step()
+        assert {ln.received for core in swarm.cores for ln in core.links} == {want}, latency
+    # `resubscribe`: a robot joins a neighbourhood at the first control step (t = 0), but its sender throttles
+    # it (as far: the start's summary was the far one) until the change has reached it 2 ticks later: the step at
+    # t = 0 delivers nothing new, the one at 0.25 s does
+    for resubscribe, want in ((0, 3), (2, 2)):
+        swarm = IdealSwarm(circle_scene(3), resubscribe=resubscribe)
+        swarm.start()
+        swarm.step()
+        swarm.step()
+        assert {ln.received for core in swarm.cores for ln in core.links} == {want}, resubscribe
+    with pytest.raises(ValueError, match="latency and resubscribe"):
+        IdealSwarm(circle_scene(3), latency=-1)
