@@ -106,6 +106,10 @@ ROUTE_NEIGHBOUR = 0.8
 # `held` ids of its summaries and `plan` messages): that neighbour avoids it only where it died. Bounded, for a
 # neighbour that never lets go (one running other software, or one that cannot reach it).
 JOIN_TIMEOUT = 3.0
+# control steps after which a neighbourhood robot's summary is late (one comes every step; 1.5 leaves room for the
+# sender's phase and the bridge's latency): until a newer one comes, the guard also brakes for the states its plan
+# passed since it began (`AgentCore.update_neighbourhood`), where it stands if its process stalled
+LATE_SUMMARY = 1.5
 
 
 @dataclass
@@ -153,7 +157,8 @@ class Others(NamedTuple):
 
     t0: float  # our clock: the grid's first time
     paths: np.ndarray  # L T+1 2: the moving robots' mean plans
-    still: np.ndarray  # S 2: held robots' places, and where moving ones began their last control step
+    still: np.ndarray  # S 2: held robots' places, where moving ones began their last control step, the states a
+    # late one's plan passed since (`LATE_SUMMARY`)
 
 
 class CommandStats:
@@ -539,6 +544,13 @@ class AgentCore:
                 ln.latest.mean_path[:1]
                 for ln, h, t0 in zip(known, holds, t0s.tolist(), strict=True)
                 if not h and now - t0 <= 2 * mc.dt
+            ]
+            # a neighbourhood robot whose summary is late (its process stalled, the loopback swarm's on an
+            # overloaded CPU) may stand anywhere its plan took it since it began: each of those states too
+            points += [
+                ln.latest.mean_path[1 : min(math.ceil((now - t0) / mc.dt), mc.horizon) + 1]
+                for ln, h, t0 in zip(known, holds, t0s.tolist(), strict=True)
+                if not h and ln.near and now - t0 > LATE_SUMMARY * mc.dt
             ]
             still = np.concatenate(points) if points else np.zeros((0, 2))
             self._others = Others(now, theirs[moving], still)

@@ -18,9 +18,10 @@ is up): a summary is then delivered at the end of the tick its sender stepped in
 the robots stepping later in the same `dt` plan with it. With `resubscribe`, a change of a robot's neighbourhood
 reaches the senders that many ticks later (a re-subscription's trip to their bridges): until then they deliver
 at the old rate. With `stall = (p, n)`, each robot's process stalls at each tick with probability p for n ticks,
-as an agent's does on a CPU its swarm overloads: its tracker does not run, its robot drives on the latched
-command for the first `COAST_TICKS` (the in-process world's catch-up) and then stands (the world drops the
-ticks it could not run), and a control step due meanwhile is taken when it wakes.
+as an agent's does on a CPU its swarm overloads: its tracker does not run, and a control step due meanwhile is
+taken when it wakes. Its robot moves as the agent's in-process world moves it (`sim_hw.world.World.run`): a stall
+of at most `COAST_TICKS` is caught up, the robot driving through it on the latched command; in a longer one the
+world drops the ticks it could not run, and the robot stands.
 
 No sockets, no event loop, no missed deadlines; the same seed gives the same run. The comm settings' fault
 injection (latency, drops, clock offsets) does not apply here. `benchmarks/ideal_swarm.py` runs it over seeds.
@@ -45,7 +46,7 @@ from agent.launcher import agent_configs, start_poses, swarm_fleet
 from agent.metrics import GOAL_TOLERANCE, ROBOT_RADIUS
 from agent.scene import SwarmScene
 
-COAST_TICKS = 4  # tracker ticks a stalled robot drives on: `World.run`'s catch-up (5 world ticks of 40 ms)
+COAST_TICKS = 4  # the longest stall (tracker ticks) that `World.run` catches up: 5 world ticks of 40 ms
 
 
 class IdealSwarm:
@@ -62,6 +63,7 @@ class IdealSwarm:
         latency: int = 0,
         resubscribe: int = 0,
         stall: tuple[float, int] = (0.0, 0),
+        coast: int = COAST_TICKS,
     ) -> None:
         if not (0 <= stall[0] <= 1 and stall[1] >= 0):
             raise ValueError(f"stall must be (probability per tick in [0, 1], ticks >= 0), got {stall}")
@@ -96,7 +98,7 @@ class IdealSwarm:
         self._queue: list[tuple[int, list[int]]] = []  # (tick due, senders) of summaries on their way
         # each core's neighbourhood as its senders know it: `resubscribe` ticks after it changed
         self._near_log: deque[list[frozenset[int]]] = deque(maxlen=resubscribe + 1)
-        self.stall = stall
+        self.stall, self.coast = stall, coast
         self._stall_rng = np.random.default_rng([seed, 2])
         self._stalled = np.full((n, 2), -1, dtype=np.int64)  # R: (first tick, end tick) of the last stall
         self._pending = np.zeros(n, dtype=bool)  # a control step came due while stalled
@@ -165,8 +167,8 @@ class IdealSwarm:
                     self.deliver(stepping)
             v = np.zeros_like(self.pos)
             for i, core in enumerate(cores):
-                if stalled[i]:  # its board drives on the latched command while the world catches up
-                    if self._tick - self._stalled[i, 0] < COAST_TICKS:
+                if stalled[i]:  # caught up on the latched command, or dropped: the robot stands
+                    if self._stalled[i, 1] - self._stalled[i, 0] <= self.coast:
                         v[i] = self._latched[i]
                     continue
                 cmd = core.command(self.now, tuple(self.pos[i]))
@@ -206,13 +208,14 @@ def run_ideal(
     latency: int = 0,
     resubscribe: int = 0,
     stall: tuple[float, int] = (0.0, 0),
+    coast: int = COAST_TICKS,
 ) -> dict[str, Any]:
     """One run until every robot is within `GOAL_TOLERANCE` of its goal or `timeout` simulated s; the result:
     seed, robots, all_reached, pairs_in_contact [[a, b], ...], collided (robot ids), closest (centre distance,
     m), time_to_goal per robot (None: not reached), last_arrival, step_ms (median CPU per robot and control
     step), guarded (ticks the guard changed a command, all robots). `on_contact(t, a, b, swarm, pos)` is called at
     the onset of each contact (a < b)."""
-    swarm = IdealSwarm(scene, seed, planner, comm, tracker, phases, latency, resubscribe, stall)
+    swarm = IdealSwarm(scene, seed, planner, comm, tracker, phases, latency, resubscribe, stall, coast)
     n = len(swarm.cores)
     rate = swarm.cores[0].config.tracker.rate_hz
     swarm.start()

@@ -21,7 +21,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agent.config import CommSettings, PlannerSettings, TrackerSettings
-from agent.ideal import run_ideal
+from agent.ideal import COAST_TICKS, run_ideal
 from agent.scene import load_swarm_scene
 
 
@@ -34,6 +34,12 @@ def print_contact(t, a, b, swarm, pos) -> None:
         f"  contact t={t:.2f} s robots {a}-{b} at {d[a, b]:.3f} m: in each other's neighbourhood "
         f"{b in cores[a].near}/{a in cores[b].near}, summary age {t - sa.t0:.2f}/{t - sb.t0:.2f} s, "
         f"robots within 0.5 m {int((d[a] < 0.5).sum()) - 1}/{int((d[b] < 0.5).sum()) - 1}"
+        + "".join(
+            f", robot {r} stalled {(swarm._tick - swarm._stalled[r, 0]) / swarm.rate:.2f} s ago "
+            f"for {(swarm._stalled[r, 1] - swarm._stalled[r, 0]) / swarm.rate:.2f} s"
+            for r in (a, b)
+            if swarm._stalled[r, 0] >= 0
+        )
     )
 
 
@@ -63,6 +69,13 @@ def main() -> int:
         metavar=("P", "TICKS"),
         default=(0.0, 0),
         help="each robot's process stalls with probability P per tick for TICKS ticks (default: never)",
+    )
+    ap.add_argument(
+        "--coast",
+        type=int,
+        default=COAST_TICKS,
+        help=f"the longest stall (ticks) a robot drives through on its latched command; it stands in longer ones "
+        f"(default {COAST_TICKS}: what the in-process world catches up)",
     )
     ap.add_argument("--contacts", action="store_true", help="print each contact's onset")
     ap.add_argument("--json", type=Path, help="write the runs' results here")
@@ -97,6 +110,7 @@ def main() -> int:
             args.latency,
             args.resubscribe,
             (args.stall[0], int(args.stall[1])),
+            args.coast,
         )
         results.append(r)
         print(

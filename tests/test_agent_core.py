@@ -200,6 +200,31 @@ def test_the_guard_keeps_the_tracker_from_closing_on_a_robot_ahead():
         assert core.status(0.05, (0.0, 0.0))["loop"]["guarded"] == (expect == [0.1, 0.0])
 
 
+def test_the_guard_brakes_for_where_a_late_neighbour_may_stand():
+    """A neighbourhood robot's summary from t0 = 0 plans it away along x from 0.3 m at 0.4 m/s. At 0.55 s the
+    summary is late (more than `LATE_SUMMARY` steps old: its process may have stalled, its robot standing short
+    of the plan), so the guard also brakes for the states its plan passed since it began, (0.4, 0), (0.5, 0) and
+    (0.6, 0): the command closes on the nearest at (0.4 - 0.25) / 0.5 = 0.3 m/s. By its plan alone (0.54 m ahead
+    at 0.6 s) the command is the tracker's 0.44 m/s, as it is for the same summary from a robot outside the
+    neighbourhood (whose throttled summaries are old by design)."""
+    path = np.stack([0.3 + 0.1 * np.arange(T + 1), np.zeros(T + 1)], -1)  # T+1 2
+    pos = np.broadcast_to(path, (N, T + 1, 2)).astype(np.float32)
+    zeros = np.zeros(N, np.float32)
+    msg = sm.encode(sm.BeliefSummary(1, 1, 0.0, DT, pos, zeros, zeros[None], np.array([0])))
+    for radius, expect in ((3.0, [0.3, 0.0]), (0.1, [0.4 + 2.0 * 0.02, 0.0])):
+        core = make_core(require_neighbours=False, radius=radius)
+        core = AgentCore(replace(core.config, tracker=replace(core.config.tracker, guard_clearance=0.25)))
+        core.initialize(0.0, (0.0, 0.0))
+        core.accept(core.links[0], msg, 0.0)
+        core.update_neighbourhood(0.3, (0.0, 0.0))  # in time: it joins (or not)
+        assert core.links[0].near == (radius == 3.0)
+        core.update_neighbourhood(0.55, (0.0, 0.0))
+        still = {tuple(np.round(p, 3)) for p in core._others.still.tolist()}
+        assert ({(0.4, 0.0), (0.5, 0.0), (0.6, 0.0)} <= still) == (radius == 3.0), still
+        core.plan = (np.stack([np.linspace(0, 0.5, T + 1), np.zeros(T + 1)], -1), 0.55)
+        np.testing.assert_allclose(core.command(0.6, (0.0, 0.0)), expect, atol=1e-6)
+
+
 def test_the_command_changes_at_most_at_max_accel_and_stops_at_once():
     """tracker.max_accel 1 m/s^2, ticks 0.05 s apart: from standing, a plan at 0.4 m/s along x gives 0.05, 0.1,
     0.15 m/s ... (the tick after a long pause counts as two ticks at most); a stopped robot starts from rest
