@@ -213,7 +213,8 @@ def run_ideal(
     """One run until every robot is within `GOAL_TOLERANCE` of its goal or `timeout` simulated s; the result:
     seed, robots, all_reached, pairs_in_contact [[a, b], ...], collided (robot ids), closest (centre distance,
     m), time_to_goal per robot (None: not reached), last_arrival, step_ms (median CPU per robot and control
-    step), guarded (ticks the guard changed a command, all robots). `on_contact(t, a, b, swarm, pos)` is called at
+    step), guarded (ticks the guard changed a command, all robots), stalls (with `stall`: how many began).
+    `on_contact(t, a, b, swarm, pos)` is called at
     the onset of each contact (a < b)."""
     swarm = IdealSwarm(scene, seed, planner, comm, tracker, phases, latency, resubscribe, stall, coast)
     n = len(swarm.cores)

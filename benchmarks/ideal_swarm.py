@@ -1,12 +1,14 @@
 """The loopback swarm's planning without its runtime, over seeds: `agent.ideal.run_ideal` (every robot's
 `AgentCore` in one process on simulated time, ideal links and CPU, an ideal omni robot; `--phases`, `--latency`
-and `--resubscribe` add the agents' own control phases and the bridge's delays).
+and `--resubscribe` add the agents' own control phases and the bridge's delays, `--stall` processes that stall
+as on an overloaded CPU).
 
 Where `steinswarm swarm` measures the whole system on this machine, this measures what the planning alone does
 with the same configs; the same seed gives the same run. One line per run, then a summary:
 
     PYTHONPATH=. python benchmarks/ideal_swarm.py --robots 32 --runs 12 [--far-period 1] [--contacts]
         [--bandwidth-scale 0.7 --stall-bandwidth-scale 2] [--phases --latency 1 --resubscribe 2]
+        [--stall 0.04 9 [--coast 4]]
 """
 
 from __future__ import annotations
@@ -80,6 +82,10 @@ def main() -> int:
     ap.add_argument("--contacts", action="store_true", help="print each contact's onset")
     ap.add_argument("--json", type=Path, help="write the runs' results here")
     args = ap.parse_args()
+    if args.latency < 0 or args.resubscribe < 0 or args.coast < 0:
+        ap.error("--latency, --resubscribe and --coast must be whole numbers of ticks >= 0")
+    if not (0 <= args.stall[0] <= 1 and args.stall[1] >= 0 and args.stall[1] == int(args.stall[1])):
+        ap.error(f"--stall takes a probability per tick in [0, 1] and a whole number of ticks, got {args.stall}")
     planner, comm, tracker = PlannerSettings(), CommSettings(), TrackerSettings()
     if args.iterations is not None:
         planner = replace(planner, iterations=args.iterations)

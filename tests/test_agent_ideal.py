@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from agent.config import CommSettings
@@ -67,3 +68,26 @@ def test_with_phases_each_robot_steps_at_its_own_tick_and_delivery_waits_for_lat
         assert {ln.received for core in swarm.cores for ln in core.links} == {want}, resubscribe
     with pytest.raises(ValueError, match="latency and resubscribe"):
         IdealSwarm(circle_scene(3), latency=-1)
+
+
+def test_a_stalled_robot_coasts_through_a_short_stall_stands_in_a_long_one_and_steps_when_it_wakes() -> None:
+    """`stall`: a robot whose process stalls gets no command and takes no control step. In a stall of at most
+    `coast` ticks it drives on its latched command (the in-process world catches up), in a longer one it stands
+    (the world drops the ticks). A control step that came due meanwhile is taken at the first tick after."""
+    rate = 20.0
+    for length, coasting in ((3, True), (6, False)):
+        swarm = IdealSwarm(circle_scene(3))
+        swarm.start()
+        swarm.step()
+        swarm.step()  # under way: ticks 0-9
+        v, pos0, steps = swarm._latched.copy(), swarm.pos.copy(), [c.steps for c in swarm.cores]
+        assert np.abs(v).max() > 0.1
+        swarm.stall = (1.0, length)  # every robot stalls at tick 10, and again whenever a stall ends
+        out = swarm.step()  # ticks 10-14
+        expect = pos0 + (np.arange(1, 6)[:, None, None] * v / rate if coasting else 0.0)
+        np.testing.assert_allclose(out, np.broadcast_to(expect, out.shape), atol=1e-12)
+        assert [c.steps for c in swarm.cores] == steps and swarm.stalls == (6 if coasting else 3)
+    swarm.stall = (0.0, 0)  # the stall of ticks 10-15 covers the control step due at tick 15: taken at 16
+    swarm.step()
+    assert [c.steps for c in swarm.cores] == [s + 1 for s in steps]
+    assert {round(c.t0 * rate) for c in swarm.cores} == {16}
