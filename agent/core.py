@@ -108,7 +108,8 @@ ROUTE_NEIGHBOUR = 0.8
 JOIN_TIMEOUT = 3.0
 # control steps after which a neighbourhood robot's summary is late (one comes every step; 1.5 leaves room for the
 # sender's phase and the bridge's latency): until a newer one comes, the guard also brakes for the states its plan
-# passed since it began (`AgentCore.update_neighbourhood`), where it stands if its process stalled
+# passed since it began (`AgentCore.update_neighbourhood`), where it stands if its process stalled; not while this
+# robot hears nobody at all within that time (then it is the one cut off)
 LATE_SUMMARY = 1.5
 
 
@@ -546,12 +547,16 @@ class AgentCore:
                 if not h and now - t0 <= 2 * mc.dt
             ]
             # a neighbourhood robot whose summary is late (its process stalled, the loopback swarm's on an
-            # overloaded CPU) may stand anywhere its plan took it since it began: each of those states too
-            points += [
-                ln.latest.mean_path[1 : min(math.ceil((now - t0) / mc.dt), mc.horizon) + 1]
-                for ln, h, t0 in zip(known, holds, t0s.tolist(), strict=True)
-                if not h and ln.near and now - t0 > LATE_SUMMARY * mc.dt
-            ]
+            # overloaded CPU) may stand anywhere its plan took it since it began: each of those states too. Only
+            # while this robot hears others: when it hears nobody, the silence is its own (a partition), the
+            # others drive on, and braking for their trails would take it off the plan they hold it to
+            late = LATE_SUMMARY * mc.dt
+            if any(now - ln.received_at <= late for ln in self.links):
+                points += [
+                    ln.latest.mean_path[1 : min(math.ceil((now - t0) / mc.dt), mc.horizon) + 1]
+                    for ln, h, t0 in zip(known, holds, t0s.tolist(), strict=True)
+                    if not h and ln.near and now - t0 > late
+                ]
             still = np.concatenate(points) if points else np.zeros((0, 2))
             self._others = Others(now, theirs[moving], still)
         else:

@@ -206,21 +206,25 @@ def test_the_guard_brakes_for_where_a_late_neighbour_may_stand():
     of the plan), so the guard also brakes for the states its plan passed since it began, (0.4, 0), (0.5, 0) and
     (0.6, 0): the command closes on the nearest at (0.4 - 0.25) / 0.5 = 0.3 m/s. By its plan alone (0.54 m ahead
     at 0.6 s) the command is the tracker's 0.44 m/s, as it is for the same summary from a robot outside the
-    neighbourhood (whose throttled summaries are old by design)."""
+    neighbourhood (whose throttled summaries are old by design), and when this robot has heard nobody since
+    (robot 2, far away, is not heard at 0.5 s): a robot cut off from all the others brakes for no trails."""
     path = np.stack([0.3 + 0.1 * np.arange(T + 1), np.zeros(T + 1)], -1)  # T+1 2
     pos = np.broadcast_to(path, (N, T + 1, 2)).astype(np.float32)
     zeros = np.zeros(N, np.float32)
     msg = sm.encode(sm.BeliefSummary(1, 1, 0.0, DT, pos, zeros, zeros[None], np.array([0])))
-    for radius, expect in ((3.0, [0.3, 0.0]), (0.1, [0.4 + 2.0 * 0.02, 0.0])):
+    tracked = [0.4 + 2.0 * 0.02, 0.0]
+    for radius, heard, expect in ((3.0, True, [0.3, 0.0]), (0.1, True, tracked), (3.0, False, tracked)):
         core = make_core(require_neighbours=False, radius=radius)
         core = AgentCore(replace(core.config, tracker=replace(core.config.tracker, guard_clearance=0.25)))
         core.initialize(0.0, (0.0, 0.0))
         core.accept(core.links[0], msg, 0.0)
         core.update_neighbourhood(0.3, (0.0, 0.0))  # in time: it joins (or not)
         assert core.links[0].near == (radius == 3.0)
+        if heard:
+            core.accept(core.links[1], summary_msg(2, 0.5, (0.0, 5.0)), 0.5)
         core.update_neighbourhood(0.55, (0.0, 0.0))
         still = {tuple(np.round(p, 3)) for p in core._others.still.tolist()}
-        assert ({(0.4, 0.0), (0.5, 0.0), (0.6, 0.0)} <= still) == (radius == 3.0), still
+        assert ({(0.4, 0.0), (0.5, 0.0), (0.6, 0.0)} <= still) == (expect == [0.3, 0.0]), still
         core.plan = (np.stack([np.linspace(0, 0.5, T + 1), np.zeros(T + 1)], -1), 0.55)
         np.testing.assert_allclose(core.command(0.6, (0.0, 0.0)), expect, atol=1e-6)
 
