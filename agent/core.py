@@ -540,23 +540,19 @@ class AgentCore:
             moving = np.array([not h for h in holds])
             # a moving robot also where it was at its last control step (its summary's first state, when that is
             # at most two steps old): one that stopped short of its plan (its own guard, a crowd ahead) is not
-            # where the plan says
-            points += [
-                ln.latest.mean_path[:1]
-                for ln, h, t0 in zip(known, holds, t0s.tolist(), strict=True)
-                if not h and now - t0 <= 2 * mc.dt
-            ]
-            # a neighbourhood robot whose summary is late (its process stalled, the loopback swarm's on an
-            # overloaded CPU) may stand anywhere its plan took it since it began: each of those states too. Only
-            # while this robot hears others: when it hears nobody, the silence is its own (a partition), the
-            # others drive on, and braking for their trails would take it off the plan they hold it to
+            # where the plan says. A neighbourhood robot whose summary is late (its process stalled, the loopback
+            # swarm's on an overloaded CPU) may stand anywhere its plan took it since it began: each of those
+            # states too. Only while this robot hears others: when it hears nobody, the silence is its own (a
+            # partition), the others drive on, and braking for their trails would take it off the plan they hold
+            # it to
             late = LATE_SUMMARY * mc.dt
-            if any(now - ln.received_at <= late for ln in self.links):
-                points += [
-                    ln.latest.mean_path[1 : min(math.ceil((now - t0) / mc.dt), mc.horizon) + 1]
-                    for ln, h, t0 in zip(known, holds, t0s.tolist(), strict=True)
-                    if not h and ln.near and now - t0 > late
-                ]
+            hearing = any(now - ln.received_at <= late for ln in self.links)
+            for ln, h, t0 in zip(known, holds, t0s.tolist(), strict=True):
+                age = now - t0
+                first = 0 if age <= 2 * mc.dt else 1
+                last = min(math.ceil(age / mc.dt), mc.horizon) + 1 if hearing and ln.near and age > late else 1
+                if not h and first < last:
+                    points.append(ln.latest.mean_path[first:last])
             still = np.concatenate(points) if points else np.zeros((0, 2))
             self._others = Others(now, theirs[moving], still)
         else:

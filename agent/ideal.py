@@ -49,6 +49,17 @@ from agent.scene import SwarmScene
 COAST_TICKS = 4  # the longest stall (tracker ticks) that `World.run` catches up: 5 world ticks of 40 ms
 
 
+def check_timing(latency: int, resubscribe: int, stall: tuple[float, int], coast: int) -> None:
+    """ValueError naming what was expected unless the timing options of `IdealSwarm` are valid."""
+    if not (0 <= stall[0] <= 1 and stall[1] >= 0 and stall[1] == int(stall[1])):
+        raise ValueError(f"stall must be (probability per tick in [0, 1], whole ticks >= 0), got {stall}")
+    if min(latency, resubscribe, coast) < 0:
+        raise ValueError(
+            "latency and resubscribe, and coast, must be whole numbers of ticks >= 0, got "
+            f"{latency}, {resubscribe}, {coast}"
+        )
+
+
 class IdealSwarm:
     """The cores of a swarm, their true positions `pos` `(R, 2)` and the simulated time `now`."""
 
@@ -65,12 +76,8 @@ class IdealSwarm:
         stall: tuple[float, int] = (0.0, 0),
         coast: int = COAST_TICKS,
     ) -> None:
-        if not (0 <= stall[0] <= 1 and stall[1] >= 0):
-            raise ValueError(f"stall must be (probability per tick in [0, 1], ticks >= 0), got {stall}")
-        if latency < 0 or resubscribe < 0:
-            raise ValueError(
-                f"latency and resubscribe must be whole numbers of ticks >= 0, got {latency}, {resubscribe}"
-            )
+        check_timing(latency, resubscribe, stall, coast)
+        stall = (float(stall[0]), int(stall[1]))
         n = len(scene.starts)
         ports = list(range(20000, 20000 + n))  # never opened: the fleet needs URLs
         fleet = swarm_fleet(scene, ports, start_poses(scene))

@@ -23,7 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agent.config import CommSettings, PlannerSettings, TrackerSettings
-from agent.ideal import COAST_TICKS, run_ideal
+from agent.ideal import COAST_TICKS, check_timing, run_ideal
 from agent.scene import load_swarm_scene
 
 
@@ -82,10 +82,10 @@ def main() -> int:
     ap.add_argument("--contacts", action="store_true", help="print each contact's onset")
     ap.add_argument("--json", type=Path, help="write the runs' results here")
     args = ap.parse_args()
-    if args.latency < 0 or args.resubscribe < 0 or args.coast < 0:
-        ap.error("--latency, --resubscribe and --coast must be whole numbers of ticks >= 0")
-    if not (0 <= args.stall[0] <= 1 and args.stall[1] >= 0 and args.stall[1] == int(args.stall[1])):
-        ap.error(f"--stall takes a probability per tick in [0, 1] and a whole number of ticks, got {args.stall}")
+    try:
+        check_timing(args.latency, args.resubscribe, tuple(args.stall), args.coast)
+    except ValueError as exc:
+        ap.error(str(exc))
     planner, comm, tracker = PlannerSettings(), CommSettings(), TrackerSettings()
     if args.iterations is not None:
         planner = replace(planner, iterations=args.iterations)
@@ -115,7 +115,7 @@ def main() -> int:
             args.phases,
             args.latency,
             args.resubscribe,
-            (args.stall[0], int(args.stall[1])),
+            tuple(args.stall),
             args.coast,
         )
         results.append(r)
