@@ -99,6 +99,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(default on; off: woken by every message)",
     )
     sw.add_argument(
+        "--coalesce-timers",
+        type=on_off,
+        default=None,
+        metavar="on|off",
+        help="with --batch-reads: each agent wakes only on its tracker's ticks, and its other timers (simulated "
+        "MBot, deadman, control step) run at the next tick (default on; off: each at its own time)",
+    )
+    sw.add_argument(
         "--backend",
         choices=("numba", "torch"),
         default=None,
@@ -169,7 +177,8 @@ def _agent(args: argparse.Namespace) -> int:
     if config.comm.batch_reads:  # woken by its timers only; a message waits at most one tracker period
         from agent.eventloop import new_event_loop
 
-        factory = partial(new_event_loop, max_wait=1.0 / config.tracker.rate_hz)
+        period = 1.0 / config.tracker.rate_hz
+        factory = partial(new_event_loop, max_wait=period, grid=period if config.comm.coalesce_timers else 0.0)
     with asyncio.Runner(loop_factory=factory) as runner:
         return runner.run(
             run_agent(
@@ -257,6 +266,7 @@ SWARM_FLAGS = {
     "--reseed": ("planner", "reseed"),
     "--make-way": ("planner", "make_way"),
     "--batch-reads": ("comm", "batch_reads"),
+    "--coalesce-timers": ("comm", "coalesce_timers"),
 }
 
 

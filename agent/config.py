@@ -288,6 +288,10 @@ class CommSettings:
     # message that arrived then, a tick later at most (`agent.eventloop`): a wake-up costs more CPU than most
     # messages do; false: woken by every arrival (asyncio's own loop)
     batch_reads: bool = field(default=True, metadata=checked(_bool))
+    # with batch_reads: the process wakes only on the tracker's ticks, and every other timer (the simulated MBot,
+    # the deadman, the heartbeat, the control step) runs at the first tick at or after its time, up to a tracker
+    # period late (`agent.eventloop`, the grid); false: at its own time
+    coalesce_timers: bool = field(default=True, metadata=checked(_bool))
     # announce this robot over mDNS (_steinswarm._tcp) and take every robot found so as a neighbour
     discover: bool = field(default=False, metadata=checked(_bool))
     # Fault injection on received beliefs (loopback experiments only): extra delay (s) and drop probability.

@@ -4,8 +4,9 @@ The receiving process runs two timer loops that do nothing (a 20 Hz tracker, a 2
 `--connections` loopback TCP connections, over which a second process sends 0.2 KB messages at random moments,
 `--rate` a second in all (an agent in the 32-robot circle receives about 65). Its CPU time
 (`time.process_time`) over `--seconds` is reported per second, with how often it slept and woke, for each loop:
-`asyncio` (woken by every arrival) and `ticks` (`TickSelector`: woken by its timers only, reading what arrived
-then). Both runs see the same messages at the same moments (the same seed).
+`asyncio` (woken by every arrival), `ticks` (`TickSelector`: woken by its timers only, reading what arrived
+then) and `grid` (the same, woken only on a 50 ms grid: the 25 Hz timer runs at the next 20 Hz tick, the
+agent's default `comm.coalesce_timers`). All runs see the same messages at the same moments (the same seed).
 
     PYTHONPATH=. python benchmarks/bench_wakeups.py [--rate 65] [--connections 31] [--seconds 10]
 """
@@ -66,7 +67,11 @@ def _sleeps() -> int:
 
 
 def run_receiver(mode: str, seconds: float, ports: mp.Queue, ready: mp.Event, out: mp.Queue) -> None:
-    factory = (lambda: new_event_loop(max_wait=0.05)) if mode == "ticks" else None
+    factory = {
+        "asyncio": None,
+        "ticks": lambda: new_event_loop(max_wait=0.05),
+        "grid": lambda: new_event_loop(max_wait=0.05, grid=0.05),
+    }[mode]
     with asyncio.Runner(loop_factory=factory) as runner:
         out.put(runner.run(receive(seconds, ports, ready)))
 
@@ -118,7 +123,7 @@ def main() -> None:
     )
     print("| loop | CPU [ms per s] | messages read per s | sleeps per s |")
     print("|---|---|---|---|")
-    for mode in ("asyncio", "ticks"):
+    for mode in ("asyncio", "ticks", "grid"):
         r = measure(mode, args)
         print(f"| {mode} | {r['cpu_ms_per_s']:.2f} | {r['messages_per_s']:.1f} | {r['sleeps_per_s']:.1f} |")
 

@@ -112,6 +112,94 @@ def test_max_wait_must_be_positive_and_finite(bad):
         TickSelector(bad)
 
 
+@pytest.mark.parametrize("bad", [-0.05, float("nan"), float("inf")])
+def test_the_grid_must_be_zero_or_positive_and_finite(bad):
+    with pytest.raises(ValueError, match=r"grid must be 0 \(off\) or a positive number of seconds"):
+        TickSelector(0.05, grid=bad)
+
+
+def _timers_on_a_grid(offsets: list[float], grid: float) -> tuple[list[tuple[float, float]], int]:
+    """Timers due at `offsets` s after the grid point 2 grid periods on from the selector's origin: for each, when
+    it was due and when it ran (s after that grid point), and the selector's sleeps meanwhile."""
+    selector = TickSelector(max_wait=grid, grid=grid)
+    ran: list[tuple[float, float]] = []
+
+    async def main() -> int:
+        loop = asyncio.get_running_loop()
+        base = selector.origin + 2 * grid
+        done = asyncio.Event()
+        await asyncio.sleep(max(0.0, base - 0.5 * grid - loop.time()))
+        before = selector.wakeups
+        for off in offsets:
+            loop.call_at(base + off, lambda off=off: ran.append((off, loop.time() - base)))
+        loop.call_at(base + max(offsets), done.set)
+        await done.wait()
+        return selector.wakeups - before
+
+    with asyncio.Runner(loop_factory=lambda: asyncio.SelectorEventLoop(selector)) as runner:
+        sleeps = runner.run(main())
+    return ran, sleeps
+
+
+def test_timers_between_grid_points_run_together_at_the_next_one():
+    """Timers 20, 50 and 80 ms into a 100 ms grid period all run at its end, in one wake-up; a timer on a grid
+    point runs on it (a hair's rounding before it does not cost a period)."""
+    ran, sleeps = _timers_on_a_grid([0.12, 0.15, 0.18, 0.2 - 1e-9], grid=0.1)
+    assert [due for due, _ in ran] == [0.12, 0.15, 0.18, 0.2 - 1e-9]
+    for due, at in ran:
+        assert at >= due  # never early
+        assert 0.2 <= at < 0.2 + 0.04, (due, at)  # at the grid point (a loaded machine oversleeps a little)
+    assert sleeps <= 2  # the sleep to the grid point (and the half period before the timers were set)
+
+
+def test_without_a_grid_each_timer_wakes_the_loop_at_its_own_time():
+    """The contrast, on the same selector without a grid."""
+    selector = TickSelector(max_wait=0.1)
+    ran: list[tuple[float, float]] = []
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        for off in (0.02, 0.05, 0.08):
+            loop.call_at(t0 + off, lambda off=off: ran.append((off, loop.time() - t0)))
+        await asyncio.sleep(0.09)
+
+    with asyncio.Runner(loop_factory=lambda: asyncio.SelectorEventLoop(selector)) as runner:
+        runner.run(main())
+    for due, at in ran:
+        assert due <= at < due + 0.015, (due, at)
+
+
+def test_a_loop_of_the_grid_period_keeps_its_rate_on_the_grid():
+    """A 20 Hz loop on absolute deadlines (as the tracker) and a 25 Hz one (as the simulated MBot) on a 50 ms
+    grid: both run every tick they are due (the 25 Hz one two at some grid points), and the loop sleeps only at
+    grid points, about 20 times a second."""
+    grid = 0.05
+    selector = TickSelector(max_wait=grid, grid=grid)
+    ticks = {20.0: [], 25.0: []}
+
+    async def every(hz: float) -> None:  # for one second
+        loop = asyncio.get_running_loop()
+        nxt = loop.time()
+        for _ in range(round(hz)):
+            nxt += 1.0 / hz
+            await asyncio.sleep(max(0.0, nxt - loop.time()))
+            ticks[hz].append(loop.time())
+
+    async def main() -> int:
+        before = selector.wakeups
+        await asyncio.gather(every(20.0), every(25.0))
+        return selector.wakeups - before
+
+    with asyncio.Runner(loop_factory=lambda: asyncio.SelectorEventLoop(selector)) as runner:
+        sleeps = runner.run(main())
+    assert len(ticks[20.0]) == 20 and len(ticks[25.0]) == 25
+    phases = [((at - selector.origin) / grid) % 1.0 for at in ticks[20.0] + ticks[25.0]]
+    on_grid = sum(p < 0.3 for p in phases)  # just after a grid point (15 ms: oversleeping on a loaded machine)
+    assert on_grid >= 0.8 * len(phases), sorted(phases)  # without the grid the 25 Hz ones spread over the period
+    assert sleeps <= 22  # 20 grid points in the second, and a margin (asyncio alone: 40 here)
+
+
 def test_a_bridge_works_on_the_tick_loop():
     """A server and a client on one tick loop (real loopback sockets): a call is answered, a subscription
     delivers, each within a few ticks."""
