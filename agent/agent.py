@@ -434,8 +434,9 @@ class Agent:
             if core.aside != aside:
                 self._log_aside()
             every = self.config.comm.publish == "iteration"
-            for i in range(c.iterations):
-                self.iterate(publish=every or i == c.iterations - 1)
+            iterations = core.step_iterations()
+            for i in range(iterations):
+                self.iterate(publish=every or i == iterations - 1)
                 await asyncio.sleep(0)
             arrived = core.arrived_at is not None
             core.finish_step((time.perf_counter() - start) * 1000, self.clock(), self._position())

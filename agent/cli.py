@@ -265,6 +265,7 @@ SWARM_FLAGS = {
     "--route": ("planner", "route"),
     "--reseed": ("planner", "reseed"),
     "--make-way": ("planner", "make_way"),
+    "--shed-after": ("planner", "shed_after"),
     "--batch-reads": ("comm", "batch_reads"),
     "--coalesce-timers": ("comm", "coalesce_timers"),
 }
@@ -325,6 +326,14 @@ def add_planner_flags(p: argparse.ArgumentParser) -> None:
         metavar="on|off",
         help="a robot at its goal steps aside, away from a neighbour stalled near it, until that one moves on "
         "(default on)",
+    )
+    p.add_argument(
+        "--shed-after",
+        type=float,
+        default=None,
+        metavar="SHARE",
+        help="a control step that took longer than SHARE x dt (the CPU is overloaded) makes the next one run one "
+        "SVBP iteration (default 0.5; 0 = never)",
     )
 
 

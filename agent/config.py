@@ -196,6 +196,10 @@ class PlannerSettings:
     dt: float = field(default=0.25, metadata=checked(_positive()))
     init_iterations: int = field(default=15, metadata=checked(_int_in(0, 10_000)))
     iterations: int = field(default=3, metadata=checked(_int_in(1, 1000)))  # SVBP iterations per control step
+    # a control step that took longer than this share of dt on the wall clock (its process waited for the CPU)
+    # makes the next one run a single SVBP iteration, until a step is quick again: on an overloaded machine every
+    # robot keeps sending fresh summaries instead of late ones (`AgentCore.step_iterations`); 0: never
+    shed_after: float = field(default=0.5, metadata=checked(_nonneg(hi=1.0)))
     lr: float = field(default=0.05, metadata=checked(_positive()))
     init_std: float = field(default=0.3, metadata=checked(_positive()))
     seed: int = field(default=0, metadata=checked(_int_in(0)))

@@ -227,6 +227,7 @@ class AgentCore:
         self.commands = CommandStats(1.0 / config.tracker.rate_hz)
         self.steps = 0
         self.missed_deadlines = 0
+        self.shed_steps = 0  # control steps run with one SVBP iteration after a slow one (`step_iterations`)
         self.iterations = 0
         self.arrived_at: float | None = None
         self._router: Router | None = None
@@ -795,6 +796,15 @@ class AgentCore:
             "held": self.held_ids,
         }
 
+    def step_iterations(self) -> int:
+        """SVBP iterations for the control step about to run: `planner.iterations`, or 1 when the last step took
+        longer than `planner.shed_after` x dt (wall clock; counted in `shed_steps`)."""
+        shed_after = self.config.planner.shed_after
+        if shed_after > 0 and self.step_ms and self.step_ms[-1] > shed_after * self.mpc_config.dt * 1000:
+            self.shed_steps += 1
+            return 1
+        return self.mpc_config.iterations
+
     def finish_step(self, ms: float, now: float, position: Point) -> None:
         """After a control step that took `ms`: new plan, timing counts, arrival (within the goal tolerance;
         left again only beyond twice it)."""
@@ -893,6 +903,7 @@ class AgentCore:
                 "step_ms_p95": float(np.percentile(steps, 95)),
                 "step_ms_max": float(steps.max()),
                 "missed_deadlines": self.missed_deadlines,
+                "shed_steps": self.shed_steps,  # steps run with one iteration after a slow one
                 "guarded": self.guarded,  # tracker ticks whose command the guard changed
                 "dt": self.mpc_config.dt,
                 **self.commands.report(),

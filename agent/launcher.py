@@ -288,6 +288,7 @@ def agent_report(i: int, first: dict[str, Any], last: dict[str, Any], usage: tup
         "step_ms_median": loop.get("step_ms_median"),
         "step_ms_p95": loop.get("step_ms_p95"),
         "missed_deadlines": loop.get("missed_deadlines"),
+        "shed_steps": loop.get("shed_steps"),
         "steps": loop.get("steps"),
         "guarded": loop.get("guarded"),
         "command_accel_rms": loop.get("command_accel_rms"),

@@ -56,6 +56,8 @@ def test_load_good_config_and_round_trip(tmp_path):
         ({"robot_id": 1, "planner": {"speed": 1}}, "unknown key planner.speed"),
         ({"robot_id": 1, "comm": {"stale_policy": "guess"}}, "comm.stale_policy must be one of hold, absent, predict"),
         ({"robot_id": 1, "comm": {"batch_reads": 1}}, "comm.batch_reads must be true or false"),
+        ({"robot_id": 1, "comm": {"coalesce_timers": "yes"}}, "comm.coalesce_timers must be true or false"),
+        ({"robot_id": 1, "planner": {"shed_after": 2.0}}, "planner.shed_after must be <= 1.0, got 2.0"),
         ({"robot_id": 1, "goal": [1.0]}, "goal must be a list of two numbers"),
         ({"robot_id": 1, "goal": [1.0, float("nan")]}, "goal[1] must be a finite number"),
         ({"robot_id": 1, "bridge": {"port": 70000}}, "bridge.port must be in [0, 65535]"),

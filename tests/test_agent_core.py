@@ -164,6 +164,29 @@ def test_finish_step_counts_missed_deadlines_and_updates_the_plan():
     assert st["loop"]["missed_deadlines"] == 1 and st["distance_to_goal"] == 1.0 and st["initialized"]
 
 
+@pytest.mark.parametrize("shed_after", [0.5, 0.0])
+def test_a_slow_step_makes_the_next_one_run_one_iteration(shed_after):
+    """After a step longer than `planner.shed_after` x dt (125 ms at 0.5) the next runs 1 SVBP iteration, then
+    `planner.iterations` again once a step is quick; with 0 never."""
+    cfg = AgentConfig(
+        robot_id=0,
+        goal=(1.0, 0.0),
+        planner=PlannerSettings(particles=N, horizon=T, dt=DT, init_iterations=2, iterations=3, shed_after=shed_after),
+    )
+    core = AgentCore(cfg)
+    core.initialize(0.0, (0.0, 0.0))
+    assert core.step_iterations() == 3  # no step yet
+    taken = []
+    for ms in (20.0, 124.0, 126.0, 300.0, 30.0):
+        core.finish_step(ms, 0.0, (0.0, 0.0))
+        taken.append(core.step_iterations())
+    if shed_after:
+        assert taken == [3, 3, 1, 1, 3] and core.shed_steps == 2
+    else:
+        assert taken == [3, 3, 3, 3, 3] and core.shed_steps == 0
+    assert core.status(0.0, (0.0, 0.0))["loop"]["shed_steps"] == core.shed_steps
+
+
 def test_command_tracks_the_plan_or_stands_still():
     """No command when stopped or without a plan; otherwise the tracker's velocity, within the speed limit."""
     core = make_core(require_neighbours=False)
