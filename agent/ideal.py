@@ -112,6 +112,11 @@ class IdealSwarm:
         self._latched = np.zeros((n, 2))  # R 2: the last command each robot's board got
         self.stalls = 0
 
+    def last_stall(self, robot: int) -> tuple[float, float] | None:
+        """Robot `robot`'s last stall as (s since it began, its length in s), or None if it never stalled."""
+        first, end = self._stalled[robot].tolist()
+        return None if first < 0 else ((self._tick - first) / self.rate, (end - first) / self.rate)
+
     def deliver(self, senders: list[int] | None = None) -> None:
         """The newest summary of each of `senders` (default: every core) to the others (full rate to a
         neighbourhood, throttled otherwise), and the tracked plans when a `plan_period` has passed."""

@@ -37,10 +37,9 @@ def print_contact(t, a, b, swarm, pos) -> None:
         f"{b in cores[a].near}/{a in cores[b].near}, summary age {t - sa.t0:.2f}/{t - sb.t0:.2f} s, "
         f"robots within 0.5 m {int((d[a] < 0.5).sum()) - 1}/{int((d[b] < 0.5).sum()) - 1}"
         + "".join(
-            f", robot {r} stalled {(swarm._tick - swarm._stalled[r, 0]) / swarm.rate:.2f} s ago "
-            f"for {(swarm._stalled[r, 1] - swarm._stalled[r, 0]) / swarm.rate:.2f} s"
+            f", robot {r} stalled {stall[0]:.2f} s ago for {stall[1]:.2f} s"
             for r in (a, b)
-            if swarm._stalled[r, 0] >= 0
+            if (stall := swarm.last_stall(r)) is not None
         )
     )
 

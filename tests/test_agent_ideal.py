@@ -81,12 +81,14 @@ def test_a_stalled_robot_coasts_through_a_short_stall_stands_in_a_long_one_and_s
         swarm.step()
         swarm.step()  # under way: ticks 0-9
         v, pos0, steps = swarm._latched.copy(), swarm.pos.copy(), [c.steps for c in swarm.cores]
-        assert np.abs(v).max() > 0.1
+        assert np.abs(v).max() > 0.1 and swarm.last_stall(0) is None
         swarm.stall = (1.0, length)  # every robot stalls at tick 10, and again whenever a stall ends
         out = swarm.step()  # ticks 10-14
         expect = pos0 + (np.arange(1, 6)[:, None, None] * v / rate if coasting else 0.0)
         np.testing.assert_allclose(out, np.broadcast_to(expect, out.shape), atol=1e-12)
         assert [c.steps for c in swarm.cores] == steps and swarm.stalls == (6 if coasting else 3)
+        # the last stall began at tick 13 (3 ticks) or 10 (6 ticks); the swarm stands at tick 15
+        assert swarm.last_stall(0) == pytest.approx((0.1, 0.15) if coasting else (0.25, 0.3))
     swarm.stall = (0.0, 0)  # the stall of ticks 10-15 covers the control step due at tick 15: taken at 16
     swarm.step()
     assert [c.steps for c in swarm.cores] == [s + 1 for s in steps]
