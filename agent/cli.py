@@ -107,6 +107,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "MBot, deadman, control step) run at the next tick (default on; off: each at its own time)",
     )
     sw.add_argument(
+        "--mutual",
+        type=on_off,
+        default=None,
+        metavar="on|off",
+        help="a robot takes in every robot that chose it as a neighbour, besides its own k nearest, so no robot "
+        "plans with one that does not hear from it at full rate (default off)",
+    )
+    sw.add_argument(
         "--backend",
         choices=("numba", "torch"),
         default=None,
@@ -268,6 +276,7 @@ SWARM_FLAGS = {
     "--shed-after": ("planner", "shed_after"),
     "--batch-reads": ("comm", "batch_reads"),
     "--coalesce-timers": ("comm", "coalesce_timers"),
+    "--mutual": ("comm", "mutual"),
 }
 
 

@@ -216,6 +216,7 @@ class AgentCore:
         self.enabled = config.autostart
         self.links = [Link(nb.id, nb.url, expected=True) for nb in config.neighbours]
         self.near: frozenset[int] = frozenset()  # the neighbourhood: ids of the links with full-rate summaries
+        self.chosen: frozenset[int] = frozenset()  # of those, the ones this robot chose (its k nearest)
         self.lost_near: list[int] = []  # neighbourhood robots gone silent under stale_policy "absent": stand
         self.state: PlanState | None = None
         self.state_ids: list[int] = []  # neighbour ids of state.log_in's rows
@@ -559,9 +560,16 @@ class AgentCore:
         else:
             self._others = None
         standing = [ln.id for ln, held in zip(known, holds, strict=True) if held]  # obstacles: no place of the k
-        new = select_neighbourhood(
-            distances, self.near, c.radius, c.hysteresis, c.max_neighbours, c.rank_margin, uncounted=standing
+        self.chosen = select_neighbourhood(
+            distances, self.chosen, c.radius, c.hysteresis, c.max_neighbours, c.rank_margin, uncounted=standing
         )
+        new = self.chosen
+        if c.mutual:  # and the robots that chose this one (outside the k: by the radius alone)
+            me = self.config.robot_id
+            mutual = {
+                ln.id: distances[ln.id] for ln, h in zip(known, holds, strict=True) if not h and me in ln.latest.chosen
+            }
+            new = new | select_neighbourhood(mutual, self.near, c.radius, c.hysteresis)
         joined, left = changes(self.near, new)
         self.near = new
         # under "absent" a robot does not drive on blind next to a silent one: it waits until it is heard again
@@ -619,7 +627,7 @@ class AgentCore:
     def remove_link(self, robot_id: int) -> None:
         """Forget a neighbour (a robot that went away): no longer planned with."""
         self.links = [ln for ln in self.links if ln.id != robot_id]
-        self.near = self.near - {robot_id}
+        self.near, self.chosen = self.near - {robot_id}, self.chosen - {robot_id}
 
     # ------------------------------------------------------------------ planning
 
@@ -663,6 +671,7 @@ class AgentCore:
             np.array(self.state_ids, dtype=np.int64),
             frozenset(self.held_ids),
             self.stalled,
+            self.chosen,
         )
         return self.summary
 

@@ -23,6 +23,15 @@ taken when it wakes. Its robot moves as the agent's in-process world moves it (`
 of at most `COAST_TICKS` is caught up, the robot driving through it on the latched command; in a longer one the
 world drops the ticks it could not run, and the robot stands.
 
+With `board_hz`, each robot is instead the loopback swarm's simulated MBot (`sim_hw.mbot.SimMBot`, 25 Hz): its
+world ticks at its own times (a phase drawn from the seed), each moving the robot over the tick that just ended by
+the command its board latched before the tick came due, so a command acts from the world tick before it.
+The tracker and the control step then see the robot's pose as the agent does (`hw.robot.MBotInterface.pose_now`):
+the latest pose sample received (SLAM at `slam_hz`, 10 Hz on the MBot, or every board tick with 0) carried
+forward by the latest measured velocity over its age, at most `robot.pose_extrapolation`. A sample is received
+after the board tick that made it: at the next tracker tick, or with `grid` (the agents' timers on the tracker's
+grid, `comm.coalesce_timers`) at the tick after the grid point the board tick ran at.
+
 No sockets, no event loop, no missed deadlines; the same seed gives the same run. The comm settings' fault
 injection (latency, drops, clock offsets) does not apply here. `benchmarks/ideal_swarm.py` runs it over seeds.
 """
@@ -33,7 +42,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -46,18 +55,38 @@ from agent.launcher import agent_configs, start_poses, swarm_fleet
 from agent.metrics import GOAL_TOLERANCE, ROBOT_RADIUS
 from agent.scene import SwarmScene
 
+_EPS = 1e-9  # s: times this close are the same instant
 COAST_TICKS = 4  # the longest stall (tracker ticks) that `World.run` catches up: 5 world ticks of 40 ms
 
 
-def check_timing(latency: int, resubscribe: int, stall: tuple[float, int], coast: int) -> None:
-    """ValueError naming what was expected unless the timing options of `IdealSwarm` are valid."""
-    if not (0 <= stall[0] <= 1 and stall[1] >= 0 and stall[1] == int(stall[1])):
-        raise ValueError(f"stall must be (probability per tick in [0, 1], whole ticks >= 0), got {stall}")
-    if min(latency, resubscribe, coast) < 0:
-        raise ValueError(
-            "latency and resubscribe, and coast, must be whole numbers of ticks >= 0, got "
-            f"{latency}, {resubscribe}, {coast}"
-        )
+@dataclass(frozen=True)
+class Timing:
+    """What of the loopback swarm's timing `IdealSwarm` models (the module docstring); the defaults: none of it."""
+
+    phases: bool = False  # each robot takes its control steps at a phase of its own
+    latency: int = 0  # tracker ticks a summary takes to arrive
+    resubscribe: int = 0  # tracker ticks before a neighbourhood change reaches the senders
+    stall: tuple[float, int] = (0.0, 0)  # (probability per tick, ticks) a robot's process stalls
+    coast: int = COAST_TICKS  # the longest stall (ticks) driven through on the latched command
+    board_hz: float = 0.0  # the simulated MBot's world ticks; 0: an ideal robot moved exactly by each command
+    slam_hz: float = 0.0  # the pose samples with a board: SLAM at this rate; 0: every board tick
+    grid: bool = False  # with a board: the agents' timers on the tracker's grid
+
+    def __post_init__(self) -> None:
+        p, n = self.stall
+        if not (0 <= p <= 1 and n >= 0 and n == int(n)):
+            raise ValueError(f"stall must be (probability per tick in [0, 1], whole ticks >= 0), got {self.stall}")
+        if min(self.latency, self.resubscribe, self.coast) < 0:
+            raise ValueError(
+                "latency and resubscribe, and coast, must be whole numbers of ticks >= 0, got "
+                f"{self.latency}, {self.resubscribe}, {self.coast}"
+            )
+        without_board = (self.slam_hz or self.grid) and not self.board_hz
+        if not (self.board_hz >= 0 and 0 <= self.slam_hz <= self.board_hz) or without_board:
+            raise ValueError(
+                "board_hz must be >= 0 and slam_hz in [0, board_hz], and slam_hz and grid need a board "
+                f"(board_hz > 0); got board_hz {self.board_hz}, slam_hz {self.slam_hz}, grid {self.grid}"
+            )
 
 
 class IdealSwarm:
@@ -70,14 +99,8 @@ class IdealSwarm:
         planner: PlannerSettings | None = None,
         comm: CommSettings | None = None,
         tracker: TrackerSettings | None = None,
-        phases: bool = False,
-        latency: int = 0,
-        resubscribe: int = 0,
-        stall: tuple[float, int] = (0.0, 0),
-        coast: int = COAST_TICKS,
+        timing: Timing = Timing(),
     ) -> None:
-        check_timing(latency, resubscribe, stall, coast)
-        stall = (float(stall[0]), int(stall[1]))
         n = len(scene.starts)
         ports = list(range(20000, 20000 + n))  # never opened: the fleet needs URLs
         fleet = swarm_fleet(scene, ports, start_poses(scene))
@@ -99,18 +122,23 @@ class IdealSwarm:
         self.rate = c0.config.tracker.rate_hz
         self.ticks = max(1, round(c0.mpc_config.dt * self.rate))  # tracker ticks per control step
         rng = np.random.default_rng([seed, 1])
-        self.phase = rng.integers(0, self.ticks, n) if phases else np.zeros(n, dtype=np.int64)  # R: tick of step
-        self.latency, self.resubscribe = latency, resubscribe
+        self.timing = timing
+        self.phase = rng.integers(0, self.ticks, n) if timing.phases else np.zeros(n, dtype=np.int64)  # R
+        self.latency, self.resubscribe = timing.latency, timing.resubscribe
         self._tick = 0
         self._queue: list[tuple[int, list[int]]] = []  # (tick due, senders) of summaries on their way
         # each core's neighbourhood as its senders know it: `resubscribe` ticks after it changed
-        self._near_log: deque[list[frozenset[int]]] = deque(maxlen=resubscribe + 1)
-        self.stall, self.coast = stall, coast
+        self._near_log: deque[list[frozenset[int]]] = deque(maxlen=timing.resubscribe + 1)
+        self.stall, self.coast = (float(timing.stall[0]), int(timing.stall[1])), timing.coast
         self._stall_rng = np.random.default_rng([seed, 2])
         self._stalled = np.full((n, 2), -1, dtype=np.int64)  # R: (first tick, end tick) of the last stall
         self._pending = np.zeros(n, dtype=bool)  # a control step came due while stalled
         self._latched = np.zeros((n, 2))  # R 2: the last command each robot's board got
         self.stalls = 0
+        self._board = None  # an ideal robot, or the simulated MBots:
+        if timing.board_hz:
+            rng = np.random.default_rng([seed, 3])
+            self._board = Boards(self.pos, timing, self.rate, c0.config.pose_extrapolation, rng)
 
     def last_stall(self, robot: int) -> tuple[float, float] | None:
         """Robot `robot`'s last stall as (s since it began, its length in s), or None if it never stalled."""
@@ -150,11 +178,14 @@ class IdealSwarm:
             core.update_plan()
         self.deliver()
 
-    def step(self) -> np.ndarray:
+    def step(self) -> tuple[np.ndarray, np.ndarray]:
         """One control step's worth of tracker ticks (`dt`): at each tick the robots whose phase it is take their
         control step and SVBP iterations, their summaries go out (now, or `latency` ticks later), and every robot
-        moves by its tracker's command. Returns the positions at the ticks `(ticks, R, 2)`."""
-        cores, rate, out = self.cores, self.rate, []
+        moves by its tracker's command. Returns the true positions `(ticks, R, 2)` and their times `(ticks,)`:
+        an ideal robot's after each tick's move, a board's at each tick (its next move depends on the next
+        command)."""
+        cores, rate, board = self.cores, self.rate, self._board
+        out, times = [], []
         for _ in range(self.ticks):
             k, self.now = self._tick % self.ticks, self._tick / rate
             due = [d for d in self._queue if d[0] <= self._tick]
@@ -168,11 +199,12 @@ class IdealSwarm:
                 self._stalled[start] = (self._tick, self._tick + length)
                 self.stalls += int(start.sum())
             stalled = self._stalled[:, 1] > self._tick  # R
+            seen = self.pos if board is None else board.poses(self.now)  # R 2: where each agent sees its robot
             self._pending |= stalled & (self.phase == k)
             stepping = [i for i in range(len(cores)) if not stalled[i] and (self.phase[i] == k or self._pending[i])]
             self._pending[stepping] = False
             if stepping:
-                self._control_step(stepping)
+                self._control_step(stepping, seen)
                 if self.latency:
                     self._queue.append((self._tick + self.latency, stepping))
                 else:
@@ -183,29 +215,89 @@ class IdealSwarm:
                     if self._stalled[i, 1] - self._stalled[i, 0] <= self.coast:
                         v[i] = self._latched[i]
                     continue
-                cmd = core.command(self.now, tuple(self.pos[i]))
+                cmd = core.command(self.now, tuple(seen[i]))
                 if cmd is not None:
                     v[i] = cmd
             self._latched = np.where(stalled[:, None], self._latched, v)
-            self.pos = self.pos + v / rate
+            if board is None:
+                self.pos = self.pos + v / rate
+                times.append(self.now + 1 / rate)
+            else:
+                self.pos = board.truth(v, self.now)
+                board.advance(v, self.now, np.where(stalled, self._stalled[:, 1] / rate, -math.inf))
+                times.append(self.now)
             out.append(self.pos)
             self._tick += 1
         self.now = self._tick / rate
-        return np.stack(out)
+        return np.array(times), np.stack(out)
 
-    def _control_step(self, robots: list[int]) -> None:
-        """The control step of `robots` at `now`: each shifts, iterates `planner.iterations` times with the
-        summaries delivered so far, and takes its new plan."""
+    def _control_step(self, robots: list[int], seen: np.ndarray) -> None:
+        """The control step of `robots` at `now` from the positions `seen` `(R, 2)`: each shifts, iterates
+        `planner.iterations` times with the summaries delivered so far, and takes its new plan."""
         cores, now = self.cores, self.now
         t = time.perf_counter()
         for i in robots:
-            cores[i].control_step(now, tuple(self.pos[i]))
+            cores[i].control_step(now, tuple(seen[i]))
         for _ in range(cores[0].mpc_config.iterations):
             for i in robots:
-                cores[i].iterate(now, tuple(self.pos[i]))
+                cores[i].iterate(now, tuple(seen[i]))
         for i in robots:
-            cores[i].finish_step(0.0, now, tuple(self.pos[i]))
+            cores[i].finish_step(0.0, now, tuple(seen[i]))
         self.step_ms.append((time.perf_counter() - t) * 1000 / len(robots))
+
+
+class Boards:
+    """The simulated MBots of an `IdealSwarm` with `Timing.board_hz`: each robot's world ticks, its true position
+    and the pose its agent sees (the module docstring). Times are the swarm's simulated s."""
+
+    def __init__(self, starts: np.ndarray, timing: Timing, rate: float, extrapolation: float, rng) -> None:
+        n = len(starts)
+        self.period, self.tick = 1.0 / timing.board_hz, 1.0 / rate
+        self.slam = 1.0 / timing.slam_hz if timing.slam_hz else 0.0
+        self.grid = self.tick if timing.grid else 0.0
+        self.extrapolation = extrapolation
+        self.next = (1.0 - rng.random(n)) * self.period  # R: each world's next tick, the first in (0, period]
+        self.next_slam = self.next - self.period  # R: SLAM at the first tick at or after this (world t = 0)
+        self.wpos = np.array(starts, dtype=np.float64)  # R 2: the position at the last world tick
+        self.last = np.zeros(n)  # R: that tick's time
+        # R: (time received, position) of the pose samples and (time received, velocity) of the measured ones,
+        # oldest first; the first is always already received
+        self.samples = [deque([(-math.inf, self.wpos[i].copy())]) for i in range(n)]
+        self.velocities = [deque([(-math.inf, np.zeros(2))]) for i in range(n)]
+
+    def poses(self, t: float) -> np.ndarray:
+        """`(R, 2)`: each agent's pose at `t`: its latest pose sample received before `t`, carried forward by its
+        latest measured velocity over the sample's age, at most `extrapolation` s."""
+        out = np.empty_like(self.wpos)
+        for i, (samples, velocities) in enumerate(zip(self.samples, self.velocities, strict=True)):
+            for q in (samples, velocities):
+                while len(q) > 1 and q[1][0] < t - _EPS:
+                    q.popleft()
+            received, p = samples[0]
+            out[i] = p + min(t - received, self.extrapolation) * velocities[0][1]
+        return out
+
+    def truth(self, v: np.ndarray, t: float) -> np.ndarray:
+        """`(R, 2)`: the true positions at `t`, a tracker tick, where the robots' commands are `v` `(R, 2)`: each
+        world's next tick moves its robot by what its board has latched then, the command of the latest tracker
+        tick before it."""
+        return self.wpos + v * (t - self.last)[:, None]
+
+    def advance(self, v: np.ndarray, t: float, hold: np.ndarray) -> None:
+        """Run the world ticks due in (t, t + tracker tick] with the commands `v` `(R, 2)` of the tracker tick at
+        `t`, and record their samples: received at the tracker tick after the tick ran (at its grid point with
+        `grid`), not before `hold` `(R,)` (the end of a robot's stall)."""
+        end = t + self.tick + _EPS
+        for i in range(len(v)):
+            while self.next[i] <= end:
+                w = self.next[i]
+                self.wpos[i] += v[i] * (w - self.last[i])
+                self.last[i], self.next[i] = w, w + self.period
+                received = max(math.ceil(w / self.grid - _EPS) * self.grid if self.grid else w, hold[i])
+                self.velocities[i].append((received, v[i].copy()))
+                if not self.slam or w + _EPS >= self.next_slam[i]:
+                    self.next_slam[i] += self.slam
+                    self.samples[i].append((received, self.wpos[i].copy()))
 
 
 def run_ideal(
@@ -216,29 +308,22 @@ def run_ideal(
     comm: CommSettings | None = None,
     tracker: TrackerSettings | None = None,
     on_contact: Callable[[float, int, int, IdealSwarm, np.ndarray], None] | None = None,
-    phases: bool = False,
-    latency: int = 0,
-    resubscribe: int = 0,
-    stall: tuple[float, int] = (0.0, 0),
-    coast: int = COAST_TICKS,
+    timing: Timing = Timing(),
 ) -> dict[str, Any]:
     """One run until every robot is within `GOAL_TOLERANCE` of its goal or `timeout` simulated s; the result:
     seed, robots, all_reached, pairs_in_contact [[a, b], ...], collided (robot ids), closest (centre distance,
     m), time_to_goal per robot (None: not reached), last_arrival, step_ms (median CPU per robot and control
-    step), guarded (ticks the guard changed a command, all robots), stalls (with `stall`: how many began).
-    `on_contact(t, a, b, swarm, pos)` is called at
-    the onset of each contact (a < b)."""
-    swarm = IdealSwarm(scene, seed, planner, comm, tracker, phases, latency, resubscribe, stall, coast)
+    step), guarded (ticks the guard changed a command, all robots), stalls (with `stall`: how many began),
+    changes (neighbourhood changes per robot and s).
+    `on_contact(t, a, b, swarm, pos)` is called at the onset of each contact (a < b)."""
+    swarm = IdealSwarm(scene, seed, planner, comm, tracker, timing)
     n = len(swarm.cores)
-    rate = swarm.cores[0].config.tracker.rate_hz
     swarm.start()
     min_sep = np.full((n, n), math.inf)
     contacts: set[tuple[int, int]] = set()
     ttg: list[float | None] = [None] * n
     while swarm.now < timeout:
-        t0 = swarm.now
-        for k, pos in enumerate(swarm.step()):
-            t = t0 + (k + 1) / rate
+        for t, pos in zip(*swarm.step(), strict=True):
             d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)  # R R
             d[np.arange(n), np.arange(n)] = math.inf
             min_sep = np.minimum(min_sep, d)
@@ -248,7 +333,7 @@ def run_ideal(
                 contacts.add((int(a), int(b)))
             for i in np.flatnonzero(np.linalg.norm(pos - swarm.goals, axis=-1) < GOAL_TOLERANCE):
                 if ttg[i] is None:
-                    ttg[i] = round(t, 3)
+                    ttg[i] = round(float(t), 3)
         if np.all(np.linalg.norm(swarm.pos - swarm.goals, axis=-1) < GOAL_TOLERANCE):
             break
     reached = [x for x in ttg if x is not None]
@@ -264,4 +349,6 @@ def run_ideal(
         "step_ms": float(np.median(swarm.step_ms)) if swarm.step_ms else None,
         "guarded": sum(core.guarded for core in swarm.cores),
         "stalls": swarm.stalls,
+        # neighbourhood changes (a robot joined or left one) per robot and simulated s
+        "changes": sum(ln.joined + ln.left for core in swarm.cores for ln in core.links) / n / swarm.now,
     }

@@ -3,7 +3,8 @@
 A summary is robot t's belief after one SVBP iteration: its particle trajectory positions `(M, T+1, 2)`, log phi_t
 at each particle `(M,)`, log m_{u->t} at each particle for each of its neighbours u `(K, M)` with their ids `(K,)`,
 the time of the first state `t0` (wall clock of the sender, seconds), `dt`, a sequence number and the robot id,
-and the ids of the robots its sender holds as standing (`held`; a restarted robot waits while it is among them).
+the ids of the robots its sender holds as standing (`held`; a restarted robot waits while it is among them), and
+the ids of the robots it chose as its neighbourhood (`chosen`; a robot among them takes the sender into its own).
 
 - `encode` / `decode`: summary <-> bridge message (a msgpack map; arrays travel as numpy arrays). `decode`
   validates everything and raises `SummaryError` naming what was expected and what arrived.
@@ -45,6 +46,7 @@ class BeliefSummary:
     neighbour_ids: np.ndarray  # K, int64
     held: frozenset[int] = frozenset()  # the robots its sender holds as standing (also in its `plan` messages)
     stalled: bool = False  # its sender is stalled short of its goal (robots at their goals near it make way)
+    chosen: frozenset[int] = frozenset()  # the robots its sender chose as its neighbourhood (its k nearest)
 
     @property
     def particles(self) -> int:
@@ -94,6 +96,7 @@ def encode(s: BeliefSummary) -> dict[str, Any]:
         "neighbour_ids": np.ascontiguousarray(s.neighbour_ids, dtype=np.int64),
         "held": sorted(s.held),
         "stalled": bool(s.stalled),
+        "chosen": sorted(s.chosen),
     }
 
 
@@ -153,15 +156,16 @@ def decode_track(msg: Any, robot_id: int) -> Track:
         raise SummaryError(f"plan {who} has positions of shape {pos.shape} {pos.dtype}, expected (J, 2) floats")
     if not np.isfinite(pos).all():
         raise SummaryError(f"plan {who}: positions contain NaN or inf")
-    return Track(seq, t0, dt, pos.astype(np.float64), _held(msg, who, "plan"))
+    return Track(seq, t0, dt, pos.astype(np.float64), _ids(msg, "held", who, "plan"))
 
 
-def _held(msg: dict[str, Any], who: str, what: str) -> frozenset[int]:
-    """The optional `held` ids of a `plan` or `belief` message (absent: none)."""
-    held = msg.get("held", [])
-    if not isinstance(held, list | tuple) or not all(isinstance(i, int) and not isinstance(i, bool) for i in held):
-        raise SummaryError(f"{what} {who}: held must be a list of robot ids (integers), got {held!r}")
-    return frozenset(held)
+def _ids(msg: dict[str, Any], key: str, who: str, what: str) -> frozenset[int]:
+    """The optional robot ids under `key` (`held`, `chosen`) of a `plan` or `belief` message (absent: none, as
+    from a sender that predates them)."""
+    ids = msg.get(key, [])
+    if not isinstance(ids, list | tuple) or not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
+        raise SummaryError(f"{what} {who}: {key} must be a list of robot ids (integers), got {ids!r}")
+    return frozenset(ids)
 
 
 def decode(msg: Any, expect_particles: int | None = None) -> BeliefSummary:
@@ -216,8 +220,9 @@ def decode(msg: Any, expect_particles: int | None = None) -> BeliefSummary:
         log_unary.astype(np.float32, copy=False),
         log_in.astype(np.float32, copy=False),
         ids.astype(np.int64, copy=False),
-        _held(msg, who, "belief"),
+        _ids(msg, "held", who, "belief"),
         _stalled(msg, who),
+        _ids(msg, "chosen", who, "belief"),
     )
 
 

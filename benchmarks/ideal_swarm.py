@@ -1,14 +1,14 @@
 """The loopback swarm's planning without its runtime, over seeds: `agent.ideal.run_ideal` (every robot's
 `AgentCore` in one process on simulated time, ideal links and CPU, an ideal omni robot; `--phases`, `--latency`
 and `--resubscribe` add the agents' own control phases and the bridge's delays, `--stall` processes that stall
-as on an overloaded CPU).
+as on an overloaded CPU, `--board` the simulated MBot's world ticks and `--slam` its pose as the agent sees it).
 
 Where `steinswarm swarm` measures the whole system on this machine, this measures what the planning alone does
 with the same configs; the same seed gives the same run. One line per run, then a summary:
 
     PYTHONPATH=. python benchmarks/ideal_swarm.py --robots 32 --runs 12 [--far-period 1] [--contacts]
         [--bandwidth-scale 0.7 --stall-bandwidth-scale 2] [--phases --latency 1 --resubscribe 2]
-        [--stall 0.04 9 [--coast 4]]
+        [--stall 0.04 9 [--coast 4]] [--board 25 [--slam 10] [--grid]]
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agent.config import CommSettings, PlannerSettings, TrackerSettings
-from agent.ideal import COAST_TICKS, check_timing, run_ideal
+from agent.ideal import COAST_TICKS, Timing, run_ideal
 from agent.scene import load_swarm_scene
 
 
@@ -56,6 +56,8 @@ def main() -> int:
     ap.add_argument("--bandwidth-scale", type=float, help="planner.bandwidth_scale (default: the config's)")
     ap.add_argument("--stall-bandwidth-scale", type=float, help="planner.stall_bandwidth_scale (default: the config's)")
     ap.add_argument("--far-period", type=float, help="comm.far_period (default: the config's)")
+    ap.add_argument("--rank-margin", type=float, help="comm.rank_margin (default: the config's)")
+    ap.add_argument("--mutual", choices=("on", "off"), help="comm.mutual (default: the config's)")
     ap.add_argument("--guard-clearance", type=float, help="tracker.guard_clearance (default: the config's)")
     ap.add_argument("--tracker-rate", type=float, help="tracker.rate_hz (default: the config's)")
     ap.add_argument("--phases", action="store_true", help="each robot steps at its own phase (as agents do)")
@@ -78,11 +80,37 @@ def main() -> int:
         help=f"the longest stall (ticks) a robot drives through on its latched command; it stands in longer ones "
         f"(default {COAST_TICKS}: what the in-process world catches up)",
     )
+    ap.add_argument(
+        "--board",
+        type=float,
+        default=0.0,
+        metavar="HZ",
+        help="each robot is the simulated MBot, its world ticking at HZ (the loopback swarm's: 25); "
+        "default: an ideal robot moved exactly by each command",
+    )
+    ap.add_argument(
+        "--slam",
+        type=float,
+        default=0.0,
+        metavar="HZ",
+        help="with --board: the agents see the SLAM pose at HZ (the loopback swarm's: 10), carried forward; "
+        "default: the pose of every board tick",
+    )
+    ap.add_argument("--grid", action="store_true", help="with --board: the agents' timers on the tracker's grid")
     ap.add_argument("--contacts", action="store_true", help="print each contact's onset")
     ap.add_argument("--json", type=Path, help="write the runs' results here")
     args = ap.parse_args()
     try:
-        check_timing(args.latency, args.resubscribe, tuple(args.stall), args.coast)
+        timing = Timing(
+            args.phases,
+            args.latency,
+            args.resubscribe,
+            tuple(args.stall),
+            args.coast,
+            args.board,
+            args.slam,
+            args.grid,
+        )
     except ValueError as exc:
         ap.error(str(exc))
     planner, comm, tracker = PlannerSettings(), CommSettings(), TrackerSettings()
@@ -93,8 +121,11 @@ def main() -> int:
             planner = replace(planner, **{name: getattr(args, name)})
     if args.max_neighbours is not None:
         comm = replace(comm, max_neighbours=args.max_neighbours)
-    if args.far_period is not None:
-        comm = replace(comm, far_period=args.far_period)
+    if args.mutual is not None:
+        comm = replace(comm, mutual=args.mutual == "on")
+    for name in ("far_period", "rank_margin"):
+        if getattr(args, name) is not None:
+            comm = replace(comm, **{name: getattr(args, name)})
     if args.guard_clearance is not None:
         tracker = replace(tracker, guard_clearance=args.guard_clearance)
     if args.tracker_rate is not None:
@@ -111,18 +142,14 @@ def main() -> int:
             comm,
             tracker,
             print_contact if args.contacts else None,
-            args.phases,
-            args.latency,
-            args.resubscribe,
-            tuple(args.stall),
-            args.coast,
+            timing,
         )
         results.append(r)
         print(
             f"seed {r['seed']}: {'all reached' if r['all_reached'] else 'NOT all reached'}, "
             f"{len(r['pairs_in_contact'])} pairs in contact ({len(r['collided'])} robots), "
             f"closest {r['closest']:.3f} m, last arrival {r['last_arrival']} s, guarded {r['guarded']} ticks, "
-            f"{r['stalls']} stalls, "
+            f"{r['stalls']} stalls, {r['changes']:.2f} neighbourhood changes per robot and s, "
             f"{r['step_ms']:.1f} ms per robot and step ({time.perf_counter() - t:.0f} s)",
             flush=True,
         )

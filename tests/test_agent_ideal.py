@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from agent.config import CommSettings
-from agent.ideal import IdealSwarm, run_ideal
+from agent.ideal import IdealSwarm, Timing, run_ideal
 from agent.scene import circle_scene
 
 
@@ -45,7 +45,7 @@ def test_with_phases_each_robot_steps_at_its_own_tick_and_delivery_waits_for_lat
     the others that many ticks after it was made: one whole step (5 ticks) of latency holds each step's summaries
     back to the next step, against none."""
     scene = circle_scene(8)
-    swarm = IdealSwarm(scene, seed=3, phases=True)
+    swarm = IdealSwarm(scene, seed=3, timing=Timing(phases=True))
     swarm.start()
     swarm.step()
     swarm.step()
@@ -53,7 +53,7 @@ def test_with_phases_each_robot_steps_at_its_own_tick_and_delivery_waits_for_lat
     for core, phase in zip(swarm.cores, swarm.phase.tolist(), strict=True):
         assert round(core.t0 * swarm.rate) == swarm.ticks + phase, (core.t0, phase)
     for latency, want in ((0, 2), (5, 1)):
-        swarm = IdealSwarm(circle_scene(3), latency=latency)
+        swarm = IdealSwarm(circle_scene(3), timing=Timing(latency=latency))
         swarm.start()
         swarm.step()
         assert {ln.received for core in swarm.cores for ln in core.links} == {want}, latency
@@ -61,13 +61,13 @@ def test_with_phases_each_robot_steps_at_its_own_tick_and_delivery_waits_for_lat
     # it (as far: the start's summary was the far one) until the change has reached it 2 ticks later: the step at
     # t = 0 delivers nothing new, the one at 0.25 s does
     for resubscribe, want in ((0, 3), (2, 2)):
-        swarm = IdealSwarm(circle_scene(3), resubscribe=resubscribe)
+        swarm = IdealSwarm(circle_scene(3), timing=Timing(resubscribe=resubscribe))
         swarm.start()
         swarm.step()
         swarm.step()
         assert {ln.received for core in swarm.cores for ln in core.links} == {want}, resubscribe
     with pytest.raises(ValueError, match="latency and resubscribe"):
-        IdealSwarm(circle_scene(3), latency=-1)
+        Timing(latency=-1)
 
 
 def test_a_stalled_robot_coasts_through_a_short_stall_stands_in_a_long_one_and_steps_when_it_wakes() -> None:
@@ -83,7 +83,7 @@ def test_a_stalled_robot_coasts_through_a_short_stall_stands_in_a_long_one_and_s
         v, pos0, steps = swarm._latched.copy(), swarm.pos.copy(), [c.steps for c in swarm.cores]
         assert np.abs(v).max() > 0.1 and swarm.last_stall(0) is None
         swarm.stall = (1.0, length)  # every robot stalls at tick 10, and again whenever a stall ends
-        out = swarm.step()  # ticks 10-14
+        _, out = swarm.step()  # ticks 10-14
         expect = pos0 + (np.arange(1, 6)[:, None, None] * v / rate if coasting else 0.0)
         np.testing.assert_allclose(out, np.broadcast_to(expect, out.shape), atol=1e-12)
         assert [c.steps for c in swarm.cores] == steps and swarm.stalls == (6 if coasting else 3)
