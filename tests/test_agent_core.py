@@ -30,10 +30,17 @@ def make_core(**comm) -> AgentCore:
 
 
 def summary_msg(
-    robot: int, t0: float, at: tuple[float, float], seq: int = 1, ids=(0,), held=(), stalled: bool = False
+    robot: int,
+    t0: float,
+    at: tuple[float, float],
+    seq: int = 1,
+    ids=(0,),
+    held=(),
+    stalled: bool = False,
+    chosen=(),
 ) -> dict:
     """An encoded summary of a neighbour whose particles all sit still at `at` (holding `held` as standing; saying
-    it is `stalled`)."""
+    it is `stalled`; having chosen `chosen` as its neighbourhood)."""
     pos = np.zeros((N, T + 1, 2), np.float32) + np.asarray(at, np.float32)
     s = sm.BeliefSummary(
         robot,
@@ -46,6 +53,7 @@ def summary_msg(
         np.array(ids),
         frozenset(held),
         stalled,
+        frozenset(chosen),
     )
     return sm.encode(s)
 
@@ -563,6 +571,25 @@ def test_a_held_robot_takes_no_place_of_the_nearest_k():
     assert core.near == {1, 2}
     assert [s.robot_id for s in core.select_neighbours(10.2, (0.0, 0.0))[0]] == [2]
     assert core.held_obstacles(10.2) == [((0.5, 0.0), core.held_radius)]
+
+
+def test_with_mutual_a_robot_takes_in_the_robots_that_chose_it_outside_the_k():
+    """comm.max_neighbours = 1: robot 2 (1.5 m) is not among our 1 nearest, robot 1 (0.5 m) is. When robot 2's
+    summary says it chose us, `comm.mutual` takes it in as well, outside the k; our own choice stays robot 1 (our
+    summaries say so), so the two never hold each other in by the rule alone: when robot 2 no longer chooses us,
+    it leaves. Without `mutual` it never joins; beyond the radius it does not either."""
+    for mutual, radius, want in ((True, 3.0, {1, 2}), (False, 3.0, {1}), (True, 1.0, {1})):
+        core = make_core(max_summary_age=1.0, max_neighbours=1, mutual=mutual, radius=radius, hysteresis=0.0)
+        a, b = core.links
+        core.accept(a, summary_msg(1, 10.0, (0.5, 0.0)), 10.0)
+        core.accept(b, summary_msg(2, 10.0, (1.5, 0.0), chosen=(0, 3)), 10.0)
+        core.update_neighbourhood(10.1, (0.0, 0.0))
+        assert core.near == want and core.chosen == {1}, (mutual, radius)
+        core.initialize(10.1, (0.0, 0.0))
+        assert sm.decode(sm.encode(core.make_summary())).chosen == {1}
+        core.accept(b, summary_msg(2, 10.2, (1.5, 0.0), seq=2, chosen=(3,)), 10.2)
+        core.update_neighbourhood(10.3, (0.0, 0.0))
+        assert core.near == {1}, (mutual, radius)
 
 
 def test_a_goal_that_a_held_robot_may_stand_on_is_reported_blocked():

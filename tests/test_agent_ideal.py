@@ -3,13 +3,14 @@ the same seed, and summaries delivered at the rates the bridge would deliver the
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from agent.config import CommSettings
-from agent.ideal import IdealSwarm, Timing, run_ideal
+from agent.ideal import Boards, IdealSwarm, Timing, run_ideal
 from agent.scene import circle_scene
 
 
@@ -93,3 +94,54 @@ def test_a_stalled_robot_coasts_through_a_short_stall_stands_in_a_long_one_and_s
     swarm.step()
     assert [c.steps for c in swarm.cores] == [s + 1 for s in steps]
     assert {round(c.t0 * rate) for c in swarm.cores} == {16}
+
+
+def _drive(board: Boards, v: np.ndarray, ticks: int, rate: float = 20.0) -> tuple[np.ndarray, np.ndarray]:
+    """Tracker ticks 0..ticks-1 commanding `v` `(1, 2)`: the true positions and the poses seen, `(ticks, 2)` each."""
+    truth, seen = [], []
+    for k in range(ticks):
+        t = k / rate
+        seen.append(board.poses(t)[0])
+        truth.append(board.truth(v, t)[0])
+        board.advance(v, t, np.array([-math.inf]))
+    return np.array(truth), np.array(seen)
+
+
+def test_a_board_moves_by_its_latched_command_and_its_pose_is_seen_as_the_agent_sees_it():
+    """A simulated MBot (25 Hz world) commanded 0.5 m/s from a standing start: at every tracker tick it is exactly
+    where 0.5 m/s took it (a command acts from the world tick before it). Its agent sees its start until the first
+    sample arrives, then the pose carried forward by the measured velocity: exact without the grid (at any SLAM
+    rate), and short by 0.5 m/s x the time from the sample's world tick to the grid point it ran at with the grid
+    (under 50 ms: under 2.5 cm, more than 0 on most ticks). Without extrapolation the pose is a SLAM sample, at
+    most a SLAM period and a world tick old (0.14 s)."""
+    v, rate, ticks = np.array([[0.5, 0.0]]), 20.0, 40
+    t = np.arange(ticks) / rate
+    for slam, grid, extrapolation in ((0.0, False, 0.3), (10.0, False, 0.3), (10.0, True, 0.3), (10.0, False, 0.0)):
+        board = Boards(np.zeros((1, 2)), Timing(board_hz=25.0, slam_hz=slam, grid=grid), rate, extrapolation, _rng())
+        truth, seen = _drive(board, v, ticks)
+        np.testing.assert_allclose(truth[:, 0], 0.5 * t, atol=1e-12)
+        np.testing.assert_array_equal(truth[:, 1], 0.0)
+        np.testing.assert_array_equal(seen[0], 0.0)
+        settled = seen[4:, 0]  # every case has had a sample by 0.2 s
+        if extrapolation == 0:
+            lag = 0.5 * t[4:] - settled
+            assert lag.min() > 0 and lag.max() <= 0.5 * (0.1 + 0.04) + 1e-12, lag
+        elif not grid:
+            np.testing.assert_allclose(settled, 0.5 * t[4:], atol=1e-12)
+        else:
+            lag = 0.5 * t[4:] - settled
+            assert lag.min() >= -1e-12 and lag.max() < 0.025 and (lag > 1e-6).mean() > 0.5, lag
+    # a new command at a tracker tick: the robot moves by it from its world's last tick on
+    board = Boards(np.zeros((1, 2)), Timing(board_hz=25.0), rate, 0.3, _rng())
+    _drive(board, v, 10)
+    before, last = board.wpos.copy(), board.last[0]
+    stop = np.zeros((1, 2))
+    np.testing.assert_allclose(board.truth(stop, 0.5), before, atol=1e-12)
+    assert 0.5 - 0.04 < last <= 0.5
+    with pytest.raises(ValueError, match="need a board"):
+        Timing(slam_hz=10.0)
+
+
+def _rng() -> np.random.Generator:
+    """The boards' world phases."""
+    return np.random.default_rng(5)

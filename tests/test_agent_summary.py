@@ -32,15 +32,18 @@ def _summary(m: int = 4, t: int = 3, k: int = 2, seed: int = 0) -> sm.BeliefSumm
         rng.standard_normal((k, m)).astype(np.float32),
         np.arange(k, dtype=np.int64),
         frozenset({3, 5}),
+        chosen=frozenset({1, 4}),
     )
 
 
 def test_encode_decode_round_trip():
-    """A summary survives encode -> bridge frame bytes -> decode exactly; one without `held` holds nobody."""
+    """A summary survives encode -> bridge frame bytes -> decode exactly; one without `held` holds nobody, one
+    without `chosen` (from a sender that predates it) chose nobody."""
     s = _summary()
     d = sm.decode(_wire(s), expect_particles=4)
-    assert (d.robot_id, d.seq, d.t0, d.dt, d.held) == (7, 12, 1000.25, 0.25, {3, 5})
+    assert (d.robot_id, d.seq, d.t0, d.dt, d.held, d.chosen) == (7, 12, 1000.25, 0.25, {3, 5}, {1, 4})
     assert sm.decode({k: v for k, v in _wire(s).items() if k != "held"}).held == frozenset()
+    assert sm.decode({k: v for k, v in _wire(s).items() if k != "chosen"}).chosen == frozenset()
     for name in ("positions", "log_unary", "log_in", "neighbour_ids"):
         np.testing.assert_array_equal(getattr(d, name), getattr(s, name))
 
@@ -61,6 +64,7 @@ def test_encode_decode_round_trip():
         (lambda m: m.update(positions=[[0, 0]]), "positions must be an array"),
         (lambda m: m.update(held=[1, "2"]), "held must be a list of robot ids"),
         (lambda m: m.update(held=3), "held must be a list of robot ids"),
+        (lambda m: m.update(chosen=[True]), "chosen must be a list of robot ids"),
     ],
 )
 def test_decode_rejects_bad_summaries(mutate, text):
