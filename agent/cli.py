@@ -112,7 +112,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         metavar="on|off",
         help="a robot takes in every robot that chose it as a neighbour, besides its own k nearest, so no robot "
-        "plans with one that does not hear from it at full rate (default off)",
+        "plans with one that hears from it only once a second (default on; off: the k nearest alone)",
     )
     sw.add_argument(
         "--backend",

@@ -269,8 +269,8 @@ class CommSettings:
     )  # keep the k nearest (0: all within the radius); bounds the work per robot whatever the swarm's size
     rank_margin: float = field(default=0.1, metadata=checked(_nonneg()))  # m: a member ranks this much nearer
     # a robot that chose this one as its neighbour is taken in too, outside the k (by the radius alone): no robot
-    # plans with a neighbour that does not hear from it at full rate
-    mutual: bool = field(default=False, metadata=checked(_bool))
+    # plans with a neighbour that hears from it only once per far_period; false: the k nearest alone
+    mutual: bool = field(default=True, metadata=checked(_bool))
     # s between two belief summaries from a robot outside the neighbourhood (its bridge throttles them; enough
     # to see it come near: with 2 s, 32 robots crossing collided in 4 of 12 runs of the ideal swarm, with 1 s in
     # none, `agent.ideal`); 0: every robot's summaries at full rate

@@ -217,6 +217,7 @@ class AgentCore:
         self.links = [Link(nb.id, nb.url, expected=True) for nb in config.neighbours]
         self.near: frozenset[int] = frozenset()  # the neighbourhood: ids of the links with full-rate summaries
         self.chosen: frozenset[int] = frozenset()  # of those, the ones this robot chose (its k nearest)
+        self._estimate: tuple[Any, np.ndarray] | None = None  # (planner state, its trajectory) of the last summary
         self.lost_near: list[int] = []  # neighbourhood robots gone silent under stale_policy "absent": stand
         self.state: PlanState | None = None
         self.state_ids: list[int] = []  # neighbour ids of state.log_in's rows
@@ -421,7 +422,7 @@ class AgentCore:
         robot drives on)."""
         m = ln.newest()
         if isinstance(m, sm.BeliefSummary):
-            t0, last, at = m.t0, m.t0 + m.horizon * m.dt, m.mean_path_at
+            t0, last, at = m.t0, m.t0 + m.horizon * m.dt, m.path_at
         else:
             t0, last, at = m.t0, m.t0 + (len(m.positions) - 1) * m.dt, m.at
         if ln.lost and math.isfinite(ln.lost_at):
@@ -527,7 +528,7 @@ class AgentCore:
                 holds.append(held)
         distances = {}
         if known:  # all at once: their mean plans on our grid (L T+1 2), closest approach to ours
-            paths = np.stack([ln.latest.mean_path for ln in known])[:, None]  # L 1 J 2
+            paths = np.stack([ln.latest.path for ln in known])[:, None]  # L 1 J 2
             t0s = np.array([ln.latest.t0 - ln.offset for ln in known])  # L, our clock
             dts = np.array([ln.latest.dt for ln in known])  # L
             theirs = sm.align(paths, t0s, dts, now, mc.dt, mc.horizon + 1)[:, 0]  # L T+1 2
@@ -554,7 +555,7 @@ class AgentCore:
                 first = 0 if age <= 2 * mc.dt else 1
                 last = min(math.ceil(age / mc.dt), mc.horizon) + 1 if hearing and ln.near and age > late else 1
                 if not h and first < last:
-                    points.append(ln.latest.mean_path[first:last])
+                    points.append(ln.latest.path[first:last])
             still = np.concatenate(points) if points else np.zeros((0, 2))
             self._others = Others(now, theirs[moving], still)
         else:
@@ -659,6 +660,7 @@ class AgentCore:
 
     def make_summary(self) -> sm.BeliefSummary:
         summ = self.planner.summary(self.state)
+        self._estimate = (self.state, self.planner.trajectory(self.state)[0].copy())  # what update_plan tracks
         self.seq += 1
         self.summary = sm.BeliefSummary(
             self.config.robot_id,
@@ -672,6 +674,7 @@ class AgentCore:
             frozenset(self.held_ids),
             self.stalled,
             self.chosen,
+            self._estimate[1].astype(np.float32),
         )
         return self.summary
 
@@ -766,7 +769,7 @@ class AgentCore:
         radius = ROUTE_NEIGHBOUR * self.config.planner.collision_radius - ROUTE_CLEARANCE
         for ln in self.links:
             if ln.near and ln.latest is not None and self._stale_use(ln, now) == "fresh":
-                path = ln.latest.mean_path
+                path = ln.latest.path
                 if np.ptp(path, 0).max() < ROUTE_STANDING:
                     standing.append((tuple(ln.latest.position_now(now + ln.offset).tolist()), radius))
         route_obs = obs.with_circles(standing)
@@ -790,7 +793,11 @@ class AgentCore:
 
     def update_plan(self) -> None:
         """Track the planner's estimate from now on (`planner.estimate`: the mean of the best mode by default)."""
-        self.plan = (self.planner.trajectory(self.state)[0].copy(), self.t0)
+        made = self._estimate
+        self.plan = (
+            made[1] if made is not None and made[0] is self.state else self.planner.trajectory(self.state)[0].copy(),
+            self.t0,
+        )
 
     def plan_message(self) -> dict[str, Any]:
         """The tracked trajectory as sent on the `plan` topic: `positions` `(T+1, 2)` float32 from `t0` every `dt`,

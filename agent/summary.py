@@ -4,7 +4,9 @@ A summary is robot t's belief after one SVBP iteration: its particle trajectory 
 at each particle `(M,)`, log m_{u->t} at each particle for each of its neighbours u `(K, M)` with their ids `(K,)`,
 the time of the first state `t0` (wall clock of the sender, seconds), `dt`, a sequence number and the robot id,
 the ids of the robots its sender holds as standing (`held`; a restarted robot waits while it is among them), and
-the ids of the robots it chose as its neighbourhood (`chosen`; a robot among them takes the sender into its own).
+the ids of the robots it chose as its neighbourhood (`chosen`; a robot among them takes the sender into its own),
+and the trajectory it tracks (`plan` `(T+1, 2)`, its estimate: where it will drive, which in a crowd is often
+not its particles' mean).
 
 - `encode` / `decode`: summary <-> bridge message (a msgpack map; arrays travel as numpy arrays). `decode`
   validates everything and raises `SummaryError` naming what was expected and what arrived.
@@ -47,6 +49,7 @@ class BeliefSummary:
     held: frozenset[int] = frozenset()  # the robots its sender holds as standing (also in its `plan` messages)
     stalled: bool = False  # its sender is stalled short of its goal (robots at their goals near it make way)
     chosen: frozenset[int] = frozenset()  # the robots its sender chose as its neighbourhood (its k nearest)
+    plan: np.ndarray | None = None  # T+1 2, float32: the trajectory its sender tracks (None: a sender without it)
 
     @property
     def particles(self) -> int:
@@ -66,14 +69,20 @@ class BeliefSummary:
         """Mean particle trajectory: `(T+1, 2)` float64 (computed once per summary)."""
         return self.positions.mean(0, dtype=np.float64)
 
-    def mean_path_at(self, times: np.ndarray) -> np.ndarray:
-        """The mean trajectory at `times` (sender's clock), interpolated, held before the first and after the last
-        state: `(n,) -> (n, 2)`; the mean of `align`'s interpolation of the particles."""
-        return interp_path(self.mean_path, self.t0, self.dt, times)
+    @cached_property
+    def path(self) -> np.ndarray:
+        """Where the sender will drive: its tracked `plan`, or its mean particle trajectory when the summary has
+        none: `(T+1, 2)` float64."""
+        return self.mean_path if self.plan is None else self.plan.astype(np.float64)
+
+    def path_at(self, times: np.ndarray) -> np.ndarray:
+        """`path` at `times` (sender's clock), interpolated, held before the first and after the last state:
+        `(n,) -> (n, 2)`; without a plan, the mean of `align`'s interpolation of the particles."""
+        return interp_path(self.path, self.t0, self.dt, times)
 
     def position_now(self, t: float) -> np.ndarray:
-        """Mean particle position at time t (sender's clock): `(2,)`."""
-        return self.mean_path_at(np.array([t]))[0]
+        """`path` at time t (sender's clock): `(2,)`."""
+        return self.path_at(np.array([t]))[0]
 
 
 def interp_path(path: np.ndarray, t0: float, dt: float, times: np.ndarray) -> np.ndarray:
@@ -97,7 +106,7 @@ def encode(s: BeliefSummary) -> dict[str, Any]:
         "held": sorted(s.held),
         "stalled": bool(s.stalled),
         "chosen": sorted(s.chosen),
-    }
+    } | ({} if s.plan is None else {"plan": np.ascontiguousarray(s.plan, dtype=np.float32)})
 
 
 def _num(msg: dict[str, Any], key: str, who: str, what: str = "belief") -> float:
@@ -211,6 +220,14 @@ def decode(msg: Any, expect_particles: int | None = None) -> BeliefSummary:
     for key, arr in (("log_unary", log_unary), ("log_in", log_in)):
         if not (arr < np.inf).all():
             raise SummaryError(f"belief {who}: {key} contains NaN or +inf")
+    plan = msg.get("plan")
+    if plan is not None:
+        plan = _array(msg, "plan", who, 2)
+        if plan.shape != pos.shape[1:] or plan.dtype.kind != "f" or not np.isfinite(plan).all():
+            raise SummaryError(
+                f"belief {who}: plan must be finite floats of shape {pos.shape[1:]}, got {plan.dtype} {plan.shape}"
+            )
+        plan = plan.astype(np.float32, copy=False)
     return BeliefSummary(
         int(msg["robot_id"]),
         int(msg["seq"]),
@@ -223,6 +240,7 @@ def decode(msg: Any, expect_particles: int | None = None) -> BeliefSummary:
         _ids(msg, "held", who, "belief"),
         _stalled(msg, who),
         _ids(msg, "chosen", who, "belief"),
+        plan,
     )
 
 

@@ -194,7 +194,7 @@ def test_mean_path_is_the_mean_of_the_aligned_particles():
         np.zeros((0, 6), np.float32), np.zeros(0, np.int64),
     )  # fmt: skip
     times = np.array([9.0, 10.0, 10.3, 10.75, 10.99, 30.0])
-    got = s.mean_path_at(times)
+    got = s.path_at(times)
     for t, row in zip(times, got, strict=True):
         want = sm.align(s.positions, s.t0, s.dt, t, s.dt, 1).mean(0)[0]
         np.testing.assert_allclose(row, want, atol=1e-6)
