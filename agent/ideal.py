@@ -118,6 +118,7 @@ class IdealSwarm:
         self._last_far = np.full((n, n), -math.inf)  # receiver, sender: the last throttled summary
         self._last_plan = -math.inf
         self.step_ms: list[float] = []  # CPU per robot and control step
+        self.plan_gap: list[np.ndarray] = []  # per robot and control step (T+1,): |tracked plan - particle mean|
         c0 = self.cores[0]
         self.rate = c0.config.tracker.rate_hz
         self.ticks = max(1, round(c0.mpc_config.dt * self.rate))  # tracker ticks per control step
@@ -244,6 +245,8 @@ class IdealSwarm:
         for i in robots:
             cores[i].finish_step(0.0, now, tuple(seen[i]))
         self.step_ms.append((time.perf_counter() - t) * 1000 / len(robots))
+        for i in robots:  # how far the tracked plan is from the particles' mean (what a receiver without it takes)
+            self.plan_gap.append(np.sqrt(((cores[i].plan[0] - cores[i].summary.mean_path) ** 2).sum(-1)))
 
 
 class Boards:
@@ -314,7 +317,8 @@ def run_ideal(
     seed, robots, all_reached, pairs_in_contact [[a, b], ...], collided (robot ids), closest (centre distance,
     m), time_to_goal per robot (None: not reached), last_arrival, step_ms (median CPU per robot and control
     step), guarded (ticks the guard changed a command, all robots), stalls (with `stall`: how many began),
-    changes (neighbourhood changes per robot and s).
+    plan_gap (how far the robots' tracked plans lie from their particles' mean, 1, 2 and 4 steps ahead:
+    median, 90th and 99th percentile and max, m), changes (neighbourhood changes per robot and s).
     `on_contact(t, a, b, swarm, pos)` is called at the onset of each contact (a < b)."""
     swarm = IdealSwarm(scene, seed, planner, comm, tracker, timing)
     n = len(swarm.cores)
@@ -349,6 +353,11 @@ def run_ideal(
         "step_ms": float(np.median(swarm.step_ms)) if swarm.step_ms else None,
         "guarded": sum(core.guarded for core in swarm.cores),
         "stalls": swarm.stalls,
+        # m between each robot's tracked plan and its particles' mean 1, 2 and 4 steps ahead: median, 90th and 99th
+        # percentile, max over the robots' control steps
+        "plan_gap": {
+            k: np.percentile(np.array(swarm.plan_gap)[:, k], [50, 90, 99, 100]).round(4).tolist() for k in (1, 2, 4)
+        },
         # neighbourhood changes (a robot joined or left one) per robot and simulated s
         "changes": sum(ln.joined + ln.left for core in swarm.cores for ln in core.links) / n / swarm.now,
     }

@@ -28,13 +28,14 @@ from agent.scene import load_swarm_scene
 
 
 def print_contact(t, a, b, swarm, pos) -> None:
-    """One contact's onset: whether each robot had the other in its neighbourhood, the age of the summary it
-    planned with, and how many robots were within 0.5 m of each."""
+    """One contact's onset: whether each robot had the other in its neighbourhood and the age of the summary it
+    had of it, both at the end of the control step the contact began in (the swarm's state), and how many robots
+    were within 0.5 m of each."""
     cores, sa, sb = swarm.cores, swarm.links[a][b].latest, swarm.links[b][a].latest
     d = ((pos[:, None] - pos[None]) ** 2).sum(-1) ** 0.5
     print(
         f"  contact t={t:.2f} s robots {a}-{b} at {d[a, b]:.3f} m: in each other's neighbourhood "
-        f"{b in cores[a].near}/{a in cores[b].near}, summary age {t - sa.t0:.2f}/{t - sb.t0:.2f} s, "
+        f"{b in cores[a].near}/{a in cores[b].near}, summary age {swarm.now - sa.t0:.2f}/{swarm.now - sb.t0:.2f} s, "
         f"robots within 0.5 m {int((d[a] < 0.5).sum()) - 1}/{int((d[b] < 0.5).sum()) - 1}"
         + "".join(
             f", robot {r} stalled {stall[0]:.2f} s ago for {stall[1]:.2f} s"
@@ -98,6 +99,12 @@ def main() -> int:
     )
     ap.add_argument("--grid", action="store_true", help="with --board: the agents' timers on the tracker's grid")
     ap.add_argument("--contacts", action="store_true", help="print each contact's onset")
+    ap.add_argument(
+        "--plan-gap",
+        action="store_true",
+        help="print how far the tracked plans lay from the particles' mean 1, 2 and 4 steps ahead (what a "
+        "neighbour would take without the summary's plan)",
+    )
     ap.add_argument("--json", type=Path, help="write the runs' results here")
     args = ap.parse_args()
     try:
@@ -153,6 +160,12 @@ def main() -> int:
             f"{r['step_ms']:.1f} ms per robot and step ({time.perf_counter() - t:.0f} s)",
             flush=True,
         )
+        if args.plan_gap:
+            for k, (med, p90, p99, top) in r["plan_gap"].items():
+                print(
+                    f"  tracked plan to particle mean {k} steps ahead: median {med:.3f} m, 90 % {p90:.3f}, "
+                    f"99 % {p99:.3f}, max {top:.3f}"
+                )
     clean = sum(r["all_reached"] and not r["collided"] for r in results)
     closest = [r["closest"] for r in results if r["closest"] is not None]
     print(
