@@ -131,7 +131,7 @@ class Link:
     sync_samples: deque = field(default_factory=lambda: deque(maxlen=8))
     used: bool = False
     near: bool = False  # in this robot's neighbourhood (full-rate summaries); else the throttled view
-    distance: float | None = None  # m, closest approach of its mean plan to ours over the horizon (last update)
+    distance: float | None = None  # m, closest approach of its plan to ours over the horizon (last update)
     joined: int = 0  # times it entered the neighbourhood
     left: int = 0  # times it left
     expected: bool = False  # listed by the config or the fleet file (not discovered): comm.require_neighbours
@@ -154,10 +154,10 @@ class Link:
 
 class Others(NamedTuple):
     """Where the other robots are, from one neighbourhood update (`AgentCore.update_neighbourhood`), for the
-    tracker's guard: the moving ones' mean plans on our grid `t0 + k dt` and the points where robots stand."""
+    tracker's guard: the moving ones' plans on our grid `t0 + k dt` and the points where robots stand."""
 
     t0: float  # our clock: the grid's first time
-    paths: np.ndarray  # L T+1 2: the moving robots' mean plans
+    paths: np.ndarray  # L T+1 2: the moving robots' plans (`BeliefSummary.path`)
     still: np.ndarray  # S 2: held robots' places, where moving ones began their last control step, the states a
     # late one's plan passed since (`LATE_SUMMARY`)
 
@@ -414,7 +414,7 @@ class AgentCore:
 
     def _held_at(self, ln: Link) -> list[Point]:
         """Where a held robot may stand, as circle centres `HELD_SPACING` apart on its newest plan (its last
-        summary's mean plan, or its tracked plan when that is newer: a far robot's summaries come every
+        summary's plan, or its tracked plan when that is newer: a far robot's summaries come every
         `comm.far_period` s, its tracked plan every `comm.plan_period` s), from where that plan began (or, when
         its connection closed before its next message was `HELD_PROMPT` s late, from `HELD_LEAD` s before the
         close): until `HELD_COAST` s after its connection closed (its agent died somewhere after that plan, and its
@@ -527,7 +527,7 @@ class AgentCore:
                 known.append(ln)
                 holds.append(held)
         distances = {}
-        if known:  # all at once: their mean plans on our grid (L T+1 2), closest approach to ours
+        if known:  # all at once: their plans on our grid (L T+1 2), closest approach to ours
             paths = np.stack([ln.latest.path for ln in known])[:, None]  # L 1 J 2
             t0s = np.array([ln.latest.t0 - ln.offset for ln in known])  # L, our clock
             dts = np.array([ln.latest.dt for ln in known])  # L
@@ -839,7 +839,7 @@ class AgentCore:
             self.arrived_at = None
 
     def _others_at(self, now: float) -> np.ndarray:
-        """`(L, 2)`: the other robots' places at `now`, from the mean plans of the last neighbourhood update
+        """`(L, 2)`: the other robots' places at `now`, from the plans of the last neighbourhood update
         (linear between its grid points, the last held past its end) and the places where held robots stand."""
         t0, paths, still = self._others
         tau = min(max((now - t0) / self.mpc_config.dt, 0.0), paths.shape[1] - 1.0)

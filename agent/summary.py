@@ -3,10 +3,10 @@
 A summary is robot t's belief after one SVBP iteration: its particle trajectory positions `(M, T+1, 2)`, log phi_t
 at each particle `(M,)`, log m_{u->t} at each particle for each of its neighbours u `(K, M)` with their ids `(K,)`,
 the time of the first state `t0` (wall clock of the sender, seconds), `dt`, a sequence number and the robot id,
-the ids of the robots its sender holds as standing (`held`; a restarted robot waits while it is among them), and
-the ids of the robots it chose as its neighbourhood (`chosen`; a robot among them takes the sender into its own),
-and the trajectory it tracks (`plan` `(T+1, 2)`, its estimate: where it will drive, which in a crowd is often
-not its particles' mean).
+the ids of the robots its sender holds as standing (`held`; a restarted robot waits while it is among them), the
+ids of the robots it chose as its neighbourhood (`chosen`; a robot among them takes the sender into its own), and
+the trajectory it tracks (`plan` `(T+1, 2)`, its estimate: where it will drive, which in a crowd is often not its
+particles' mean).
 
 - `encode` / `decode`: summary <-> bridge message (a msgpack map; arrays travel as numpy arrays). `decode`
   validates everything and raises `SummaryError` naming what was expected and what arrived.

@@ -231,6 +231,23 @@ def test_the_guard_keeps_the_tracker_from_closing_on_a_robot_ahead():
         assert core.status(0.05, (0.0, 0.0))["loop"]["guarded"] == (expect == [0.1, 0.0])
 
 
+def test_the_guard_brakes_for_where_a_neighbour_will_drive_its_plan_not_its_particles_mean():
+    """The plan and neighbour of the test above, with the neighbour's summary carrying the trajectory it tracks
+    (`plan`) away from its particles: with the particles to the side and the plan 0.3 m ahead the guard brakes
+    (0.1 m/s), with the particles ahead and the plan to the side it does not."""
+    tracked = [0.4 + 2.0 * 0.02, 0.0]
+    for particles, plan, expect in (((0.0, 1.0), (0.3, 0.0), [0.1, 0.0]), ((0.3, 0.0), (0.0, 1.0), tracked)):
+        core = make_core(require_neighbours=False)
+        core.initialize(0.0, (0.0, 0.0))
+        msg = summary_msg(1, 0.0, particles)
+        msg["plan"] = np.zeros((T + 1, 2), np.float32) + np.asarray(plan, np.float32)
+        assert core.accept(core.links[0], msg, 0.0)
+        core.update_neighbourhood(0.0, (0.0, 0.0))
+        assert core.links[0].distance == pytest.approx(math.hypot(*plan), abs=1e-6)
+        core.plan = (np.stack([np.linspace(0, 0.5, T + 1), np.zeros(T + 1)], -1), 0.0)
+        np.testing.assert_allclose(core.command(0.05, (0.0, 0.0)), expect, atol=1e-6)
+
+
 def test_the_guard_brakes_for_where_a_late_neighbour_may_stand():
     """A neighbourhood robot's summary from t0 = 0 plans it away along x from 0.3 m at 0.4 m/s. At 0.55 s the
     summary is late (more than `LATE_SUMMARY` steps old: its process may have stalled, its robot standing short

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -183,6 +184,26 @@ def test_decentralized_equals_centralized(backend):
         wrong, _ = planner.robot_step(_slice(state, s, others), no_div)
         differs |= not np.allclose(wrong.controls[0], new.controls[s], atol=1e-5)
     assert differs
+
+
+def test_path_is_the_senders_plan_when_it_sent_one():
+    """`path` is the tracked plan a summary carries (float64), interpolated by `path_at` and `position_now`; a
+    summary without one (a sender that predates it) is taken to drive its particles' mean. A plan of the wrong
+    shape or with NaN is refused."""
+    s = _summary()
+    assert s.plan is None
+    np.testing.assert_array_equal(s.path, s.mean_path)
+    plan = np.stack([np.linspace(0.0, 0.75, 4), np.full(4, 2.0)], -1).astype(np.float32)  # 0.25 m per step
+    d = sm.decode(_wire(replace(s, plan=plan)))
+    assert d.path.dtype == np.float64
+    np.testing.assert_array_equal(d.path, plan)
+    np.testing.assert_allclose(d.position_now(s.t0 + 0.375), [0.375, 2.0])
+    np.testing.assert_allclose(d.path_at(np.array([s.t0 - 1.0, s.t0 + 9.0])), [[0.0, 2.0], [0.75, 2.0]])
+    for bad in (plan[:3], np.where(plan > 0.5, np.nan, plan).astype(np.float32), plan.astype(np.int32)):
+        msg = _wire(s)
+        msg["plan"] = bad
+        with pytest.raises(SummaryError, match="plan must be finite floats of shape"):
+            sm.decode(msg)
 
 
 def test_mean_path_is_the_mean_of_the_aligned_particles():
