@@ -182,7 +182,7 @@ class IdealSwarm:
     def step(self) -> tuple[np.ndarray, np.ndarray]:
         """One control step's worth of tracker ticks (`dt`): at each tick the robots whose phase it is take their
         control step and SVBP iterations, their summaries go out (now, or `latency` ticks later), and every robot
-        moves by its tracker's command. Returns the true positions `(ticks, R, 2)` and their times `(ticks,)`:
+        moves by its tracker's command. Returns the times `(ticks,)` and the true positions then `(ticks, R, 2)`:
         an ideal robot's after each tick's move, a board's at each tick (its next move depends on the next
         command)."""
         cores, rate, board = self.cores, self.rate, self._board
