@@ -119,6 +119,7 @@ class IdealSwarm:
         self._last_plan = -math.inf
         self.step_ms: list[float] = []  # CPU per robot and control step
         self.plan_gap: list[np.ndarray] = []  # per robot and control step (T+1,): |tracked plan - particle mean|
+        self.sizes: list[np.ndarray] = []  # per control step (R,): each robot's neighbourhood size after it
         c0 = self.cores[0]
         self.rate = c0.config.tracker.rate_hz
         self.ticks = max(1, round(c0.mpc_config.dt * self.rate))  # tracker ticks per control step
@@ -230,6 +231,7 @@ class IdealSwarm:
             out.append(self.pos)
             self._tick += 1
         self.now = self._tick / rate
+        self.sizes.append(np.array([len(core.near) for core in cores]))
         return np.array(times), np.stack(out)
 
     def _control_step(self, robots: list[int], seen: np.ndarray) -> None:
@@ -318,7 +320,8 @@ def run_ideal(
     m), time_to_goal per robot (None: not reached), last_arrival, step_ms (median CPU per robot and control
     step), guarded (ticks the guard changed a command, all robots), stalls (with `stall`: how many began),
     plan_gap (how far the robots' tracked plans lie from their particles' mean, 1, 2 and 4 steps ahead:
-    median, 90th and 99th percentile and max, m), changes (neighbourhood changes per robot and s).
+    median, 90th and 99th percentile and max, m), neighbourhood (its size: the mean over robots and control steps,
+    the most), changes (neighbourhood changes per robot and s).
     `on_contact(t, a, b, swarm, pos)` is called at the onset of each contact (a < b)."""
     swarm = IdealSwarm(scene, seed, planner, comm, tracker, timing)
     n = len(swarm.cores)
@@ -358,6 +361,8 @@ def run_ideal(
         "plan_gap": {
             k: np.percentile(np.array(swarm.plan_gap)[:, k], [50, 90, 99, 100]).round(4).tolist() for k in (1, 2, 4)
         },
+        # robots in a neighbourhood: the mean over robots and control steps, and the most any robot had
+        "neighbourhood": [float(np.mean(swarm.sizes)), int(np.max(swarm.sizes))] if swarm.sizes else None,
         # neighbourhood changes (a robot joined or left one) per robot and simulated s
         "changes": sum(ln.joined + ln.left for core in swarm.cores for ln in core.links) / n / swarm.now,
     }

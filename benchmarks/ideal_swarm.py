@@ -156,7 +156,8 @@ def main() -> int:
             f"seed {r['seed']}: {'all reached' if r['all_reached'] else 'NOT all reached'}, "
             f"{len(r['pairs_in_contact'])} pairs in contact ({len(r['collided'])} robots), "
             f"closest {r['closest']:.3f} m, last arrival {r['last_arrival']} s, guarded {r['guarded']} ticks, "
-            f"{r['stalls']} stalls, {r['changes']:.2f} neighbourhood changes per robot and s, "
+            f"{r['stalls']} stalls, neighbourhoods of {r['neighbourhood'][0]:.2f} robots (at most "
+            f"{r['neighbourhood'][1]}), {r['changes']:.2f} changes per robot and s, "
             f"{r['step_ms']:.1f} ms per robot and step ({time.perf_counter() - t:.0f} s)",
             flush=True,
         )
