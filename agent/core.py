@@ -217,7 +217,7 @@ class AgentCore:
         self.links = [Link(nb.id, nb.url, expected=True) for nb in config.neighbours]
         self.near: frozenset[int] = frozenset()  # the neighbourhood: ids of the links with full-rate summaries
         self.chosen: frozenset[int] = frozenset()  # of those, the ones this robot chose (its k nearest)
-        self._estimate: tuple[Any, np.ndarray] | None = None  # (planner state, its trajectory) of the last summary
+        self._estimate: tuple[PlanState, np.ndarray] | None = None  # a planner state and its trajectory
         self.lost_near: list[int] = []  # neighbourhood robots gone silent under stale_policy "absent": stand
         self.state: PlanState | None = None
         self.state_ids: list[int] = []  # neighbour ids of state.log_in's rows
@@ -660,7 +660,6 @@ class AgentCore:
 
     def make_summary(self) -> sm.BeliefSummary:
         summ = self.planner.summary(self.state)
-        self._estimate = (self.state, self.planner.trajectory(self.state)[0].copy())  # what update_plan tracks
         self.seq += 1
         self.summary = sm.BeliefSummary(
             self.config.robot_id,
@@ -674,9 +673,16 @@ class AgentCore:
             frozenset(self.held_ids),
             self.stalled,
             self.chosen,
-            self._estimate[1].astype(np.float32),
+            self._trajectory().astype(np.float32),
         )
         return self.summary
+
+    def _trajectory(self) -> np.ndarray:
+        """The planner's estimate of the current state `(T+1, 2)` (what the summary says this robot will drive and
+        `update_plan` then tracks), computed once per state."""
+        if self._estimate is None or self._estimate[0] is not self.state:
+            self._estimate = (self.state, self.planner.trajectory(self.state)[0].copy())
+        return self._estimate[1]
 
     def control_step(self, now: float, position: Point) -> int:
         """Warm start for a new control step: shift by the number of dt since the state's first position (at most
@@ -793,11 +799,7 @@ class AgentCore:
 
     def update_plan(self) -> None:
         """Track the planner's estimate from now on (`planner.estimate`: the mean of the best mode by default)."""
-        made = self._estimate
-        self.plan = (
-            made[1] if made is not None and made[0] is self.state else self.planner.trajectory(self.state)[0].copy(),
-            self.t0,
-        )
+        self.plan = (self._trajectory(), self.t0)
 
     def plan_message(self) -> dict[str, Any]:
         """The tracked trajectory as sent on the `plan` topic: `positions` `(T+1, 2)` float32 from `t0` every `dt`,

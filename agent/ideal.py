@@ -124,7 +124,6 @@ class IdealSwarm:
         self.rate = c0.config.tracker.rate_hz
         self.ticks = max(1, round(c0.mpc_config.dt * self.rate))  # tracker ticks per control step
         rng = np.random.default_rng([seed, 1])
-        self.timing = timing
         self.phase = rng.integers(0, self.ticks, n) if timing.phases else np.zeros(n, dtype=np.int64)  # R
         self.latency, self.resubscribe = timing.latency, timing.resubscribe
         self._tick = 0

@@ -109,14 +109,14 @@ def main() -> int:
     args = ap.parse_args()
     try:
         timing = Timing(
-            args.phases,
-            args.latency,
-            args.resubscribe,
-            tuple(args.stall),
-            args.coast,
-            args.board,
-            args.slam,
-            args.grid,
+            phases=args.phases,
+            latency=args.latency,
+            resubscribe=args.resubscribe,
+            stall=tuple(args.stall),
+            coast=args.coast,
+            board_hz=args.board,
+            slam_hz=args.slam,
+            grid=args.grid,
         )
     except ValueError as exc:
         ap.error(str(exc))
