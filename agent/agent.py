@@ -386,11 +386,14 @@ class Agent:
     # ------------------------------------------------------------------ loops
 
     def iterate(self, publish: bool = True) -> None:
-        """One SVBP iteration with the neighbours at hand, then publish the summary (unless `publish` is False)."""
-        summary = self.core.iterate(self.clock(), self._position())
-        if publish and self.partitioned:
+        """One SVBP iteration with the neighbours at hand, then publish the summary (unless `publish` is False:
+        then none is made)."""
+        summary = self.core.iterate(self.clock(), self._position(), summarize=publish)
+        if summary is None:
+            return
+        if self.partitioned:
             self.partition_drops += 1
-        elif publish:
+        else:
             self.server.publish("belief", sm.encode(summary))
             self.published += 1
 

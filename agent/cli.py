@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 from steinswarm.errors import CommandLineError
 
 if TYPE_CHECKING:
-    from agent.config import CommSettings, PlannerSettings
+    from agent.config import CommSettings, PlannerSettings, TrackerSettings
 
 
 def _start(text: str) -> tuple[float, float, float]:
@@ -115,6 +115,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "plans with one that hears from it only once a second (default on; off: the k nearest alone)",
     )
     sw.add_argument(
+        "--tracker-rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="the tracker's command rate, and with --coalesce-timers the tick every timer of an agent runs on "
+        "(default 12: three ticks to a control step)",
+    )
+    sw.add_argument(
         "--backend",
         choices=("numba", "torch"),
         default=None,
@@ -202,7 +210,7 @@ def _swarm(args: argparse.Namespace) -> int:
     from agent.launcher import in_private_netns, netns_command, run_swarms, steinswarm_command
     from agent.scene import load_swarm_scene
 
-    planner, comm = swarm_settings(args)
+    planner, comm, tracker = swarm_settings(args)
     try:
         faults = parse_faults(args.kill, args.partition, args.clock_skew, args.slow_client)
     except FaultError as exc:
@@ -248,6 +256,7 @@ def _swarm(args: argparse.Namespace) -> int:
         json_path=None if args.json is None else Path(args.json),
         planner=planner,
         comm=comm,
+        tracker=tracker,
         timeout=args.timeout,
         progress=not args.quiet,
         plots=not args.no_plots,
@@ -277,6 +286,7 @@ SWARM_FLAGS = {
     "--batch-reads": ("comm", "batch_reads"),
     "--coalesce-timers": ("comm", "coalesce_timers"),
     "--mutual": ("comm", "mutual"),
+    "--tracker-rate": ("tracker", "rate_hz"),
 }
 
 
@@ -353,15 +363,15 @@ def on_off(value: str) -> bool:
     return value == "on"
 
 
-def swarm_settings(args: argparse.Namespace) -> tuple[PlannerSettings, CommSettings]:
-    """The planner and comm settings of `steinswarm swarm`'s flags, checked by the config dataclasses; a bad value
-    raises CommandLineError naming the flag and the config key."""
+def swarm_settings(args: argparse.Namespace) -> tuple[PlannerSettings, CommSettings, TrackerSettings]:
+    """The planner, comm and tracker settings of `steinswarm swarm`'s flags, checked by the config dataclasses; a
+    bad value raises CommandLineError naming the flag and the config key."""
     from dataclasses import replace
 
-    from agent.config import CommSettings, PlannerSettings
+    from agent.config import CommSettings, PlannerSettings, TrackerSettings
     from agent.errors import ConfigError
 
-    settings = {"planner": PlannerSettings(), "comm": CommSettings()}
+    settings = {"planner": PlannerSettings(), "comm": CommSettings(), "tracker": TrackerSettings()}
     for flag, (section, name) in SWARM_FLAGS.items():
         value = getattr(args, flag.lstrip("-").replace("-", "_"), None)  # None: not given, or not a flag here
         if value is None:
@@ -370,4 +380,4 @@ def swarm_settings(args: argparse.Namespace) -> tuple[PlannerSettings, CommSetti
             settings[section] = replace(settings[section], **{name: value})
         except ConfigError as exc:
             raise CommandLineError(f"{flag}: {section}.{exc}") from exc
-    return settings["planner"], settings["comm"]
+    return settings["planner"], settings["comm"], settings["tracker"]

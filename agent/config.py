@@ -18,7 +18,7 @@
     [limits]      max_speed = 0.5                 # m/s, planner bound and tracker clamp
     [planner]     particles = 50, horizon = 10, dt = 0.25, init_iterations = 15, iterations = 3, lr = 0.05, ...
     [comm]        radius = 3.0, max_neighbours = 6, far_period = 1.0, plan_period = 2.0, max_summary_age = 1.0, ...
-    [tracker]     rate_hz = 20.0, gain = 2.0, goal_tolerance = 0.1, max_accel = 1.0, guard_clearance = 0.25, ...
+    [tracker]     rate_hz = 12.0, gain = 2.0, goal_tolerance = 0.1, max_accel = 1.0, guard_clearance = 0.25, ...
     [robot]       kinematics = "omni", pose_source = "slam", pose_extrapolation = 0.3
     [[obstacles]] shape = "rectangle", center = [0, 0], size = [0.4, 0.4]   (or shape = "circle", radius = r)
 
@@ -316,7 +316,9 @@ class CommSettings:
 @dataclass(frozen=True)
 class TrackerSettings:
     TABLE: ClassVar[str] = "tracker"
-    rate_hz: float = field(default=20.0, metadata=checked(_positive(hi=1000.0)))
+    # Hz: the tracker's commands, and with comm.coalesce_timers the grid every timer of the process runs on (a
+    # rate that puts a whole number of ticks in planner.dt keeps the control steps evenly spaced: 3 in 0.25 s)
+    rate_hz: float = field(default=12.0, metadata=checked(_positive(hi=1000.0)))
     gain: float = field(default=2.0, metadata=checked(_nonneg()))  # 1/s, position feedback
     goal_tolerance: float = field(default=0.1, metadata=checked(_positive()))  # m: arrived within this
     # m/s^2: the command changes at most this fast (a stop and the guard's braking are not limited); 0: off

@@ -650,13 +650,14 @@ class AgentCore:
         self.stall = StallWatch.of(self.mpc_config)
         self.state_ids = []
 
-    def iterate(self, now: float, position: Point | None) -> sm.BeliefSummary:
-        """One SVBP iteration with the neighbours at hand; returns this robot's new summary (to publish)."""
+    def iterate(self, now: float, position: Point | None, summarize: bool = True) -> sm.BeliefSummary | None:
+        """One SVBP iteration with the neighbours at hand; returns this robot's new summary (to publish), or None
+        with `summarize` False (an iteration whose summary nobody is sent: `summary` stays the last one made)."""
         nd, ids = self.neighbour_data(now, position)
         self.state, _ = self.planner.robot_step(self.state, nd)
         self.state_ids = ids
         self.iterations += 1
-        return self.make_summary()
+        return self.make_summary() if summarize else None
 
     def make_summary(self) -> sm.BeliefSummary:
         summ = self.planner.summary(self.state)

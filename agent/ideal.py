@@ -12,10 +12,12 @@ neighbours). Per control step of `dt` of simulated time:
 3. the tracker runs its `tracker.rate_hz` ticks: each core's command (acceleration limit and guard included)
    moves its robot exactly (an ideal omni robot), and every tick is checked for contact.
 
-With `phases`, each robot instead takes its control steps at its own phase, a whole number of tracker ticks
-into the step (drawn from the seed), as the agents of a loopback swarm do (each starts its loop when its process
-is up): a summary is then delivered at the end of the tick its sender stepped in, or `latency` ticks later, and
-the robots stepping later in the same `dt` plan with it. With `resubscribe`, a change of a robot's neighbourhood
+A control step runs at the first tracker tick at or after it is due (every `dt`), as an agent's timers on the
+tracker's grid do (at 12 Hz, the default, every third tick; at 10 Hz 0.3 s and 0.2 s apart in turn). With
+`phases`, each robot instead takes its control steps at its own phase, a whole number of tracker ticks into the
+step (drawn from the seed), as the agents of a loopback swarm do (each starts its loop when its process is up): a
+summary is then delivered at the end of the tick its sender stepped in, or `latency` ticks later, and the robots
+stepping later in the same `dt` plan with it. With `resubscribe`, a change of a robot's neighbourhood
 reaches the senders that many ticks later (a re-subscription's trip to their bridges): until then they deliver
 at the old rate. With `stall = (p, n)`, each robot's process stalls at each tick with probability p for n ticks,
 as an agent's does on a CPU its swarm overloads: its tracker does not run, and a control step due meanwhile is
@@ -122,9 +124,10 @@ class IdealSwarm:
         self.sizes: list[np.ndarray] = []  # per control step (R,): each robot's neighbourhood size after it
         c0 = self.cores[0]
         self.rate = c0.config.tracker.rate_hz
-        self.ticks = max(1, round(c0.mpc_config.dt * self.rate))  # tracker ticks per control step
+        self.ticks = max(1, math.ceil(c0.mpc_config.dt * self.rate - 1e-9))  # tracker ticks per `step()`
         rng = np.random.default_rng([seed, 1])
         self.phase = rng.integers(0, self.ticks, n) if timing.phases else np.zeros(n, dtype=np.int64)  # R
+        self._due = self.phase / self.rate  # R: when each robot's next control step is due (s)
         self.latency, self.resubscribe = timing.latency, timing.resubscribe
         self._tick = 0
         self._queue: list[tuple[int, list[int]]] = []  # (tick due, senders) of summaries on their way
@@ -174,21 +177,22 @@ class IdealSwarm:
         """Initialize every planner at its start (`planner.init_iterations` iterations) and deliver."""
         for i, core in enumerate(self.cores):
             core.initialize(self.now, tuple(self.pos[i]))
-            for _ in range(max(1, core.mpc_config.init_iterations)):
-                core.iterate(self.now, tuple(self.pos[i]))
+            n = max(1, core.mpc_config.init_iterations)
+            for k in range(n):
+                core.iterate(self.now, tuple(self.pos[i]), summarize=k == n - 1)
             core.update_plan()
         self.deliver()
 
     def step(self) -> tuple[np.ndarray, np.ndarray]:
-        """One control step's worth of tracker ticks (`dt`): at each tick the robots whose phase it is take their
-        control step and SVBP iterations, their summaries go out (now, or `latency` ticks later), and every robot
-        moves by its tracker's command. Returns the times `(ticks,)` and the true positions then `(ticks, R, 2)`:
-        an ideal robot's after each tick's move, a board's at each tick (its next move depends on the next
-        command)."""
+        """One control step's worth of tracker ticks (`dt`, rounded up to whole ticks): at each tick the robots
+        whose control step is due (at their phase, every `dt`) take it and their SVBP iterations, their summaries
+        go out (now, or `latency` ticks later), and every robot moves by its tracker's command. Returns the times
+        `(ticks,)` and the true positions then `(ticks, R, 2)`: an ideal robot's after each tick's move, a
+        board's at each tick (its next move depends on the next command)."""
         cores, rate, board = self.cores, self.rate, self._board
         out, times = [], []
         for _ in range(self.ticks):
-            k, self.now = self._tick % self.ticks, self._tick / rate
+            self.now = self._tick / rate
             due = [d for d in self._queue if d[0] <= self._tick]
             self._queue = [d for d in self._queue if d[0] > self._tick]
             self._near_log.append([core.near for core in cores])
@@ -201,8 +205,10 @@ class IdealSwarm:
                 self.stalls += int(start.sum())
             stalled = self._stalled[:, 1] > self._tick  # R
             seen = self.pos if board is None else board.poses(self.now)  # R 2: where each agent sees its robot
-            self._pending |= stalled & (self.phase == k)
-            stepping = [i for i in range(len(cores)) if not stalled[i] and (self.phase[i] == k or self._pending[i])]
+            step_due = self._due <= self.now + 1e-9  # R
+            self._due[step_due] += cores[0].mpc_config.dt
+            self._pending |= stalled & step_due
+            stepping = [i for i in range(len(cores)) if not stalled[i] and (step_due[i] or self._pending[i])]
             self._pending[stepping] = False
             if stepping:
                 self._control_step(stepping, seen)
@@ -240,9 +246,10 @@ class IdealSwarm:
         t = time.perf_counter()
         for i in robots:
             cores[i].control_step(now, tuple(seen[i]))
-        for _ in range(cores[0].mpc_config.iterations):
-            for i in robots:
-                cores[i].iterate(now, tuple(seen[i]))
+        n = cores[0].mpc_config.iterations
+        for k in range(n):
+            for i in robots:  # the summary of the step's last iteration is the one published
+                cores[i].iterate(now, tuple(seen[i]), summarize=k == n - 1)
         for i in robots:
             cores[i].finish_step(0.0, now, tuple(seen[i]))
         self.step_ms.append((time.perf_counter() - t) * 1000 / len(robots))

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.config import AgentConfig, CommSettings, PlannerSettings, config_to_toml
+from agent.config import AgentConfig, CommSettings, PlannerSettings, TrackerSettings, config_to_toml
 from agent.errors import AgentError
 from agent.faults import FaultRunner, Faults
 from agent.fleet import Fleet, FleetEntry, fleet_to_toml
@@ -79,9 +79,10 @@ def agent_configs(
     planner: PlannerSettings,
     comm: CommSettings,
     watchdog: bool = False,
+    tracker: TrackerSettings | None = None,
 ) -> list[AgentConfig]:
-    """Every robot's config: its bus (`robot_bus`), goal and loopback port, and the shared planner and comm
-    settings (checked like a TOML config: the dataclasses check their fields). No neighbours: the agents read
+    """Every robot's config: its bus (`robot_bus`), goal and loopback port, and the shared planner, comm and
+    tracker settings (checked like a TOML config: the dataclasses check their fields). No neighbours: the agents read
     them from the fleet file (`swarm_fleet`)."""
     n = len(scene.starts)
     out = []
@@ -96,6 +97,7 @@ def agent_configs(
                 bridge_port=ports[i],
                 planner=planner,
                 comm=comm,
+                tracker=tracker or TrackerSettings(),
                 obstacles=tuple(scene.obstacles),
                 arena=tuple(scene.bounds),
             )
@@ -358,6 +360,7 @@ async def run_swarm(
     seed: int = 0,
     planner: PlannerSettings | None = None,
     comm: CommSettings | None = None,
+    tracker: TrackerSettings | None = None,
     timeout: float = 40.0,
     startup_timeout: float = 60.0,
     progress: bool = True,
@@ -372,7 +375,8 @@ async def run_swarm(
     `view_port`: also serve the live view (`bridge.view`) on 127.0.0.1 at this port (0: any) and keep running
     after the robots arrived, until Ctrl-C (then the metrics are written as usual).
 
-    `planner` and `comm` (defaults: the config defaults) are every agent's settings; `seed` is the planner seed.
+    `planner`, `comm` and `tracker` (defaults: the config defaults) are every agent's settings; `seed` is the
+    planner seed.
     `faults` (`agent.faults`): agents to kill and restart, robots to partition, clocks to skew, slow subscribers;
     what happened goes into the metrics under "faults". A robot killed for good is not expected to arrive.
     `watchdog`: each robot's simulator and watchdog run as processes of their own beside its agent
@@ -396,7 +400,7 @@ async def run_swarm(
     comm = comm or CommSettings()
     faults = faults or Faults()
     faults.check(n)
-    cfgs = agent_configs(scene, ports, token, planner, comm, watchdog)
+    cfgs = agent_configs(scene, ports, token, planner, comm, watchdog, tracker)
     if faults:
         cfgs = [
             replace(c, comm=replace(c.comm, allow_faults=True, inject_clock_offset=faults.skew(c.robot_id)))

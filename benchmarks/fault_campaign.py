@@ -143,7 +143,7 @@ def main() -> int:
         import sys
 
         return subprocess.call(netns_command([sys.executable, __file__, *sys.argv[1:]]))
-    planner, _ = swarm_settings(args)
+    planner, _, _ = swarm_settings(args)
     if args.seeds < 1:
         ap.error("--seeds must be >= 1")
     warm_kernels(progress=True)

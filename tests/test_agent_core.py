@@ -282,7 +282,8 @@ def test_the_command_changes_at_most_at_max_accel_and_stops_at_once():
     0.15 m/s ... (the tick after a long pause counts as two ticks at most); a stopped robot starts from rest
     again; a stop is not ramped."""
     core = make_core(require_neighbours=False)
-    core = AgentCore(replace(core.config, tracker=replace(core.config.tracker, max_accel=1.0, gain=0.0)))
+    tracker = replace(core.config.tracker, max_accel=1.0, gain=0.0, rate_hz=20.0)
+    core = AgentCore(replace(core.config, tracker=tracker))
     core.initialize(0.0, (0.0, 0.0))
     core.plan = (np.stack([np.linspace(0, 0.5, T + 1), np.zeros(T + 1)], -1), 0.0)
     speeds = [float(core.command(0.05 * k, (0.02 * k, 0.0))[0]) for k in range(1, 5)]

@@ -9,9 +9,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from agent.config import CommSettings
+from agent.config import CommSettings, TrackerSettings
 from agent.ideal import Boards, IdealSwarm, Timing, run_ideal
 from agent.scene import circle_scene
+
+T20 = TrackerSettings(rate_hz=20.0)  # the tests that count ticks: 5 to a control step
 
 
 def test_the_crossing_with_ideal_links_reaches_every_goal_apart_and_repeats() -> None:
@@ -31,7 +33,7 @@ def test_summaries_reach_a_far_robot_once_per_far_period() -> None:
     robots in each other's neighbourhoods, one per step besides the start's (6)."""
     scene = circle_scene(3)
     for radius, want in ((0.01, 2), (3.0, 6)):
-        swarm = IdealSwarm(scene, comm=replace(CommSettings(), radius=radius, far_period=1.0))
+        swarm = IdealSwarm(scene, comm=replace(CommSettings(), radius=radius, far_period=1.0), tracker=T20)
         swarm.start()
         for _ in range(5):
             swarm.step()
@@ -46,7 +48,7 @@ def test_with_phases_each_robot_steps_at_its_own_tick_and_delivery_waits_for_lat
     the others that many ticks after it was made: one whole step (5 ticks) of latency holds each step's summaries
     back to the next step, against none."""
     scene = circle_scene(8)
-    swarm = IdealSwarm(scene, seed=3, timing=Timing(phases=True))
+    swarm = IdealSwarm(scene, seed=3, tracker=T20, timing=Timing(phases=True))
     swarm.start()
     swarm.step()
     swarm.step()
@@ -54,7 +56,7 @@ def test_with_phases_each_robot_steps_at_its_own_tick_and_delivery_waits_for_lat
     for core, phase in zip(swarm.cores, swarm.phase.tolist(), strict=True):
         assert round(core.t0 * swarm.rate) == swarm.ticks + phase, (core.t0, phase)
     for latency, want in ((0, 2), (5, 1)):
-        swarm = IdealSwarm(circle_scene(3), timing=Timing(latency=latency))
+        swarm = IdealSwarm(circle_scene(3), tracker=T20, timing=Timing(latency=latency))
         swarm.start()
         swarm.step()
         assert {ln.received for core in swarm.cores for ln in core.links} == {want}, latency
@@ -62,7 +64,7 @@ def test_with_phases_each_robot_steps_at_its_own_tick_and_delivery_waits_for_lat
     # it (as far: the start's summary was the far one) until the change has reached it 2 ticks later: the step at
     # t = 0 delivers nothing new, the one at 0.25 s does
     for resubscribe, want in ((0, 3), (2, 2)):
-        swarm = IdealSwarm(circle_scene(3), timing=Timing(resubscribe=resubscribe))
+        swarm = IdealSwarm(circle_scene(3), tracker=T20, timing=Timing(resubscribe=resubscribe))
         swarm.start()
         swarm.step()
         swarm.step()
@@ -77,7 +79,7 @@ def test_a_stalled_robot_coasts_through_a_short_stall_stands_in_a_long_one_and_s
     (the world drops the ticks). A control step that came due meanwhile is taken at the first tick after."""
     rate = 20.0
     for length, coasting in ((3, True), (6, False)):
-        swarm = IdealSwarm(circle_scene(3))
+        swarm = IdealSwarm(circle_scene(3), tracker=T20)
         swarm.start()
         swarm.step()
         swarm.step()  # under way: ticks 0-9
@@ -94,6 +96,26 @@ def test_a_stalled_robot_coasts_through_a_short_stall_stands_in_a_long_one_and_s
     swarm.step()
     assert [c.steps for c in swarm.cores] == [s + 1 for s in steps]
     assert {round(c.t0 * rate) for c in swarm.cores} == {16}
+
+
+def test_at_10_hz_a_control_step_runs_at_the_first_tick_at_or_after_it_is_due() -> None:
+    """Tracker ticks 0.1 s apart and control steps due every 0.25 s: the steps run at the grid's ticks 0, 3, 5, 8,
+    10 (0.3 s and 0.2 s apart in turn, as an agent's planner loop on its timers' grid does), each robot one
+    control step per 0.25 s on average; with phases, each robot from its own tick."""
+    for phases in (False, True):
+        swarm = IdealSwarm(circle_scene(3), seed=1, tracker=TrackerSettings(rate_hz=10.0), timing=Timing(phases=phases))
+        assert swarm.rate == 10.0 and swarm.ticks == 3
+        swarm.start()
+        first = [c.steps for c in swarm.cores]
+        for call in range(4):  # ticks 3 call ... 3 call + 2
+            swarm.step()
+            last_tick = 3 * call + 2
+            for core, before, phase in zip(swarm.cores, first, swarm.phase.tolist(), strict=True):
+                ticks = [math.ceil((phase / 10 + 0.25 * k) * 10 - 1e-9) for k in range(6)]
+                ran = [t for t in ticks if t <= last_tick]
+                assert core.steps - before == len(ran) and round(core.t0 * 10) == ran[-1], (call, phase, ran)
+        assert phases or ticks == [0, 3, 5, 8, 10, 13]
+        assert not phases or len(set(swarm.phase.tolist())) > 1
 
 
 def _drive(board: Boards, v: np.ndarray, ticks: int, rate: float = 20.0) -> tuple[np.ndarray, np.ndarray]:

@@ -115,7 +115,7 @@ def test_swarm_planner_flags_set_the_agents_config_and_bad_ones_are_refused(tmp_
 
     args = argparse.Namespace(**{f.lstrip("-").replace("-", "_"): None for f in SWARM_FLAGS})
     args.route, args.obstacle_weight, args.obstacle_power = on_off("off"), 2000.0, 2.0
-    planner, _ = swarm_settings(args)
+    planner, _, _ = swarm_settings(args)
     assert (planner.route, planner.obstacle_weight, planner.obstacle_power) == (False, 2000.0, 2.0)
     proc = steinswarm("swarm", "--route", "maybe", "--out", str(tmp_path / "out"))
     assert proc.returncode == 2 and "expected on or off, got 'maybe'" in proc.stderr

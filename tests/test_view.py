@@ -282,7 +282,7 @@ async def test_live_agents_fleet_frames_one_subscription_and_commands():
         scene = await pages[0].call("scene")
         assert scene["result"] and scene["values"]["bounds"] == list(BOUNDS)
         assert scene["values"]["auth_required"] is True
-        await until(lambda: all(r["connected"] for r in _state(pages[0])["robots"]))
+        await until(lambda: all(r["connected"] and r.get("x") is not None for r in _state(pages[0])["robots"]))
         state = pages[0].latest["fleet/state"]
         assert [r["id"] for r in state["robots"]] == [0, 1]
         assert state["robots"][1]["x"] == pytest.approx(0.5, abs=0.05) and state["robots"][0]["radius"] == 0.1025
@@ -319,7 +319,7 @@ async def test_live_agents_fleet_frames_one_subscription_and_commands():
         await asyncio.sleep(2.0)
         assert pages[2].counts["fleet/state"] - before["fleet/state"] <= 31
         assert pages[2].counts["fleet/status"] - before["fleet/status"] <= 3
-        assert pages[2].counts["fleet/state"] - before["fleet/state"] >= 10  # the robot publishes poses at 20 Hz
+        assert pages[2].counts["fleet/state"] - before["fleet/state"] >= 10  # the robot publishes poses at its tracker's 12 Hz
 
         # malformed frames from a page: status errors, the connection and the others stay up
         for bad in ("{", "[1]", json.dumps({"op": "explode", "id": 1}), json.dumps({"op": "subscribe", "id": 2})):
