@@ -1,6 +1,6 @@
 """The agent's event loop: it wakes for its timers only, and reads every socket that has data when it does.
 
-An agent's work runs on timers: the tracker (20 Hz), the control step (4 Hz), the simulated MBot's world
+An agent's work runs on timers: the tracker (12 Hz), the control step (4 Hz), the simulated MBot's world
 (25 Hz), the motor deadman. Its input arrives in between: the neighbours' belief summaries and plans, the LCM
 pose and velocity messages. With asyncio's own selector each arrival wakes the process on its own, and a
 wake-up costs more than the few us of Python it starts (the sleep and the switch back, cold caches, the loop's
@@ -20,9 +20,10 @@ trip of its samples, which bounds the error by half of it), and a signal is hand
 With `grid` (the agent's default: the tracker's period, `comm.coalesce_timers`) the selector also wakes only
 on a grid of that period: a timer due between two grid points runs at the later one, in one wake-up with every
 other timer due by then, as the kernel's timer slack coalesces timers. An agent's timers run at rates that do not
-share deadlines (the tracker 20 Hz, the simulated MBot 25 Hz, the deadman about 10 Hz, the heartbeat 10 Hz, the
-control step 4 Hz), and an agent with its simulated MBot and no goal woke 73 times a second (strace); on the
-grid it wakes 20 times and takes 0.013 of a core instead of 0.020-0.021 (`steinswarm agent --sim`, 15 s).
+share deadlines (the tracker 12 Hz, 20 Hz when this was measured, the simulated MBot 25 Hz, the deadman about
+10 Hz, the heartbeat 10 Hz, the control step 4 Hz), and an agent with its simulated MBot and no goal woke 73
+times a second (strace); on the grid it woke 20 times and took 0.013 of a core instead of 0.020-0.021
+(`steinswarm agent --sim`, 15 s), and at 12 Hz it wakes 12 times and takes 0.007-0.008.
 Each timer then runs up to a grid period late, but at the same phase every time: a loop on absolute deadlines
 of the grid's period (the tracker) keeps its rate, and one of another period (the 25 Hz world) runs its due
 ticks together (`World.run` catches up, nothing is dropped).

@@ -319,7 +319,9 @@ async def test_live_agents_fleet_frames_one_subscription_and_commands():
         await asyncio.sleep(2.0)
         assert pages[2].counts["fleet/state"] - before["fleet/state"] <= 31
         assert pages[2].counts["fleet/status"] - before["fleet/status"] <= 3
-        assert pages[2].counts["fleet/state"] - before["fleet/state"] >= 10  # the robot publishes poses at its tracker's 12 Hz
+        assert (
+            pages[2].counts["fleet/state"] - before["fleet/state"] >= 10
+        )  # the robot publishes poses at its tracker's 12 Hz
 
         # malformed frames from a page: status errors, the connection and the others stay up
         for bad in ("{", "[1]", json.dumps({"op": "explode", "id": 1}), json.dumps({"op": "subscribe", "id": 2})):
