@@ -108,10 +108,8 @@ class IdealSwarm:
         fleet = swarm_fleet(scene, ports, start_poses(scene))
         planner = replace(planner or PlannerSettings(), seed=seed)
         self.comm = comm or CommSettings()
-        cfgs = agent_configs(scene, ports, "0" * 16, planner, self.comm)
+        cfgs = agent_configs(scene, ports, "0" * 16, planner, self.comm, tracker=tracker)
         cfgs = [apply_fleet(replace(c, autostart=True), fleet) for c in cfgs]
-        if tracker is not None:
-            cfgs = [replace(c, tracker=tracker) for c in cfgs]
         self.cores = [AgentCore(c) for c in cfgs]
         self.links = [{ln.id: ln for ln in core.links} for core in self.cores]  # receiver: sender id -> link
         self.pos = np.array(scene.starts, dtype=np.float64)  # R 2
@@ -124,7 +122,8 @@ class IdealSwarm:
         self.sizes: list[np.ndarray] = []  # per control step (R,): each robot's neighbourhood size after it
         c0 = self.cores[0]
         self.rate = c0.config.tracker.rate_hz
-        self.ticks = max(1, math.ceil(c0.mpc_config.dt * self.rate - 1e-9))  # tracker ticks per `step()`
+        self.dt = c0.mpc_config.dt  # s between a robot's control steps
+        self.ticks = max(1, math.ceil(self.dt * self.rate - 1e-9))  # tracker ticks per `step()`
         rng = np.random.default_rng([seed, 1])
         self.phase = rng.integers(0, self.ticks, n) if timing.phases else np.zeros(n, dtype=np.int64)  # R
         self._due = self.phase / self.rate  # R: when each robot's next control step is due (s)
@@ -206,7 +205,7 @@ class IdealSwarm:
             stalled = self._stalled[:, 1] > self._tick  # R
             seen = self.pos if board is None else board.poses(self.now)  # R 2: where each agent sees its robot
             step_due = self._due <= self.now + 1e-9  # R
-            self._due[step_due] += cores[0].mpc_config.dt
+            self._due[step_due] += self.dt
             self._pending |= stalled & step_due
             stepping = [i for i in range(len(cores)) if not stalled[i] and (step_due[i] or self._pending[i])]
             self._pending[stepping] = False
